@@ -1,0 +1,277 @@
+"""Inverse Newmark-β (paper Section 3, Appendix A): bogie signals → apparent profile.
+
+Steps, for any :class:`~railopt.vehicles.LinearVehicle`:
+
+1. The measured DOFs (bogie bounce from acceleration, bogie pitch from pitch rate) are
+   integrated with the Newmark relations (A1-A8). For average acceleration these are the
+   trapezoidal rule, so displacement and velocity are cumulative trapezoid sums and the
+   pitch acceleration is the recursion θ̈ₖ₊₁ = 2(θ̇ₖ₊₁ − θ̇ₖ)/Δt − θ̈ₖ.
+2. The unmeasured DOFs (carriage body bounce and pitch) follow from their own equations
+   of motion (A9-A16) driven by the bogie motion: a forward Newmark of a damped system,
+   hence stable. For the carriage they are two single-DOF filters.
+3. The wheel forces G = k_p r + c_p r′ follow from the bogie rows of Eq 1 (A17-A21).
+4. Each wheel's first-order equation c_p r′ + k_p r = G is integrated with the
+   trapezoidal rule. Why: it is A-stable for any Δt (the paper's Runge-Kutta is only
+   conditionally stable and needs G between samples), second-order accurate, the same
+   rule Newmark itself uses, and its zero at the Nyquist frequency removes exactly the
+   (−1)ᵏ mode that the pitch-acceleration recursion of step 1 leaves when the initial
+   pitch acceleration is unknown.
+
+Everything is linear and time-invariant for fixed properties, so the whole record runs
+as :func:`scipy.signal.lfilter` calls. :class:`ProfileOperator` precomputes every part
+that does not depend on the unmeasured masses (body ``m_v``, ``I_v``), so a trial set of
+masses costs one second-order filter per body DOF (used by the calibration).
+
+The result is the profile relative to the static position at t = 0 (each axle's own
+offset is unknown) and carries the drift of double integration; see :func:`detrend`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import lfilter
+
+from .newmark import sdof_filters
+from .vehicles import LinearVehicle
+
+
+def trapezoid_cumulative(y, dt, axis=-1):
+    """Cumulative trapezoid integral from 0 (the Newmark velocity / displacement rule)."""
+    y = np.moveaxis(np.asarray(y, dtype=float), axis, -1)
+    out = lfilter([dt / 2, dt / 2], [1.0, -1.0], y, axis=-1) - dt / 2 * y[..., :1]
+    return np.moveaxis(out, -1, axis)
+
+
+def trapezoid_derivative(y, dt, axis=-1):
+    """Inverse of :func:`trapezoid_cumulative` (Eq A5): rate → acceleration.
+
+    The initial acceleration is unknown and taken as 0; its error is a (−1)ᵏ sequence.
+    """
+    y = np.moveaxis(np.asarray(y, dtype=float), axis, -1)
+    out = lfilter([2 / dt, -2 / dt], [1.0, 1.0], y - y[..., :1], axis=-1)
+    return np.moveaxis(out, -1, axis)
+
+
+def first_order_filter(k, c, dt):
+    """Trapezoidal rule for ``c r′ + k r = G``: (b, a) of the filter G → r."""
+    alpha = k * dt / (2 * c)
+    g = dt / (2 * c) / (1 + alpha)
+    return np.array([g, g]), np.array([1.0, -(1 - alpha) / (1 + alpha)])
+
+
+def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt):
+    """Displacement, velocity and acceleration of the measured DOFs (A1-A8).
+
+    Returns
+    -------
+    idx : list of int
+        The measured DOFs, in the order of the rows below.
+    u, v, a : ndarray (n_measured, N)
+    """
+    idx, us, vs, as_ = [], [], [], []
+    for b, (ia, ir) in enumerate(zip(vehicle.acc_dofs, vehicle.rate_dofs, strict=True)):
+        acc = np.asarray(signals[f"bogie{b + 1}_acc"], dtype=float)
+        rate = np.asarray(signals[f"bogie{b + 1}_pitch_rate"], dtype=float)
+        vel = trapezoid_cumulative(acc, dt)
+        idx += [ia, ir]
+        us += [trapezoid_cumulative(vel, dt), trapezoid_cumulative(rate, dt)]
+        vs += [vel, rate]
+        as_ += [acc, trapezoid_derivative(rate, dt)]
+    return idx, np.array(us), np.array(vs), np.array(as_)
+
+
+@dataclass(frozen=True, eq=False)
+class ProfileOperator:
+    """Apparent profile of one run as a function of the unmeasured (body) masses.
+
+    ``r(masses) = base + Σ_j lfilter(1, den_j(mass_j), w_j)``, with ``base`` and ``w``
+    precomputed from the signals and the vehicle's other properties.
+
+    Attributes
+    ----------
+    base : ndarray (n_axles, N)
+        Profile part that does not depend on the body masses, m.
+    w : ndarray (n_body, n_axles, N)
+        Filtered inputs of each body DOF, to be divided by its mass-dependent denominator.
+    body_c, body_k : ndarray (n_body,)
+        Damping and stiffness on the diagonal of each body DOF.
+    dt : float
+    """
+
+    base: np.ndarray
+    w: np.ndarray
+    body_c: np.ndarray
+    body_k: np.ndarray
+    dt: float
+
+    @classmethod
+    def build(cls, vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt: float):
+        """Precompute the operator of one run for a vehicle's global properties."""
+        M, C, K, S = vehicle.M, vehicle.C, vehicle.K, vehicle.S
+        n = M.shape[0]
+        m_idx, um, vm, am = measured_states(vehicle, signals, dt)
+        b_idx = [i for i in range(n) if i not in m_idx]
+        sub = np.ix_(b_idx, b_idx)
+        for A in (M, C, K):
+            if np.any(A[sub] != np.diag(np.diag(A[sub]))):
+                raise ValueError("body DOFs must be uncoupled (symmetric vehicle)")
+        if np.any(M[np.ix_(m_idx, b_idx)] != 0) or np.any(S[b_idx] != 0):
+            raise ValueError("body DOFs must carry no wheel input and no mass coupling")
+        Sm_inv = np.linalg.inv(S[m_idx])  # wheels ← forces on the measured DOFs
+        bp, ap = first_order_filter(vehicle.k_p, vehicle.c_p, dt)
+        mi = np.ix_(m_idx, m_idx)
+        F0 = M[mi] @ am + C[mi] @ vm + K[mi] @ um
+        base = lfilter(bp, ap, Sm_inv @ F0, axis=-1)
+        if not b_idx:
+            return cls(base, np.zeros((0,) + base.shape), np.zeros(0), np.zeros(0), dt)
+        # Body DOF j: m_j ü_j + c_j u̇_j + k_j u_j = q_j = -(C_jm u̇_m + K_jm u_m).
+        q = -(C[np.ix_(b_idx, m_idx)] @ vm + K[np.ix_(b_idx, m_idx)] @ um)
+        _, num_u, num_v, _ = sdof_filters(1.0, 0.0, 0.0, dt)
+        Pc = Sm_inv @ C[np.ix_(m_idx, b_idx)]  # (n_axles, n_body)
+        Pk = Sm_inv @ K[np.ix_(m_idx, b_idx)]
+        w = []
+        for j in range(len(b_idx)):
+            num = Pc[:, j, None] * num_v + Pk[:, j, None] * num_u  # (n_axles, 3)
+            wj = np.array([lfilter(num[h], [1.0], q[j]) for h in range(num.shape[0])])
+            w.append(lfilter(bp, ap, wj, axis=-1))
+        diagC = np.diag(C[sub]).copy()
+        diagK = np.diag(K[sub]).copy()
+        return cls(base, np.array(w), diagC, diagK, dt)
+
+    def __call__(self, masses) -> np.ndarray:
+        """Apparent profile for trial body masses.
+
+        Parameters
+        ----------
+        masses : array (n_body,) or (P, n_body)
+            Body masses / inertias (carriage: ``m_v`` kg, ``I_v`` kg m²).
+
+        Returns
+        -------
+        ndarray (n_axles, N) or (P, n_axles, N)
+            Wheel displacements, m, positive downward, from the static position at t=0.
+        """
+        masses = np.asarray(masses, dtype=float)
+        single = masses.ndim == 1
+        masses = np.atleast_2d(masses)
+        out = np.broadcast_to(self.base, (len(masses),) + self.base.shape).copy()
+        for p, mp in enumerate(masses):
+            for j in range(len(self.body_c)):
+                den = sdof_filters(mp[j], self.body_c[j], self.body_k[j], self.dt)[0]
+                out[p] += lfilter([1.0], den, self.w[j], axis=-1)
+        return out[0] if single else out
+
+
+def body_masses(vehicle: LinearVehicle) -> np.ndarray:
+    """Diagonal masses of the unmeasured DOFs of a vehicle (carriage: m_v, I_v)."""
+    m_idx = set(vehicle.acc_dofs) | set(vehicle.rate_dofs)
+    return np.array([vehicle.M[i, i] for i in range(len(vehicle.M)) if i not in m_idx])
+
+
+def apparent_profile(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt: float):
+    """Apparent profile under every axle from one run's bogie signals (Appendix A).
+
+    Parameters
+    ----------
+    vehicle : LinearVehicle
+        The vehicle with the run's properties.
+    signals : mapping
+        ``bogieB_acc`` (m/s²) and ``bogieB_pitch_rate`` (rad/s) per bogie.
+    dt : float
+        Sample interval, s.
+
+    Returns
+    -------
+    ndarray (n_axles, N)
+        Wheel displacement in time, m, positive downward, relative to t = 0.
+    """
+    return ProfileOperator.build(vehicle, signals, dt)(body_masses(vehicle))
+
+
+def detrend(y, t, degree: int = 2, axis: int = -1):
+    """Remove the least-squares polynomial of ``degree`` in ``t`` (the integration drift).
+
+    Starting at rest, the drift of the double integration is a polynomial in time for a
+    constant accelerometer bias (degree 2) and nearly so for low-frequency errors; it
+    also removes each axle's arbitrary offset. ``y`` may hold NaN, which are ignored.
+    """
+    y = np.asarray(y, dtype=float)
+    y = np.moveaxis(y, axis, -1)
+    t = np.asarray(t, dtype=float)
+    ts = (t - t.mean()) / max(np.ptp(t), 1e-12)
+    V = np.vander(ts, degree + 1)
+    out = np.empty_like(y)
+    flat = y.reshape(-1, y.shape[-1])
+    oflat = out.reshape(-1, y.shape[-1])
+    for i, row in enumerate(flat):
+        ok = np.isfinite(row)
+        coef, *_ = np.linalg.lstsq(V[ok], row[ok], rcond=None)
+        oflat[i] = row - V @ coef
+    return np.moveaxis(out, -1, axis)
+
+
+def axle_positions(t, speed_mps: float, bridge_entry_time_s: float, axle_offsets_m):
+    """Position of every axle relative to the bridge start, m (negative before it).
+
+    Axle 1 reaches the bridge at ``bridge_entry_time_s``; axle h trails it by
+    ``axle_offsets_m[h]``. Returns an array (n_axles, N).
+    """
+    t = np.asarray(t, dtype=float)
+    return speed_mps * (t - bridge_entry_time_s)[None, :] - np.asarray(axle_offsets_m)[:, None]
+
+
+def off_bridge_detrend(ap, t, x, degree: int = 2):
+    """Remove each axle's drift polynomial, fitted in time on its off-bridge samples.
+
+    Parameters
+    ----------
+    ap : ndarray (n_axles, N)
+        Apparent profile in time, m.
+    t : ndarray (N,)
+        Times, s.
+    x : ndarray (n_axles, N)
+        Axle positions relative to the bridge start, m; samples with ``x < 0`` are
+        off-bridge and define the fit, which is then removed from the whole record
+        (fitting across the bridge would absorb part of the bridge's deflection).
+
+    Returns
+    -------
+    detrended : ndarray (n_axles, N)
+    drift : ndarray (n_axles, N)
+        The removed polynomial (drift plus each axle's offset), m.
+    """
+    ts = (t - t[0]) / max(t[-1] - t[0], 1e-12)
+    V = np.vander(ts, degree + 1)
+    drift = np.empty_like(ap)
+    for h in range(ap.shape[0]):
+        ok = x[h] < 0
+        coef, *_ = np.linalg.lstsq(V[ok], ap[h, ok], rcond=None)
+        drift[h] = V @ coef
+    return ap - drift, drift
+
+
+def to_grid(values, x, grid):
+    """Resample each axle's series from its positions ``x`` onto ``grid`` (NaN outside).
+
+    Parameters
+    ----------
+    values, x : ndarray (..., n_axles, N)
+        Series in time and the axle positions at those times (increasing), m.
+    grid : ndarray (K,)
+        Uniform positions, m.
+    """
+    values = np.asarray(values, dtype=float)
+    out = np.empty(values.shape[:-1] + (len(grid),))
+    for idx in np.ndindex(values.shape[:-1]):
+        xi = x[idx[-1]] if x.ndim == 2 else x[idx]
+        out[idx] = np.interp(grid, xi, values[idx], left=np.nan, right=np.nan)
+    return out
+
+
+def position_grid(x_min: float, x_max: float, dx: float) -> np.ndarray:
+    """Uniform grid of multiples of ``dx`` covering [x_min, x_max], m."""
+    k0, k1 = int(np.ceil(x_min / dx)), int(np.floor(x_max / dx))
+    return np.arange(k0, k1 + 1) * dx

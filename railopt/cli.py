@@ -1,0 +1,116 @@
+"""Command line: a thin shell over the library.
+
+Exit status: 0 done, 2 bad input, 3 a solver did not converge (its best estimate is
+still written, marked).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import InputError, RailoptError
+
+
+def _out_dir(path: str, force: bool) -> Path:
+    """An output folder that is new, empty, or that ``--force`` allows to reuse."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise InputError(f"{out}: folder exists and is not empty (use --force to write into it)")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _progress(desc: str):
+    from tqdm import tqdm
+
+    return lambda it: tqdm(it, desc=desc, unit="run", leave=False, file=sys.stderr)
+
+
+def cmd_profile(args) -> int:
+    from .batch import read_batch
+    from .profiles import profile_batch, write_profiles
+    from .properties import default_properties, read_properties
+
+    batch = read_batch(args.batch)
+    props = read_properties(args.properties, batch) if args.properties else default_properties(
+        batch
+    )
+    out = _out_dir(args.out, args.force)
+    profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
+    write_profiles(out, profiles)
+    print(f"wrote {len(profiles.runs)} profiles to {out / 'profiles'} and {out / 'profile_mean.csv'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="railopt", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    q = sub.add_parser("profile", help="apparent profile of every run of a batch")
+    q.add_argument("batch", help="batch folder (railopt-batch/1)")
+    q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--properties", help="JSON of global and per-run properties")
+    q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
+    q.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    q.set_defaults(func=cmd_profile)
+
+    q = sub.add_parser("simulate", help="simulate the batches of a scenario (problems/*.toml)")
+    q.add_argument("problem", help="scenario TOML file")
+    q.add_argument("--out", required=True, help="output folder (one sub-folder per batch)")
+    q.add_argument("--runs", type=int, help="runs per batch (default: the scenario's)")
+    q.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    q.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    q.set_defaults(func=cmd_simulate)
+
+    q = sub.add_parser("calibrate", help="fleet self-calibration of a batch (Section 4)")
+    q.add_argument("batch", help="batch folder (railopt-batch/1)")
+    q.add_argument("--method", choices=("ipopt", "ce"), default="ipopt")
+    q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
+    q.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    q.set_defaults(func=cmd_calibrate)
+    return p
+
+
+def cmd_simulate(args) -> int:
+    from .simulate.scenarios import simulate_scenario
+
+    out = _out_dir(args.out, args.force)
+    paths = simulate_scenario(Path(args.problem), out, runs=args.runs, seed=args.seed)
+    print(f"wrote {len(paths)} batches to {out}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from .batch import read_batch
+    from .calibration import calibrate, write_calibration
+
+    batch = read_batch(args.batch)
+    out = _out_dir(args.out, args.force)
+    result = calibrate(batch, method=args.method, analysis=args.model, progress=True)
+    write_calibration(out, batch, result, analysis=args.model)
+    state = "converged" if result.converged else "DID NOT CONVERGE (best estimate written)"
+    print(f"{args.method}: objective {result.objective:.4g} in {result.seconds:.1f} s, {state}")
+    return 0 if result.converged else 3
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except RailoptError as exc:
+        msg = str(exc).replace("\n", " ")
+        print(f"railopt: error: {msg}", file=sys.stderr)
+        return exc.exit_status
+    except KeyboardInterrupt:
+        print("railopt: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,131 @@
+"""Stage 1: batch + properties → apparent profiles of every run on one position grid."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .apparent_profile import (
+    apparent_profile,
+    axle_positions,
+    off_bridge_detrend,
+    position_grid,
+    to_grid,
+)
+from .batch import Batch, write_table
+from .properties import Properties
+
+#: Default grid spacing of the position grid, m.
+DX_M = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class RunProfile:
+    """Apparent profile of one run, in time and on the batch's position grid.
+
+    Attributes
+    ----------
+    file : str
+    t : ndarray (N,)  times, s
+    x : ndarray (n_axles, N)  axle positions relative to the bridge start, m
+    ap_time : ndarray (n_axles, N)  AP in time, drift removed, m (positive down)
+    drift : ndarray (n_axles, N)  the removed drift polynomial, m
+    ap : ndarray (n_axles, K)  AP on the grid, NaN where the axle has no data, m
+    speed_mps : float
+    axle_loads_N : ndarray (n_axles,)  static axle loads used for the influence line
+    """
+
+    file: str
+    t: np.ndarray
+    x: np.ndarray
+    ap_time: np.ndarray
+    drift: np.ndarray
+    ap: np.ndarray
+    speed_mps: float
+    axle_loads_N: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class BatchProfiles:
+    """Apparent profiles of a batch on one grid; ``mean`` is the batch mean per axle."""
+
+    grid: np.ndarray
+    runs: tuple[RunProfile, ...]
+    analysis: str
+
+    @property
+    def stack(self) -> np.ndarray:
+        """(n_runs, n_axles, K)"""
+        return np.array([r.ap for r in self.runs])
+
+    @property
+    def mean(self) -> np.ndarray:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmean(self.stack, axis=0)
+
+
+def run_profile(batch: Batch, props: Properties, i: int, analysis: str = "carriage", grid=None):
+    """Apparent profile of run ``i`` (Appendix A), drift removed off the bridge."""
+    run = batch.runs[i]
+    veh = props.vehicle(i, analysis)
+    sysm = veh.system()
+    signals = {c: run.signals[c] for c in sysm.channels}
+    ap = apparent_profile(sysm, signals, batch.dt)
+    speed = props.runs[i].speed_mps
+    x = axle_positions(run.time_s, speed, run.bridge_entry_time_s, sysm.axle_offsets_m)
+    ap_d, drift = off_bridge_detrend(ap, run.time_s, x)
+    if grid is None:
+        grid = position_grid(x.min(), x.max(), DX_M)
+    return RunProfile(
+        run.file, run.time_s, x, ap_d, drift, to_grid(ap_d, x, grid), speed, sysm.axle_loads()
+    )
+
+
+def profile_batch(
+    batch: Batch, props: Properties, analysis: str = "carriage", dx: float = DX_M, progress=None
+) -> BatchProfiles:
+    """Apparent profiles of every run of a batch on one uniform grid.
+
+    Parameters
+    ----------
+    batch : Batch
+    props : Properties
+        Global and per-run properties (site means and GPS speeds by default).
+    analysis : {"carriage", "halfcar"}
+        Model of the analysis; the half-car gives the two axles of bogie 1.
+    dx : float
+        Grid spacing, m.
+    progress : callable, optional
+        Wraps the iterable of runs (e.g. a tqdm progress bar).
+    """
+    lo, hi = np.inf, -np.inf
+    for i, run in enumerate(batch.runs):
+        offs = props.vehicle(i, analysis).system().axle_offsets_m
+        x = axle_positions(run.time_s[[0, -1]], props.runs[i].speed_mps, run.bridge_entry_time_s,
+                           offs)
+        lo, hi = min(lo, x.min()), max(hi, x.max())
+    grid = position_grid(lo, hi, dx)
+    idx = range(len(batch.runs))
+    if progress is not None:
+        idx = progress(idx)
+    runs = tuple(run_profile(batch, props, i, analysis, grid) for i in idx)
+    return BatchProfiles(grid, runs, analysis)
+
+
+def write_profiles(out: Path, profiles: BatchProfiles) -> None:
+    """``out/profiles/<stem>.csv`` per run and ``out/profile_mean.csv`` (FORMAT of the CLI)."""
+    from .batch import run_stem
+
+    def columns(ap):
+        cols = {"position_m": profiles.grid}
+        for h in range(ap.shape[0]):
+            cols[f"axle{h + 1}_m"] = ap[h]
+        return cols
+
+    for r in profiles.runs:
+        write_table(out / "profiles" / f"{run_stem(r.file)}.csv", columns(r.ap))
+    write_table(out / "profile_mean.csv", columns(profiles.mean))
