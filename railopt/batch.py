@@ -199,7 +199,9 @@ def _check_time(path: Path, t: np.ndarray, fs: float) -> None:
     step = np.median(d)
     if np.max(np.abs(d - step)) > TIME_RTOL * step + 1e-9:
         k = int(np.argmax(np.abs(d - step)))
-        raise BatchError(path, f"time_s is not uniformly sampled (step {d[k]:.6g} s at row {k + 3})")
+        raise BatchError(
+            path, f"time_s is not uniformly sampled (step {d[k]:.6g} s at row {k + 3})"
+        )
     if abs(step - dt) > TIME_RTOL * dt:
         raise BatchError(
             path,
@@ -264,7 +266,9 @@ def read_batch(path, *, min_off_bridge_m: float = MIN_OFF_BRIDGE_M) -> Batch:
         raise BatchError(meta_path, f"site.healthy must be true, false or null, got {healthy!r}")
     site_obj = Site(
         id=str(site["id"]),
-        bridge_length_m=_positive_number(site["bridge_length_m"], "site.bridge_length_m", meta_path),
+        bridge_length_m=_positive_number(
+            site["bridge_length_m"], "site.bridge_length_m", meta_path
+        ),
         healthy=healthy,
     )
 

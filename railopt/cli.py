@@ -36,13 +36,15 @@ def cmd_profile(args) -> int:
     from .properties import default_properties, read_properties
 
     batch = read_batch(args.batch)
-    props = read_properties(args.properties, batch) if args.properties else default_properties(
-        batch
+    props = (
+        read_properties(args.properties, batch) if args.properties else default_properties(batch)
     )
     out = _out_dir(args.out, args.force)
     profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
     write_profiles(out, profiles)
-    print(f"wrote {len(profiles.runs)} profiles to {out / 'profiles'} and {out / 'profile_mean.csv'}")
+    print(
+        f"wrote {len(profiles.runs)} profiles to {out / 'profiles'} and {out / 'profile_mean.csv'}"
+    )
     return 0
 
 

@@ -105,8 +105,9 @@ def profile_batch(
     lo, hi = np.inf, -np.inf
     for i, run in enumerate(batch.runs):
         offs = props.vehicle(i, analysis).system().axle_offsets_m
-        x = axle_positions(run.time_s[[0, -1]], props.runs[i].speed_mps, run.bridge_entry_time_s,
-                           offs)
+        x = axle_positions(
+            run.time_s[[0, -1]], props.runs[i].speed_mps, run.bridge_entry_time_s, offs
+        )
         lo, hi = min(lo, x.min()), max(hi, x.max())
     grid = position_grid(lo, hi, dx)
     idx = range(len(batch.runs))

@@ -102,8 +102,10 @@ def read_properties(path, batch: Batch) -> Properties:
         local = {
             k: _number(rp[k], f"{r.file}.{k}", path) if k in rp else v for k, v in r.local.items()
         }
-        speed = _number(rp["speed_mps"], f"{r.file}.speed_mps", path) if "speed_mps" in rp else (
-            r.speed_mps
+        speed = (
+            _number(rp["speed_mps"], f"{r.file}.speed_mps", path)
+            if "speed_mps" in rp
+            else (r.speed_mps)
         )
         runs.append(RunProperties(r.file, local, speed))
     return Properties(base.model, glob, tuple(runs))
