@@ -275,3 +275,33 @@ def position_grid(x_min: float, x_max: float, dx: float) -> np.ndarray:
     """Uniform grid of multiples of ``dx`` covering [x_min, x_max], m."""
     k0, k1 = int(np.ceil(x_min / dx)), int(np.floor(x_max / dx))
     return np.arange(k0, k1 + 1) * dx
+
+
+def bandpass(y, dx: float, lam_min: float = 1.0, lam_max: float = 25.0, order: int = 4, axis=-1):
+    """Zero-phase Butterworth band-pass of a spatial series between two wavelengths.
+
+    Parameters
+    ----------
+    y : ndarray
+        Series on a uniform grid of spacing ``dx`` (m); must be finite.
+    lam_min, lam_max : float
+        Shortest and longest wavelength kept, m (EN 13848 D1 band: 3-25 m).
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    nyq = 0.5 / dx
+    lo, hi = 1.0 / lam_max, min(1.0 / lam_min, 0.99 * nyq)
+    sos = butter(order, [lo / nyq, hi / nyq], btype="band", output="sos")
+    return sosfiltfilt(sos, np.asarray(y, dtype=float), axis=axis)
+
+
+def band_relative_error(true, est, dx: float, lam_min: float = 1.0, lam_max: float = 25.0):
+    """Relative RMS error of ``est`` against ``true`` in a wavelength band (finite parts)."""
+    true, est = np.asarray(true, float), np.asarray(est, float)
+    ok = np.isfinite(true) & np.isfinite(est)
+    # Compare on the longest finite stretch; filter edges are trimmed by one long wavelength.
+    bt, be = bandpass(true[ok], dx, lam_min, lam_max), bandpass(est[ok], dx, lam_min, lam_max)
+    trim = int(lam_max / dx)
+    if len(bt) > 4 * trim:
+        bt, be = bt[trim:-trim], be[trim:-trim]
+    return float(np.sqrt(np.mean((be - bt) ** 2)) / np.sqrt(np.mean(bt**2)))

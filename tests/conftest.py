@@ -28,7 +28,8 @@ def random_profile(x, rms=1e-3, lam_min=1.0, lam_max=50.0, seed=0):
     a = rng.normal(size=len(lams)) * amp
     p = np.sum(a[:, None] * np.sin(2 * np.pi * x[None, :] / lams[:, None] + phase[:, None]), 0)
     dp = np.sum(
-        a[:, None] * (2 * np.pi / lams[:, None])
+        a[:, None]
+        * (2 * np.pi / lams[:, None])
         * np.cos(2 * np.pi * x[None, :] / lams[:, None] + phase[:, None]),
         0,
     )
@@ -65,8 +66,10 @@ def make_batch(folder: Path, n_runs=2, seconds=2.0, fs=500.0, seed=0):
         "sample_rate_hz": fs,
         "vehicle": {
             "model": "carriage-4axle",
-            "global": {k: getattr(veh, k) for k in ("m_b", "I_b", "m_w", "k_p", "c_p", "k_s",
-                                                     "c_s", "L_b", "L_v")},
+            "global": {
+                k: getattr(veh, k)
+                for k in ("m_b", "I_b", "m_w", "k_p", "c_p", "k_s", "c_s", "L_b", "L_v")
+            },
             "local_mean": {"m_v": veh.m_v, "I_v": veh.I_v},
         },
         "site": {"id": "test-site", "bridge_length_m": 10.0, "healthy": True},

@@ -1,0 +1,210 @@
+"""Batch I/O: round trip and every malformed input gives a one-line error, exit 2."""
+
+from __future__ import annotations
+
+import gzip
+import shutil
+
+import numpy as np
+import pytest
+from conftest import SAMPLES, edit_json, make_batch, rewrite_csv
+
+from railopt.batch import read_batch, read_truth, read_truth_ap
+from railopt.cli import main
+from railopt.errors import BatchError
+
+
+def run_cli(capsys, *argv):
+    status = main(list(argv))
+    err = capsys.readouterr().err.strip().splitlines()
+    return status, err
+
+
+def expect_error(capsys, tmp_path, batch, *needles):
+    """The CLI exits 2 with one line naming the problem; nothing is written."""
+    out = tmp_path / "out"
+    status, err = run_cli(capsys, "profile", str(batch), "--out", str(out))
+    assert status == 2
+    assert len(err) == 1 and err[0].startswith("railopt: error: ")
+    for n in needles:
+        assert n in err[0], (n, err[0])
+    assert not out.exists()
+
+
+def test_reads_samples_from_independent_simulator():
+    b = read_batch(SAMPLES / "healthy")
+    assert len(b.runs) == 6 and b.sample_rate_hz == 1000.0
+    assert b.site.healthy is True and b.site.bridge_length_m == 15.0
+    run = b.runs[0]
+    assert set(run.signals) == {
+        "bogie1_acc",
+        "bogie1_pitch_rate",
+        "bogie2_acc",
+        "bogie2_pitch_rate",
+    }
+    assert run.n_samples == 6100 and np.isclose(run.time_s[-1], 6.099)
+    truth = read_truth(SAMPLES / "healthy")
+    assert len(truth["runs"]) == 6
+    ap = read_truth_ap(SAMPLES / "healthy", run.stem)
+    assert set(ap) == {"time_s", "axle1_m", "axle2_m", "axle3_m", "axle4_m"}
+
+
+def test_round_trip_write_read(batch_dir):
+    b = read_batch(batch_dir)
+    assert [r.file for r in b.runs] == ["run_000.csv.gz", "run_001.csv"]
+    assert b.runs[1].speed_gps_mps == 31.0
+    assert np.all(np.isfinite(b.runs[0].signals["bogie2_acc"]))
+
+
+def test_columns_in_other_order_and_extra_columns(batch_dir):
+    def shuffle(lines):
+        rows = [ln.split(",") for ln in lines]
+        order = [4, 2, 0, 3, 1]
+        return [
+            ",".join([r[i] for i in order] + ["note" if k == 0 else "x"])
+            for k, r in enumerate(rows)
+        ]
+
+    before = read_batch(batch_dir).runs[1].signals["bogie1_acc"].copy()
+    rewrite_csv(batch_dir / "run_001.csv", shuffle)
+    after = read_batch(batch_dir).runs[1].signals["bogie1_acc"]
+    np.testing.assert_array_equal(before, after)
+
+
+def test_missing_batch_json(capsys, tmp_path, batch_dir):
+    (batch_dir / "batch.json").unlink()
+    expect_error(capsys, tmp_path, batch_dir, "batch.json", "not found")
+
+
+def test_unreadable_batch_json(capsys, tmp_path, batch_dir):
+    (batch_dir / "batch.json").write_text("{not json")
+    expect_error(capsys, tmp_path, batch_dir, "batch.json", "not valid JSON")
+
+
+def test_wrong_format(capsys, tmp_path, batch_dir):
+    edit_json(batch_dir / "batch.json", lambda d: d.update(format="railopt-batch/9"))
+    expect_error(capsys, tmp_path, batch_dir, "batch.json", "format")
+
+
+def test_missing_run_file(capsys, tmp_path, batch_dir):
+    (batch_dir / "run_001.csv").unlink()
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "not found")
+
+
+def test_truncated_gz(capsys, tmp_path, batch_dir):
+    p = batch_dir / "run_000.csv.gz"
+    p.write_bytes(p.read_bytes()[:200])
+    expect_error(capsys, tmp_path, batch_dir, "run_000.csv.gz", "cannot be read")
+
+
+def test_header_without_rows(capsys, tmp_path, batch_dir):
+    rewrite_csv(batch_dir / "run_001.csv", lambda lines: lines[:1])
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "no data rows")
+
+
+def test_missing_column(capsys, tmp_path, batch_dir):
+    def drop(lines):
+        return [",".join(ln.split(",")[:4]) for ln in lines]
+
+    rewrite_csv(batch_dir / "run_001.csv", drop)
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "missing column", "bogie2_pitch_rate")
+
+
+@pytest.mark.parametrize("bad", ["abc", "nan", "NaN", "inf", "-inf", ""])
+def test_value_not_finite_number(capsys, tmp_path, batch_dir, bad):
+    def spoil(lines):
+        cells = lines[10].split(",")
+        cells[2] = bad
+        lines[10] = ",".join(cells)
+        return lines
+
+    rewrite_csv(batch_dir / "run_000.csv.gz", spoil)
+    needle = "not finite" if bad.lower().strip("-") in ("nan", "inf") else "not a number"
+    expect_error(capsys, tmp_path, batch_dir, "run_000.csv.gz", needle)
+
+
+def test_non_uniform_time(capsys, tmp_path, batch_dir):
+    def jitter(lines):
+        cells = lines[50].split(",")
+        cells[0] = repr(float(cells[0]) + 0.0007)
+        lines[50] = ",".join(cells)
+        return lines
+
+    rewrite_csv(batch_dir / "run_001.csv", jitter)
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "not uniformly sampled")
+
+
+def test_non_increasing_time(capsys, tmp_path, batch_dir):
+    def swap(lines):
+        lines[20], lines[21] = lines[21], lines[20]
+        return lines
+
+    rewrite_csv(batch_dir / "run_001.csv", swap)
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "not increasing")
+
+
+def test_sample_rate_disagrees(capsys, tmp_path, batch_dir):
+    edit_json(batch_dir / "batch.json", lambda d: d.update(sample_rate_hz=1000.0))
+    expect_error(capsys, tmp_path, batch_dir, "run_000.csv.gz", "sample_rate_hz", "disagrees")
+
+
+@pytest.mark.parametrize("key", ["k_p", "m_b", "L_v"])
+@pytest.mark.parametrize("value", [0.0, -1.0, "x", None])
+def test_non_positive_properties(capsys, tmp_path, batch_dir, key, value):
+    edit_json(batch_dir / "batch.json", lambda d: d["vehicle"]["global"].update({key: value}))
+    expect_error(capsys, tmp_path, batch_dir, "batch.json", f"vehicle.global.{key}")
+
+
+def test_non_positive_local_mean(capsys, tmp_path, batch_dir):
+    edit_json(batch_dir / "batch.json", lambda d: d["vehicle"]["local_mean"].update(m_v=-3))
+    expect_error(capsys, tmp_path, batch_dir, "batch.json", "local_mean.m_v", "positive")
+
+
+def test_non_positive_gps_speed(capsys, tmp_path, batch_dir):
+    edit_json(batch_dir / "batch.json", lambda d: d["runs"][1].update(speed_gps_mps=0))
+    expect_error(capsys, tmp_path, batch_dir, "batch.json", "speed_gps_mps")
+
+
+@pytest.mark.parametrize("t_e", [-0.1, 0.0, 2.5, 99.0])
+def test_bridge_entry_outside_record(capsys, tmp_path, batch_dir, t_e):
+    edit_json(batch_dir / "batch.json", lambda d: d["runs"][0].update(bridge_entry_time_s=t_e))
+    expect_error(capsys, tmp_path, batch_dir, "run_000.csv.gz", "outside the record")
+
+
+def test_too_little_off_bridge_track(capsys, tmp_path, batch_dir):
+    edit_json(batch_dir / "batch.json", lambda d: d["runs"][1].update(bridge_entry_time_s=0.5))
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "off-bridge", "20 m")
+
+
+def test_missing_folder(capsys, tmp_path):
+    expect_error(capsys, tmp_path, tmp_path / "nowhere", "nowhere", "not found")
+
+
+def test_read_batch_raises_batch_error(batch_dir):
+    (batch_dir / "run_001.csv").write_text("")
+    with pytest.raises(BatchError, match="run_001.csv: empty file"):
+        read_batch(batch_dir)
+
+
+def test_profile_refuses_non_empty_out_and_keeps_content(capsys, tmp_path, batch_dir):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.txt").write_text("precious")
+    status, err = run_cli(capsys, "profile", str(batch_dir), "--out", str(out))
+    assert status == 2 and "not empty" in err[0]
+    assert (out / "mine.txt").read_text() == "precious"
+    assert main(["profile", str(batch_dir), "--out", str(out), "--force"]) == 0
+    assert (out / "mine.txt").read_text() == "precious"
+    assert (out / "profiles" / "run_000.csv").exists()
+
+
+def test_gz_and_plain_read_the_same(tmp_path):
+    src = make_batch(tmp_path / "a", n_runs=1)
+    dst = tmp_path / "b"
+    shutil.copytree(src, dst)
+    with gzip.open(dst / "run_000.csv.gz", "rt") as f:
+        (dst / "run_000.csv").write_text(f.read())
+    (dst / "run_000.csv.gz").unlink()
+    edit_json(dst / "batch.json", lambda d: d["runs"][0].update(file="run_000.csv"))
+    a, b = read_batch(src).runs[0], read_batch(dst).runs[0]
+    np.testing.assert_array_equal(a.signals["bogie1_acc"], b.signals["bogie1_acc"])
