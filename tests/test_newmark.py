@@ -17,7 +17,7 @@ from railopt.apparent_profile import (
     to_grid,
 )
 from railopt.newmark import forward_signals, integrate, sdof_filters
-from railopt.vehicles import G, Carriage, HalfCar, parameter_sets
+from railopt.vehicles import Carriage, G, HalfCar, parameter_sets
 
 
 def test_sdof_step_response_matches_closed_form():
