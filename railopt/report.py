@@ -1,0 +1,160 @@
+"""Figures (PNG, matplotlib Agg) and the Markdown report of an assessment."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def fig_mean_il(entries: Sequence[tuple], path: Path, title="Mean fundamental MR-IL") -> Path:
+    """Mean MR-IL per batch (paper Figure 8).
+
+    ``entries``: (label, x in m, J⁰ in m/N[, J⁰_true]) per batch.
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for e in entries:
+        label, x, j = e[:3]
+        (line,) = ax.plot(x, np.asarray(j) * 1e9, label=label)
+        if len(e) > 3 and e[3] is not None:
+            ax.plot(x, np.asarray(e[3]) * 1e9, "--", color=line.get_color(), lw=0.8)
+    ax.set_xlabel("position on the bridge (m)")
+    ax.set_ylabel("J⁰ (mm/MN)")
+    ax.invert_yaxis()  # deflection is positive downward
+    ax.set_title(title)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_box_mid_span(entries: Sequence[tuple], path: Path, title="Mid-span MR-IL per batch"):
+    """Box plots of the per-run mid-span MR-IL of every batch (Figures 12-13).
+
+    ``entries``: (label, values in m/N) per batch.
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(5, 0.6 * len(entries) + 2), 4))
+    ax.boxplot([np.asarray(v) * 1e9 for _, v in entries], sym="+")
+    ax.set_xticks(
+        range(1, len(entries) + 1), [lab for lab, _ in entries], rotation=60, fontsize=7, ha="right"
+    )
+    ax.set_ylabel("mid-span J⁰ (mm/MN)")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_properties(
+    estimated: dict,
+    path: Path,
+    true: dict | None = None,
+    start: dict | None = None,
+    title="Calibrated local properties per run",
+) -> Path:
+    """Calibrated m_v, I_v and speed per run (Figure 10), with truth and start if known.
+
+    Each dict maps ``m_v``, ``I_v``, ``speed_mps`` to per-run arrays.
+    """
+    plt = _plt()
+    keys = [k for k in ("m_v", "I_v", "speed_mps") if k in estimated]
+    units = {"m_v": "kg", "I_v": "kg m²", "speed_mps": "m/s"}
+    fig, axes = plt.subplots(len(keys), 1, figsize=(7, 2.3 * len(keys)), sharex=True)
+    axes = np.atleast_1d(axes)
+    for ax, k in zip(axes, keys, strict=True):
+        n = np.arange(1, len(estimated[k]) + 1)
+        if start is not None and k in start:
+            ax.plot(n, start[k], "s", mfc="none", color="0.6", ms=4, label="start (mean / GPS)")
+        if true is not None and k in true:
+            ax.plot(n, true[k], "o", mfc="none", color="k", ms=5, label="true")
+        ax.plot(n, estimated[k], "x", color="C3", label="calibrated")
+        ax.set_ylabel(f"{k} ({units[k]})")
+    axes[0].legend(fontsize=7)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("run")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_ap_bridge(
+    grid,
+    ap: dict,
+    path: Path,
+    true: dict | None = None,
+    bridge_length_m=None,
+    title="Apparent profile over the bridge",
+) -> Path:
+    """AP of one run around the bridge under the axles of bogie 1 (Figure 11)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, y in ap.items():
+        (line,) = ax.plot(grid, np.asarray(y) * 1e3, label=f"{name} calculated")
+        if true is not None and name in true:
+            ax.plot(
+                grid,
+                np.asarray(true[name]) * 1e3,
+                "--",
+                color=line.get_color(),
+                label=f"{name} true",
+            )
+    if bridge_length_m:
+        for xb in (0.0, bridge_length_m):
+            ax.axvline(xb, color="0.5", lw=0.6)
+    ax.set_xlabel("position relative to the bridge start (m)")
+    ax.set_ylabel("AP (mm, down +)")
+    ax.invert_yaxis()
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_convergence(histories: dict, path: Path, title="Solver convergence") -> Path:
+    """Objective against wall time for each solver: ``{name: [(seconds, objective), ...]}``."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, hist in histories.items():
+        if hist:
+            s, o = np.array(hist, dtype=float).T
+            ax.semilogy(s, o, ".-", label=name, ms=3)
+    ax.set_xlabel("wall time (s)")
+    ax.set_ylabel("objective")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """A Markdown table; floats with 2 decimals, None as '–'."""
+
+    def cell(v):
+        if v is None:
+            return "–"
+        if isinstance(v, float):
+            return f"{v:.2f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
