@@ -158,3 +158,143 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def _slug(path: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(path).name or path)
+
+
+def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
+    """``out/assessment.json``, the figures and ``out/report.md`` of an assessment.
+
+    ``truths`` optionally maps a batch path to its ``truth.json`` (synthetic batches), to
+    draw the true properties beside the calibrated ones; the analysis never reads it.
+    """
+    from .assess import assessment_json
+    from .batch import write_json
+
+    out = Path(out)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    data = assessment_json(result)
+    write_json(out / "assessment.json", data)
+    done = [b for b in result.batches if b.analysis is not None]
+    figs = []
+    if done:
+        il_entries = [
+            (_slug(b.path), b.analysis.influence.x, b.analysis.influence.j0_mean) for b in done
+        ]
+        figs.append(
+            (
+                "Mean fundamental MR-IL per batch (paper's J⁰, Figure 8)",
+                fig_mean_il(il_entries, fig_dir / "mean_mr_il.png"),
+            )
+        )
+        bridge = [
+            (_slug(b.path), b.analysis.influence.x, b.analysis.influence.lines["bridge"].value)
+            for b in done
+            if "bridge" in b.analysis.influence.lines
+        ]
+        if bridge:
+            figs.append(
+                (
+                    "Bridge part of J⁰ per batch (track compliance removed)",
+                    fig_mean_il(
+                        bridge, fig_dir / "bridge_mr_il.png", title="Bridge part of the MR-IL"
+                    ),
+                )
+            )
+        figs.append(
+            (
+                "Mid-span MR-IL of every run per batch (Figures 12-13)",
+                fig_box_mid_span(
+                    [(_slug(b.path), b.analysis.influence.mid_span_runs) for b in done],
+                    fig_dir / "box_mid_span.png",
+                ),
+            )
+        )
+        first = done[0].analysis
+        prof = first.profiles.runs[0]
+        L = first.batch.site.bridge_length_m
+        sel = (first.profiles.grid > -L) & (first.profiles.grid < 2 * L)
+        ap = {f"axle {h + 1}": prof.ap[h, sel] for h in range(min(2, prof.ap.shape[0]))}
+        figs.append(
+            (
+                f"AP over the bridge, {_slug(first.path)} run 1 (Figure 11)",
+                fig_ap_bridge(
+                    first.profiles.grid[sel], ap, fig_dir / "ap_bridge.png", bridge_length_m=L
+                ),
+            )
+        )
+        for b in done:
+            if b.analysis.calibration is None:
+                continue
+            props = b.analysis.properties
+            est = {
+                "m_v": [r.local.get("m_v") for r in props.runs],
+                "I_v": [r.local.get("I_v") for r in props.runs],
+                "speed_mps": [r.speed_mps for r in props.runs],
+            }
+            start = {
+                "m_v": [b.analysis.batch.vehicle.local_mean.get("m_v")] * len(props.runs),
+                "I_v": [b.analysis.batch.vehicle.local_mean.get("I_v")] * len(props.runs),
+                "speed_mps": [r.speed_gps_mps for r in b.analysis.batch.runs],
+            }
+            truth = (truths or {}).get(b.path)
+            true = None
+            if truth and "runs" in truth:
+                true = {k: [r[k] for r in truth["runs"]] for k in ("m_v", "I_v", "speed_mps")}
+            name = f"properties_{_slug(b.path)}.png"
+            figs.append(
+                (
+                    f"Calibrated properties per run, {_slug(b.path)} (Figure 10)",
+                    fig_properties(est, fig_dir / name, true=true, start=start),
+                )
+            )
+    rows = []
+    for r in data["batches"]:
+        ci1, ci2 = r.get("D1_ci95"), r.get("D2_ci95")
+        rows.append(
+            [
+                r["path"],
+                r["site_id"],
+                r["healthy"],
+                r["runs"],
+                r.get("D1_percent"),
+                f"{ci1[0]:.2f} – {ci1[1]:.2f}" if ci1 else None,
+                r.get("D2_percent"),
+                f"{ci2[0]:.2f} – {ci2[1]:.2f}" if ci2 else None,
+                r.get("D1_paper_percent"),
+                r.get("D2_paper_percent"),
+                r.get("track_sd_d1_mm"),
+                r.get("error"),
+            ]
+        )
+    header = [
+        "batch",
+        "site",
+        "healthy",
+        "runs",
+        "D1 %",
+        "D1 95 %",
+        "D2 %",
+        "D2 95 %",
+        "D1 paper %",
+        "D2 paper %",
+        "track SD 3-25 m (mm)",
+        "error",
+    ]
+    md = [
+        f"# Bridge assessment ({result.model} model, {result.method} calibration)",
+        "",
+        "D1 and D2: loss of flexural rigidity against the site's healthy baseline (Eq 24 "
+        "on the influence line with the track profile and the track compliance removed); "
+        "the paper's values (Eq 24 on the raw J⁰) beside them.",
+        "",
+        markdown_table(header, rows),
+        "",
+    ]
+    for caption, path in figs:
+        md += [f"## {caption}", "", f"![{caption}](figures/{Path(path).name})", ""]
+    (out / "report.md").write_text("\n".join(md), encoding="utf-8")
+    return out / "assessment.json"

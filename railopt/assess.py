@@ -1,0 +1,193 @@
+"""The main job: batches of bogie records → calibrated runs → influence lines → damage.
+
+For every batch: calibrate on its off-bridge data (carriage model; the half-car uses the
+site means, as Section 6.2 does), compute the APs over the bridge, the MR-IL of the
+leading bogie and the track condition; then D1 and D2 against the healthy baseline
+batches (``site.healthy == true``) of the same ``site.id``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from .batch import Batch
+from .errors import RailoptError
+from .profiles import BatchProfiles, profile_batch
+from .properties import Properties, default_properties
+from .track import TrackCondition, track_condition
+
+
+@dataclass(frozen=True, eq=False)
+class BatchAnalysis:
+    """Everything computed for one batch before it is compared with its baseline."""
+
+    path: str
+    batch: Batch
+    properties: Properties
+    calibration: object | None
+    profiles: BatchProfiles
+    influence: object
+    track: TrackCondition
+    seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class BatchAssessment:
+    """One batch's result: its analysis, its damage indicators or the error that stopped it."""
+
+    analysis: BatchAnalysis | None
+    path: str
+    damage: object | None = None
+    error: str | None = None
+
+    @property
+    def site_id(self):
+        return self.analysis.batch.site.id if self.analysis else None
+
+    @property
+    def healthy(self):
+        return self.analysis.batch.site.healthy if self.analysis else None
+
+
+@dataclass(frozen=True, eq=False)
+class Assessment:
+    model: str
+    method: str
+    batches: tuple[BatchAssessment, ...]
+
+    @property
+    def failed(self) -> list[BatchAssessment]:
+        return [b for b in self.batches if b.error]
+
+
+def analyse_batch(
+    path: str, batch: Batch, model: str = "carriage", method: str = "ipopt", progress=None
+) -> BatchAnalysis:
+    """Calibrate (carriage model), profile, MR-IL and track condition of one batch.
+
+    Parameters
+    ----------
+    path : str
+        The batch as named by the user (carried to the output).
+    batch : Batch
+    model : {"carriage", "halfcar"}
+        Analysis model; the half-car uses the site means (Section 6.2).
+    method : {"ipopt", "ce"}
+        Calibration solver for the carriage model.
+    """
+    from .calibration import calibrate
+    from .influence import mr_il
+
+    t0 = time.perf_counter()
+    calib = None
+    if model == "carriage":
+        calib = calibrate(batch, method=method, analysis=model, progress=progress is not None)
+        props = calib.properties
+    else:
+        props = default_properties(batch)
+    profiles = profile_batch(batch, props, model)
+    il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
+    tc = track_condition(profiles)
+    return BatchAnalysis(path, batch, props, calib, profiles, il, tc, time.perf_counter() - t0)
+
+
+def assess(
+    batches: Sequence[tuple[str, Batch]],
+    model: str = "carriage",
+    method: str = "ipopt",
+    progress: Callable | None = None,
+) -> Assessment:
+    """Assess every batch against the healthy baselines of its site.
+
+    Parameters
+    ----------
+    batches : sequence of (path as given, Batch)
+    model, method : see :func:`analyse_batch`
+    progress : callable, optional
+        Wraps the iterable of batches (a progress bar).
+
+    Returns
+    -------
+    Assessment
+        A batch whose site has no healthy baseline, or whose solver failed, carries an
+        ``error`` and no indicators; the other batches are still assessed.
+    """
+    from .damage import damage
+
+    analyses: list[BatchAnalysis | BatchAssessment] = []
+    it = progress(batches) if progress else batches
+    for path, batch in it:
+        try:
+            analyses.append(analyse_batch(path, batch, model, method, progress))
+        except RailoptError as exc:
+            analyses.append(BatchAssessment(None, path, error=str(exc)))
+    ok = [a for a in analyses if isinstance(a, BatchAnalysis)]
+    out = []
+    for a in analyses:
+        if isinstance(a, BatchAssessment):
+            out.append(a)
+            continue
+        base = [
+            b.influence
+            for b in ok
+            if b.batch.site.id == a.batch.site.id and b.batch.site.healthy is True
+        ]
+        if not base:
+            out.append(
+                BatchAssessment(
+                    a,
+                    a.path,
+                    error=f"{a.path}: site {a.batch.site.id!r} "
+                    "has no healthy baseline batch (site.healthy = true)",
+                )
+            )
+            continue
+        try:
+            out.append(BatchAssessment(a, a.path, damage=damage(a.influence, base)))
+        except RailoptError as exc:
+            out.append(BatchAssessment(a, a.path, error=str(exc)))
+    return Assessment(model, method, tuple(out))
+
+
+def assessment_json(result: Assessment) -> dict:
+    """The fixed ``assessment.json`` schema (issue 6)."""
+    rows = []
+    for b in result.batches:
+        row = {
+            "path": b.path,
+            "site_id": b.site_id,
+            "healthy": b.healthy,
+            "runs": len(b.analysis.batch.runs) if b.analysis else None,
+        }
+        keys = (
+            "D1_percent",
+            "D2_percent",
+            "D1_ci95",
+            "D2_ci95",
+            "D1_paper_percent",
+            "D2_paper_percent",
+            "mid_span_il",
+            "il_area",
+        )
+        for k in keys:
+            v = getattr(b.damage, k, None) if b.damage is not None else None
+            row[k] = (
+                [float(x) for x in v]
+                if isinstance(v, (tuple, list))
+                else (None if v is None else float(v))
+            )
+        if b.analysis is not None:
+            row["track_sd_d1_mm"] = b.analysis.track.sd_d1_mm
+            cal = b.analysis.calibration
+            if cal is not None:
+                row["calibration"] = {
+                    "converged": bool(cal.converged),
+                    "seconds": float(cal.seconds),
+                    "objective": float(cal.objective),
+                }
+        if b.error:
+            row["error"] = b.error
+        rows.append(row)
+    return {"model": result.model, "method": result.method, "batches": rows}
