@@ -75,7 +75,81 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
     q.add_argument("--force", action="store_true", help="write into a non-empty folder")
     q.set_defaults(func=cmd_calibrate)
+
+    q = sub.add_parser("assess", help="bridge damage of batches against their healthy baselines")
+    q.add_argument("batches", nargs="+", metavar="BATCH", help="batch folders")
+    q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
+    q.add_argument("--method", choices=("ipopt", "ce"), default="ipopt")
+    q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    q.set_defaults(func=cmd_assess)
+
+    q = sub.add_parser("blind-test", help="the paper's blind test: simulate, assess, Table 5")
+    q.add_argument("--runs", type=int, help="runs per batch (default: the scenario's)")
+    q.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    q.add_argument("--problem", default=None, help="scenario (default problems/blind-test.toml)")
+    q.add_argument("--method", choices=("ipopt", "ce"), default="ipopt")
+    q.add_argument("--out", default="out/blind-test", help="output folder (simulation cached)")
+    q.set_defaults(func=cmd_blind_test)
     return p
+
+
+def _batch_progress(desc: str):
+    from tqdm import tqdm
+
+    return lambda it: tqdm(list(it), desc=desc, unit="batch", file=sys.stderr)
+
+
+def cmd_assess(args) -> int:
+    from .assess import assess
+    from .batch import read_batch
+    from .report import write_assessment
+
+    batches = [(p, read_batch(p)) for p in args.batches]  # every input checked first
+    out = _out_dir(args.out, args.force)
+    result = assess(
+        batches,
+        model=args.model,
+        method=args.method,
+        progress=_batch_progress(f"assess {args.model}"),
+    )
+    write_assessment(out, result)
+    for b in result.batches:
+        if b.error:
+            print(f"railopt: error: {b.error}", file=sys.stderr)
+        else:
+            d = b.damage
+            print(
+                f"{b.path}: D1 {d.D1_percent:.2f} % [{d.D1_ci95[0]:.2f}, {d.D1_ci95[1]:.2f}], "
+                f"D2 {d.D2_percent:.2f} % [{d.D2_ci95[0]:.2f}, {d.D2_ci95[1]:.2f}]"
+            )
+    print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
+    if any(b.error and "converge" in b.error for b in result.batches):
+        return 3
+    return 2 if result.failed else 0
+
+
+def cmd_blind_test(args) -> int:
+    from .blindtest import DEFAULT_PROBLEM, run_blind_test
+
+    problem = Path(args.problem) if args.problem else DEFAULT_PROBLEM
+    if not problem.is_file():
+        raise InputError(f"{problem}: scenario file not found")
+    out = Path(args.out)
+    _, text = run_blind_test(
+        out,
+        runs=args.runs,
+        seed=args.seed,
+        problem=problem,
+        method=args.method,
+        progress=_batch_progress,
+    )
+    print(text)
+    print(
+        f"reports: {out / 'carriage' / 'report.md'}, {out / 'halfcar' / 'report.md'}, "
+        f"{out / 'table5.md'}"
+    )
+    return 0
 
 
 def cmd_simulate(args) -> int:
