@@ -1,0 +1,223 @@
+"""Fleet self-calibration (paper Section 4): per-run m_v, I_v and speed from off-bridge data.
+
+Public API::
+
+    calibrate(batch, method="ipopt", analysis="carriage", progress=False, **options)
+        -> CalibrationResult
+    write_calibration(out, batch, result, analysis="carriage")
+
+Methods: ``"ipopt"`` (CasADi + IPOPT, Newmark discretisation as constraints, exact
+Hessian), ``"ipopt-gn"`` (the same with a Gauss-Newton Hessian), ``"ipopt-lbfgs"``
+(limited-memory Hessian), ``"lsq"`` (``scipy.optimize.least_squares`` on the condensed
+residuals, analytic Jacobian) and ``"ce"`` (Cross-Entropy, as the paper). All minimise
+the same objective (:mod:`.problem`). ``analysis="halfcar"``: the half-car standing for
+bogie 1 (Section 6.2) keeps the site means for the body (its axle loads) and has no
+local mass unknowns: only the speeds are calibrated, by the same objective on its two
+axles.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..batch import Batch, write_json
+from ..properties import Properties, RunProperties, default_properties
+from .problem import CalibrationError, CalibrationProblem, ProblemOptions, build_problem
+from .result import CalibrationResult
+
+__all__ = [
+    "METHODS",
+    "CalibrationError",
+    "CalibrationProblem",
+    "CalibrationResult",
+    "ProblemOptions",
+    "build_problem",
+    "calibrate",
+    "solve",
+    "write_calibration",
+]
+
+METHODS = ("ipopt", "ipopt-gn", "ipopt-lbfgs", "lsq", "ce")
+
+#: A batch whose calibrated masses sit on average this many prior sds from the site
+#: mean says the site mean (the prior) is wrong; the run-to-run spread of a real fleet
+#: (a few per cent) stays far inside it.
+PRIOR_CONFLICT_Z = 2.5
+
+
+def solve(problem: CalibrationProblem, method: str = "ipopt", progress=None, **options):
+    """Run one solver on a built problem; returns (theta, report dict)."""
+    if method == "ce":
+        from .ce import CEOptions, cross_entropy
+
+        res = cross_entropy(problem, CEOptions(**options), progress=progress)
+        return res.theta, {
+            "objective": res.objective,
+            "converged": res.converged,
+            "history": res.history,
+            "evaluations": res.evaluations,
+            "iterations": res.generations,
+            "status": res.status,
+            "seconds": res.seconds,
+            "restarts": res.restarts,
+        }
+    from . import nlp
+
+    if method == "lsq":
+        return nlp.least_squares_condensed(problem, **options)
+    if method in ("ipopt", "ipopt-gn", "ipopt-lbfgs"):
+        hessian = {"ipopt": "exact", "ipopt-gn": "gauss-newton", "ipopt-lbfgs": "limited-memory"}
+        return nlp.ipopt_full(problem, hessian=hessian[method], **options)
+    raise CalibrationError(f"unknown calibration method {method!r} (one of {', '.join(METHODS)})")
+
+
+def calibrate(
+    batch: Batch,
+    method: str = "ipopt",
+    analysis: str = "carriage",
+    progress: bool = False,
+    problem_options: ProblemOptions | None = None,
+    **options,
+) -> CalibrationResult:
+    """Calibrate every run's local properties from the off-bridge data of a batch.
+
+    Parameters
+    ----------
+    batch : Batch
+    method : {"ipopt", "ipopt-gn", "ipopt-lbfgs", "lsq", "ce"}
+    analysis : {"carriage", "halfcar"}
+    progress : bool
+        Show a progress bar (CE generations) on stderr.
+    problem_options : ProblemOptions, optional
+        Discretisation and priors (see :class:`ProblemOptions`).
+    **options
+        Passed to the solver (e.g. ``population``, ``seed`` for CE; ``max_iter`` for IPOPT).
+
+    Returns
+    -------
+    CalibrationResult
+
+    Raises
+    ------
+    CalibrationError
+        Too short an off-bridge stretch, an unknown method, or site means that the data
+        contradict (a wrong prior).
+    """
+    if method not in METHODS:
+        raise CalibrationError(
+            f"unknown calibration method {method!r} (one of {', '.join(METHODS)})"
+        )
+    t0 = time.perf_counter()
+    problem = build_problem(batch, analysis, problem_options)
+    build_s = time.perf_counter() - t0
+    cb = None
+    bar = None
+    if progress and method == "ce":
+        import sys
+
+        from tqdm import tqdm
+
+        bar = tqdm(desc="CE generations", unit="gen", leave=False, file=sys.stderr)
+
+        def cb(gen, best):
+            bar.update(1)
+            bar.set_postfix(objective=f"{best:.4g}")
+
+    try:
+        theta, rep = solve(problem, method, progress=cb, **options)
+    finally:
+        if bar is not None:
+            bar.close()
+    # A speed on its box edge: the box was too tight for this batch; widen and solve again.
+    for _ in range(2):
+        edge = _on_speed_edge(problem, theta)
+        if not edge.any():
+            break
+        opt = replace(problem.options, speed_bound=3 * problem.options.speed_bound)
+        problem = build_problem(batch, analysis, opt)
+        theta, rep2 = solve(problem, method, progress=cb, **options)
+        rep2["seconds"] += rep["seconds"]
+        rep2["evaluations"] += rep["evaluations"]
+        rep = rep2
+    _check_prior(problem, theta, batch)
+    fisher = problem.fisher(theta)
+    props = _properties(batch, problem, theta)
+    return CalibrationResult(
+        properties=props,
+        method=method,
+        seconds=rep["seconds"],
+        objective=float(problem.objective(theta)),
+        converged=bool(rep["converged"]),
+        history=list(rep["history"]),
+        evaluations=int(rep["evaluations"]),
+        iterations=int(rep.get("iterations", 0)),
+        status=str(rep.get("status", "")),
+        theta=theta,
+        posterior_sd=fisher["posterior_sd"],
+        data_info=fisher["data_info"],
+        data_share=fisher["data_share"],
+        delay_speed_mps=problem.delay_speed.copy(),
+        gps_speed_mps=problem.gps.copy(),
+        build_seconds=build_s,
+        extra={k: v for k, v in rep.items() if k not in ("history",)},
+    )
+
+
+def _on_speed_edge(problem, theta, rtol=1e-4):
+    v = theta[:, 2]
+    span = problem.upper[:, 2] - problem.lower[:, 2]
+    return (v - problem.lower[:, 2] < rtol * span) | (problem.upper[:, 2] - v < rtol * span)
+
+
+def _check_prior(problem: CalibrationProblem, theta, batch: Batch) -> None:
+    """A wrong site mean shows as calibrated masses far from it on average."""
+    for j, key in enumerate(problem.local_keys):
+        z = (theta[:, j] - problem.prior_mean[:, j]) / problem.prior_sd[:, j]
+        if abs(z.mean()) > PRIOR_CONFLICT_Z:
+            ref = problem.prior_mean[0, j]
+            rel = theta[:, j].mean() / ref - 1
+            raise CalibrationError(
+                f"{batch.path / 'batch.json'}: vehicle.local_mean.{key} = {ref:.4g} disagrees "
+                f"with the data: the calibrated values are {rel:+.0%} from it on average "
+                f"({z.mean():+.1f} prior sd); check the site mean"
+            )
+
+
+def _properties(batch: Batch, problem: CalibrationProblem, theta) -> Properties:
+    base = default_properties(batch)
+    runs = []
+    for i, r in enumerate(base.runs):
+        local = dict(r.local)
+        for j, key in enumerate(problem.local_keys):
+            local[key] = float(theta[i, j])
+        runs.append(RunProperties(r.file, local, float(theta[i, 2])))
+    return Properties(base.model, base.global_, tuple(runs))
+
+
+def write_calibration(out: Path, batch: Batch, result: CalibrationResult, analysis="carriage"):
+    """Write ``out/calibration.json`` and ``out/profiles/`` (as ``railopt profile`` does).
+
+    Parameters
+    ----------
+    out : Path
+        Output folder (created).
+    batch : Batch
+    result : CalibrationResult
+    analysis : {"carriage", "halfcar"}
+    """
+    from ..profiles import profile_batch, write_profiles
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "calibration.json", result.to_json())
+    write_profiles(out, profile_batch(batch, result.properties, analysis))
+
+
+def speed_errors(theta, truth_runs) -> np.ndarray:
+    """Relative errors (n, 3) of (m_v, I_v, v) against ``truth.json`` runs."""
+    tr = np.array([[r["m_v"], r["I_v"], r["speed_mps"]] for r in truth_runs])
+    return np.asarray(theta) / tr - 1

@@ -1,0 +1,173 @@
+"""Speed of a run from the delay between its axles, without any optimisation.
+
+Every axle of the carriage runs over the same track: the apparent profile under axle h is
+the one under axle 1 delayed by ``offset_h / v`` (offsets 2·L_b within a bogie and 2·L_v
+between the bogies). The delay that best aligns the off-bridge APs of two axles gives the
+speed. The long baseline (bogie 1 → bogie 2, 2·L_v ≈ 19 m) gives it to a fraction of a
+per mille; the short one (2·L_b ≈ 2.6 m) is an independent, coarser check. The APs are
+computed with the reference properties: a few per cent error there changes their shape
+slightly but not where the features of the track are, so the delay is insensitive to it.
+
+The band-pass keeps 1-8 m wavelengths (see :data:`ALIGN_BAND_M`). The search covers 0.5–2× the GPS speed (a GPS reading can be badly off); the delay is
+first found on a coarse grid by normalised correlation, then refined by least squares on
+a cubic spline of the delayed signal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import make_interp_spline
+from scipy.optimize import minimize_scalar
+from scipy.signal import butter, sosfiltfilt
+
+#: Wavelength band used for aligning two axles, m. Short wavelengths are the track's own
+#: features; longer ones carry the body's bounce and pitch (≈ 1-1.5 Hz), which the two
+#: bogies see with opposite pitch phase and which wrong global properties distort. On the
+#: independent sample batches the 1-8 m band gives the speed to ~0.005 %, 2-15 m is biased
+#: by ~0.2 % and 1.5-30 m by up to 1.2 % (``scripts/compare_solvers.py`` reports it).
+ALIGN_BAND_M = (1.0, 8.0)
+
+
+@dataclass(frozen=True)
+class DelaySpeed:
+    """Speed of one run from the delay between two axles.
+
+    Attributes
+    ----------
+    speed_mps : float
+        Estimated speed, m/s.
+    sd_mps : float
+        Standard error from the curvature of the alignment misfit, m/s.
+    correlation : float
+        Normalised correlation of the aligned APs (1 = identical shapes).
+    baseline_m : float
+        Distance between the two axles, m.
+    """
+
+    speed_mps: float
+    sd_mps: float
+    correlation: float
+    baseline_m: float
+
+
+def _bandpass(y, fs, v, band_m=ALIGN_BAND_M):
+    lo = v / band_m[1]
+    hi = min(v / band_m[0], 0.45 * fs)
+    sos = butter(4, [lo, hi], btype="band", fs=fs, output="sos")
+    return sosfiltfilt(sos, y, axis=-1)
+
+
+def _detrend(y):
+    """Remove a quadratic in time (drift of the double integration, offsets)."""
+    x = np.linspace(-1, 1, len(y))
+    return y - np.polyval(np.polyfit(x, y, 2), x)
+
+
+def delay_speed(
+    lead,
+    trail,
+    dt: float,
+    baseline_m: float,
+    t_end: float,
+    v_guess: float,
+    t_start: float = 0.5,
+    edge_s: float = 0.3,
+) -> DelaySpeed:
+    """Speed from the delay between the APs of a leading and a trailing axle.
+
+    Parameters
+    ----------
+    lead, trail : ndarray (N,)
+        APs in time of the two axles, m (drift may be present: they are band-passed).
+    dt : float
+        Sample interval, s.
+    baseline_m : float
+        Distance between the two axles, m.
+    t_end : float
+        Last time at which the *leading* axle is still off the bridge, s.
+    v_guess : float
+        Approximate speed (GPS), m/s; the search covers 0.5–2× it.
+    t_start, edge_s : float
+        Start of the usable record and the part before ``t_end`` left out (filter edges), s.
+
+    Returns
+    -------
+    DelaySpeed
+    """
+    fs = 1.0 / dt
+    # Cut both records where the leading axle reaches the bridge, *before* filtering: a
+    # zero-phase filter would otherwise spread the bridge's deflection backwards.
+    n_end = int(np.floor(t_end / dt)) + 1
+    a = _bandpass(_detrend(np.asarray(lead, float)[:n_end]), fs, v_guess)
+    b = _bandpass(_detrend(np.asarray(trail, float)[:n_end]), fs, v_guess)
+    t = np.arange(len(a)) * dt
+    t_end = t[-1] - edge_s
+    spl = make_interp_spline(t, a, k=3)
+
+    def window(tau):
+        # trailing axle at time s saw the lead's profile at s - tau: s in [t_start+tau, t_end]
+        return (t >= t_start + tau) & (t <= t_end)
+
+    def misfit(tau):
+        ok = window(tau)
+        if ok.sum() < 10:
+            return np.inf, 0.0
+        pred = spl(t[ok] - tau)
+        obs = b[ok]
+        corr = float(pred @ obs / np.sqrt((pred @ pred) * (obs @ obs) + 1e-300))
+        return float(np.mean((obs - pred) ** 2)), corr
+
+    taus = np.arange(baseline_m / (2 * v_guess), baseline_m / (0.5 * v_guess), dt / 2)
+    taus = taus[taus < t_end - t_start - 1.0] if np.any(taus < t_end - t_start - 1.0) else taus
+    corrs = np.array([misfit(tau)[1] for tau in taus])
+    k = int(np.argmax(corrs))
+    lo, hi = taus[max(k - 2, 0)], taus[min(k + 2, len(taus) - 1)]
+    res = minimize_scalar(
+        lambda s: misfit(s)[0], bounds=(lo, hi), method="bounded", options={"xatol": 1e-7}
+    )
+    tau = float(res.x)
+    mse, corr = misfit(tau)
+    # Standard error of tau from the Gauss-Newton curvature: var = s² / Σ (d pred / d tau)².
+    ok = window(tau)
+    slope = spl(t[ok] - tau, 1)
+    n_eff = max(ok.sum() * dt * 2 * v_guess / ALIGN_BAND_M[0], 1.0)  # independent samples
+    var_tau = mse / max(slope @ slope * n_eff / ok.sum(), 1e-300)
+    v = baseline_m / tau
+    return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m)
+
+
+def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, DelaySpeed]:
+    """Delay-based speeds of run ``i``: ``"bogies"`` (axle 1 → the first axle of the next
+    bogie, when there is one) and ``"axles"`` (axle 1 → axle 2).
+
+    Parameters
+    ----------
+    batch : Batch
+    props : Properties
+        Properties to compute the APs with (the reference ones are fine).
+    i : int
+        Run index.
+    analysis : {"carriage", "halfcar"}
+    """
+    from ..apparent_profile import apparent_profile
+
+    run = batch.runs[i]
+    sysm = props.vehicle(i, analysis).system()
+    ap = apparent_profile(sysm, {c: run.signals[c] for c in sysm.channels}, batch.dt)
+    offs = np.asarray(sysm.axle_offsets_m)
+    out = {}
+    pairs = {"axles": 1}
+    if len(offs) > 2:
+        pairs["bogies"] = 2
+    for name, h in pairs.items():
+        out[name] = delay_speed(
+            ap[0],
+            ap[h],
+            batch.dt,
+            float(offs[h] - offs[0]),
+            run.bridge_entry_time_s,
+            run.speed_gps_mps,
+        )
+    return out
