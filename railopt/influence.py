@@ -1,0 +1,985 @@
+"""Stage 2b: apparent profiles over the bridge → moving-reference influence lines (Section 5).
+
+The apparent profile (AP) under a wheel is the unloaded track profile ``p`` plus the
+deflection of the track and of the bridge under the train. For the two axles of a bogie,
+A leading and B trailing a distance ``d`` behind, with static axle loads ``W_A``, ``W_B``
+and the bridge's flexibility kernel ``G(x, y)`` (deflection at x under a unit load at y,
+symmetric by Betti's theorem), the AP when axle A is at ``x`` is (Eq 13)::
+
+    r_A(x) = p(x) + W_A J⁰(x) + W_B J¹(x, x − d)
+
+and when axle B is at ``x`` (A then at x + d)::
+
+    r_B(x) = p(x) + W_B J⁰(x) + W_A J¹(x, x + d).
+
+Three routes from these to an influence line are implemented, all as regularised linear
+least squares (a smoothness penalty, a per-run quadratic nuisance for the drift the AP
+keeps, the bridge's part held to zero off the bridge), written in cvxpy and solved by
+Clarabel, with the regularisation weight chosen by generalised cross-validation (GCV):
+
+``"raw"`` – the paper's Matrix Method (Eqs 16–17): ``W_A r_A(x) − W_B r_B(x − d) =
+W_A² J⁰(x) − W_B² J⁰(x − d)`` (+ ``W_A p(x) − W_B p(x − d)``, which the paper neglects).
+J⁰ is written as a bridge part held to zero at the abutments plus a track-compliance
+term, constant over the bridge (the local deflection of rail, pad and ballast under the
+wheel, which does not scale with the bridge's EI). The paper's indicators use the sum.
+
+``"cross"`` – profile-free: both axles pass the same x, so ``r_A(x) − r_B(x)`` cancels the
+profile exactly (and the local track compliance, which is the same for both wheels)::
+
+    r_A(x) − r_B(x) = W_B g(x) − W_A g(x + d) + (W_A − W_B) J⁰(x),   g(x) = J¹(x, x − d)
+
+using Betti's theorem ``J¹(x, x + d) = J¹(x + d, x) = g(x + d)``. ``g``, the cross MR-IL,
+is the bridge's deflection at x under a load at x − d: it scales with 1/EI as J⁰ does.
+
+``"profile"`` – the profile over the bridge as one more unknown shared by every run and
+both axles, with a Gaussian prior whose two statistics (RMS and RMS of the second
+difference) are measured on the batch-mean AP off the bridge; J⁰, the compliance and g
+are fitted to the APs themselves, so the profile is told apart from the deflection only
+by the spread of the runs' axle loads.
+
+Grid: the scan spacing is ``h = d / c`` with the integer ``c = round(d / 0.05 m)``, so the
+shift by the axle spacing is exactly ``c`` scans, as in Eq 17.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InputError, SolverError
+from .profiles import BatchProfiles, RunProfile
+
+#: Target scan spacing of the MR-IL grid, m (the actual one divides the axle spacing).
+DX_TARGET_M = 0.05
+#: Degree of the per-run nuisance polynomial in x (the AP's detrending leaves a
+#: quadratic in time per axle, so differences of axles leave a quadratic in x).
+NUISANCE_DEGREE = 2
+#: Half-width of the transition zone at each abutment where the cross MR-IL may be
+#: non-zero although one of its two points is off the deck (rail continuity), m.
+CROSS_MARGIN_M = 1.0
+#: Segments of the cubic spline of the bridge part of J⁰ (resolution L/12: ample for a
+#: deflection line, too coarse to mimic the local compliance step at an abutment).
+BRIDGE_SEGMENTS = 12
+#: Number of bootstrap replicates over runs.
+N_BOOT = 100
+ROUTES = ("raw", "cross", "profile")
+
+
+# --------------------------------------------------------------------------------------
+# Moving-reference deflections
+
+
+@dataclass(frozen=True, eq=False)
+class MovingReference:
+    """The APs of the two axles of a bogie on the MR-IL scan grid, for one run.
+
+    Attributes
+    ----------
+    file : str
+    k : ndarray of int (K,)
+        Scan indices; position ``x = k h`` relative to the bridge start, m.
+    h : float
+        Scan spacing, m (``spacing_m / c``).
+    c : int
+        Scans per axle spacing.
+    r_a, r_b : ndarray (K,)
+        AP of axle A / axle B when *that* axle is at ``x``, m, positive down; NaN
+        where the record has no data.
+    w_a, w_b : float
+        Static axle loads, N.
+    spacing_m : float
+        Axle spacing d, m.
+    speed_mps : float
+    """
+
+    file: str
+    k: np.ndarray
+    h: float
+    c: int
+    r_a: np.ndarray
+    r_b: np.ndarray
+    w_a: float
+    w_b: float
+    spacing_m: float
+    speed_mps: float
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.k * self.h
+
+
+def axle_spacing(run: RunProfile, bogie: int = 1) -> float:
+    """Distance between the two axles of ``bogie`` (1 or 2), m."""
+    a, b = 2 * (bogie - 1), 2 * (bogie - 1) + 1
+    if run.x.shape[0] <= b:
+        raise InputError(f"{run.file}: no bogie {bogie} in a {run.x.shape[0]}-axle analysis")
+    return float(np.median(run.x[a] - run.x[b]))
+
+
+def scan_grid(spacing_m: float, dx: float = DX_TARGET_M) -> tuple[float, int]:
+    """Scan spacing ``h`` (m) and scans per axle spacing ``c`` with ``c h = spacing_m``."""
+    c = max(1, int(round(spacing_m / dx)))
+    return spacing_m / c, c
+
+
+def moving_reference(
+    profiles: BatchProfiles,
+    bridge_length_m: float,
+    bogie: int = 1,
+    margin_m: float | None = None,
+    dx: float = DX_TARGET_M,
+) -> tuple[MovingReference, ...]:
+    """Moving-reference APs of the axles of a bogie across the bridge, per run.
+
+    Parameters
+    ----------
+    profiles : BatchProfiles
+        From :func:`railopt.profiles.profile_batch`; positions come from each run's speed
+        and ``bridge_entry_time_s``.
+    bridge_length_m : float
+        Span, m.
+    bogie : int
+        1 (leading, axles 1–2) or 2.
+    margin_m : float, optional
+        Off-bridge track kept before and after (the nuisance terms are fixed there);
+        default the span length.
+    dx : float
+        Target scan spacing, m.
+    """
+    L = float(bridge_length_m)
+    if not np.isfinite(L) or L <= 0:
+        raise InputError(f"bridge length must be positive, got {bridge_length_m!r}")
+    if not profiles.runs:
+        raise InputError("the batch has no runs")
+    margin = L if margin_m is None else float(margin_m)
+    d = axle_spacing(profiles.runs[0], bogie)
+    h, c = scan_grid(d, dx)
+    k = np.arange(int(np.floor((-margin - d) / h)), int(np.ceil((L + d + margin) / h)) + 1)
+    a, b = 2 * (bogie - 1), 2 * (bogie - 1) + 1
+    out = []
+    for run in profiles.runs:
+        da = axle_spacing(run, bogie)
+        if abs(da - d) > 1e-6 * max(d, 1.0):
+            raise InputError(f"{run.file}: axle spacing {da:.4f} m differs from {d:.4f} m")
+        xs = k * h
+        ra = np.interp(xs, run.x[a], run.ap_time[a], left=np.nan, right=np.nan)
+        rb = np.interp(xs, run.x[b], run.ap_time[b], left=np.nan, right=np.nan)
+        w = np.asarray(run.axle_loads_N, dtype=float)
+        out.append(
+            MovingReference(run.file, k, h, c, ra, rb, float(w[a]), float(w[b]), d, run.speed_mps)
+        )
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------------------
+# Generic regularised least squares: shared unknowns θ, per-run nuisance β_r.
+
+
+@dataclass(frozen=True, eq=False)
+class _RunData:
+    """One run's rows: ``y ≈ X θ + N β``."""
+
+    X: sp.csr_matrix
+    N: np.ndarray
+    y: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """Shared unknowns θ of size p, with a smoothness penalty P (scaled by λ), a fixed
+    prior Q, and entries of θ held to zero (``zero``)."""
+
+    runs: tuple[_RunData, ...]
+    P: np.ndarray
+    Q: np.ndarray
+    zero: np.ndarray  # bool (p,)
+
+    @property
+    def p(self) -> int:
+        return self.P.shape[0]
+
+    @property
+    def free(self) -> np.ndarray:
+        return ~self.zero
+
+
+@dataclass(frozen=True, eq=False)
+class _Reduced:
+    """Per-run normal equations with the nuisance eliminated (all p unknowns)."""
+
+    A: np.ndarray  # (n_runs, m, m)
+    b: np.ndarray  # (n_runs, m)
+    yy: np.ndarray  # (n_runs,) ‖(I − Π_N) y‖²
+    n: np.ndarray  # rows per run
+    q: np.ndarray  # nuisance unknowns per run
+
+
+def _reduce(prob: _Problem, per_run: bool = True) -> _Reduced:
+    """Eliminate each run's nuisance: ``Ã = Xᵀ(I − Π_N)X``, ``b̃ = Xᵀ(I − Π_N)y``.
+
+    With ``per_run=False`` only the sums are kept (one "run"): no bootstrap then.
+    """
+    A, b, yy, n, q = [], [], [], [], []
+    for rd in prob.runs:
+        X = rd.X.toarray()
+        N = rd.N
+        if N.shape[1]:
+            Qn, _ = np.linalg.qr(N)
+            Xr = X - Qn @ (Qn.T @ X)
+            yr = rd.y - Qn @ (Qn.T @ rd.y)
+        else:
+            Xr, yr = X, rd.y
+        A.append(Xr.T @ Xr)
+        b.append(Xr.T @ yr)
+        yy.append(yr @ yr)
+        n.append(len(rd.y))
+        q.append(N.shape[1])
+        if not per_run and len(A) == 2:
+            A, b = [A[0] + A[1]], [b[0] + b[1]]
+            yy, n, q = [yy[0] + yy[1]], [n[0] + n[1]], [q[0] + q[1]]
+    return _Reduced(np.array(A), np.array(b), np.array(yy), np.array(n), np.array(q))
+
+
+def _solve_normal(A, b, P, Q, lam):
+    """θ of ``(A + λP + Q) θ = b`` (the normal equations of the penalised problem)."""
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+    M = A + lam * P + Q
+    try:
+        return cho_solve(cho_factor(M, check_finite=False), b, check_finite=False)
+    except LinAlgError:
+        return np.linalg.lstsq(M, b, rcond=None)[0]
+
+
+def _gcv(red: _Reduced, free, P, Q, lams) -> tuple[float, np.ndarray]:
+    """Generalised cross-validation: λ minimising ``n RSS(λ) / (n − tr H(λ))²``.
+
+    ``tr H`` counts the nuisance unknowns plus ``tr((Ã + λP + Q)⁻¹ Ã)``; the fixed prior
+    Q is part of the smoother. One generalised eigen-decomposition of (P, Ã + Q) gives
+    every λ at O(m²): with ``Tᵀ(Ã + Q)T = I`` and ``TᵀPT = diag(s)``,
+    ``(Ã + λP + Q)⁻¹ = T diag(1/(1 + λs)) Tᵀ``.
+    """
+    A, b = red.A.sum(0)[np.ix_(free, free)], red.b.sum(0)[free]
+    yy, n, q = red.yy.sum(), red.n.sum(), red.q.sum()
+    S = A + Q
+    m = len(b)
+    S = S + np.eye(m) * (1e-12 * max(np.trace(S), 1e-300) / m)
+    Lc = np.linalg.cholesky(S)
+    Li = np.linalg.solve(Lc, np.eye(m))
+    s, U = np.linalg.eigh(Li @ P @ Li.T)
+    s = np.clip(s, 0.0, None)
+    T = Li.T @ U
+    C = T.T @ A @ T
+    z = T.T @ b
+    cd = np.diag(C)
+    scores = np.full(len(lams), np.inf)
+    for i, lam in enumerate(lams):
+        f = 1.0 / (1.0 + lam * s)
+        w = z * f
+        rss = yy - 2 * (z @ w) + w @ C @ w
+        dof = n - q - np.sum(cd * f)
+        if dof > 0:
+            scores[i] = n * max(rss, 0.0) / dof**2
+    return float(lams[int(np.argmin(scores))]), scores
+
+
+def _lam_grid(red: _Reduced, free, P) -> np.ndarray:
+    """Candidate λ around the scale at which the penalty matches the data term."""
+    A = red.A.sum(0)[np.ix_(free, free)]
+    scale = np.trace(A) / max(np.trace(P), 1e-300)
+    return scale * np.logspace(-9, 3, 49)
+
+
+def _compress(rd: _RunData) -> _RunData:
+    """The same misfit in p + q rows: ``‖[X N][θ; β] − y‖² = ‖R[θ; β] − Qᵀy‖² + const``."""
+    p = rd.X.shape[1]
+    XN = np.hstack([rd.X.toarray(), rd.N])
+    if XN.shape[0] <= XN.shape[1]:
+        return rd
+    Qm, R = np.linalg.qr(XN)
+    return _RunData(sp.csr_matrix(R[:, :p]), R[:, p:], Qm.T @ rd.y)
+
+
+def _solve_cvxpy(
+    prob: _Problem, lam: float, red: _Reduced | None = None, compress: str = "normal"
+) -> tuple[np.ndarray, float]:
+    """The joint problem in cvxpy, solved by Clarabel: θ and the solve's wall time (s).
+
+    ``min Σ_r ‖X_r θ + N_r β_r − y_r‖² + λ θᵀPθ + θᵀQθ  s.t.  θ[zero] = 0``.
+
+    ``compress`` gives the data term to cvxpy in one of three equal forms (equal up to a
+    constant, so with the same minimiser): ``"none"`` every row with the nuisance β_r
+    as variables; ``"qr"`` each run's rows reduced by QR to p + q rows, β_r still
+    variables; ``"normal"`` (default, fastest) the nuisance profiled out and the data
+    term ``θᵀÃθ − 2b̃ᵀθ`` written as ``‖Rθ − z‖²`` with ``RᵀR = Ã``, ``Rᵀz = b̃``.
+    """
+    import cvxpy as cp
+
+    p = prob.p
+    theta = cp.Variable(p)
+    if compress == "normal":
+        red = red or _reduce(prob)
+        A, b = red.A.sum(0), red.b.sum(0)
+        w, V = np.linalg.eigh(0.5 * (A + A.T))
+        keep = w > w.max() * 1e-13
+        R = (V[:, keep] * np.sqrt(w[keep])).T
+        z = (V[:, keep].T @ b) / np.sqrt(w[keep])
+        data = cp.sum_squares(R @ theta - z)
+    elif compress in ("qr", "none"):
+        runs = [_compress(rd) for rd in prob.runs] if compress == "qr" else list(prob.runs)
+        betas = [cp.Variable(rd.N.shape[1]) for rd in runs if rd.N.shape[1]]
+        X = sp.vstack([rd.X for rd in runs]).tocsr()
+        y = np.concatenate([rd.y for rd in runs])
+        resid = X @ theta - y
+        if betas:
+            N = sp.block_diag([sp.csr_matrix(rd.N) for rd in runs]).tocsr()
+            resid = resid + N @ cp.hstack(betas)
+        data = cp.sum_squares(resid)
+    else:
+        raise InputError(f"unknown compression {compress!r}")
+    RP = _sqrt_psd(lam * prob.P + prob.Q)
+    obj = data + cp.sum_squares(RP @ theta) if RP.shape[0] else data
+    cons = [theta[np.flatnonzero(prob.zero)] == 0] if prob.zero.any() else []
+    pr = cp.Problem(cp.Minimize(obj), cons)
+    t0 = time.perf_counter()
+    try:
+        pr.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as exc:
+        raise SolverError(f"Clarabel failed on the MR-IL problem: {exc}") from None
+    secs = time.perf_counter() - t0
+    if pr.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        raise SolverError(f"Clarabel did not solve the MR-IL problem: status {pr.status}")
+    return np.asarray(theta.value, dtype=float), secs
+
+
+def _sqrt_psd(M: np.ndarray) -> sp.csr_matrix:
+    """A matrix R with RᵀR = M for symmetric positive semi-definite M."""
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    keep = w > w.max() * 1e-14 if w.max() > 0 else np.zeros_like(w, bool)
+    R = (V[:, keep] * np.sqrt(w[keep])).T
+    return sp.csr_matrix(R)
+
+
+def _second_difference(m: int) -> sp.csr_matrix:
+    """(m−2, m) second-difference operator."""
+    if m < 3:
+        return sp.csr_matrix((0, m))
+    return sp.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(m - 2, m)).tocsr()
+
+
+def _smoothness(m: int, pad: bool) -> np.ndarray:
+    """DᵀD of second differences; with ``pad`` the line continues as zero beyond its
+    ends, so the penalty also asks for zero slope there (a deflection line under a load
+    at a rigid support has zero slope: ``J⁰′(0) = 2 ∂G/∂x(0, 0) = 0``)."""
+    D = _second_difference(m + 4 if pad else m)
+    if pad:
+        D = D[:, 2:-2]
+    return (D.T @ D).toarray()
+
+
+def _nuisance(x: np.ndarray, scale: float, degree: int = NUISANCE_DEGREE) -> np.ndarray:
+    """Polynomial columns in x (scaled) for one run's drift and offset."""
+    s = x / scale
+    return np.vander(s, degree + 1, increasing=True)
+
+
+# --------------------------------------------------------------------------------------
+# The blocks of the unknowns
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each function lives in θ and on which scans."""
+
+    kj: np.ndarray  # scan indices of the bridge part of J⁰ (0 ≤ x ≤ L)
+    kg: np.ndarray  # scan indices of the cross MR-IL g (d − m ≤ x ≤ L + m)
+    kp: np.ndarray  # scan indices of the profile (route "profile")
+    sl: dict = field(default_factory=dict)  # name → slice of θ
+
+
+def _knots(h, lo, hi):
+    return np.arange(int(np.ceil(lo / h - 1e-9)), int(np.floor(hi / h + 1e-9)) + 1)
+
+
+def _select(k_rows: np.ndarray, knots: np.ndarray) -> sp.csr_matrix:
+    """S with S[i, j] = 1 where scan ``k_rows[i]`` is knot ``knots[j]``."""
+    pos = k_rows - knots[0]
+    ok = (pos >= 0) & (pos < len(knots))
+    rows = np.flatnonzero(ok)
+    return sp.csr_matrix((np.ones(len(rows)), (rows, pos[ok])), shape=(len(k_rows), len(knots)))
+
+
+# --------------------------------------------------------------------------------------
+# Results
+
+
+@dataclass(frozen=True, eq=False)
+class Line:
+    """A line on scan positions with the statistics of Eq 24.
+
+    Attributes
+    ----------
+    x : ndarray (n,)  positions relative to the bridge start, m
+    value : ndarray (n,)  m/N
+    mid : float  value at ``x_mid`` (m/N)
+    area : float  area under the line, m²/N
+    boot_mid, boot_area : ndarray (B,)  bootstrap replicates over runs
+    """
+
+    x: np.ndarray
+    value: np.ndarray
+    mid: float
+    area: float
+    boot_mid: np.ndarray
+    boot_area: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class InfluenceLine:
+    """MR-ILs of one batch (one bogie) from every route.
+
+    Attributes
+    ----------
+    x : ndarray (n,)
+        Scan positions over the bridge, 0 … L, m.
+    j0_runs : ndarray (n_runs, n)
+        Fundamental MR-IL J⁰ of each run (raw route, Eq 16–17, one fit per run), m/N.
+    j0 : ndarray (n,)
+        Joint fit of J⁰ over all runs (raw route), m/N.
+    j0_bridge : ndarray (n,)
+        Its bridge part (held to zero at the abutments), m/N.
+    compliance_m_per_N : float
+        Its track-compliance term (J⁰ = bridge part + compliance on the bridge), m/N.
+    lam : dict
+        Regularisation weight chosen by GCV per route (and per run: ``"raw_runs"``).
+    lines : dict
+        Named :class:`Line` s: ``"paper"`` (mean of the per-run J⁰: mid = mean of the
+        per-run mid-span values, area = area under the mean), ``"bridge"`` (joint J⁰,
+        compliance removed), ``"cross"`` (profile-free cross MR-IL g; its mid point is
+        ``(L + d)/2``, the centre of its support), ``"profile"`` (bridge part of J⁰ with
+        the profile as an unknown), each with bootstrap replicates.
+    spacing_m, bridge_length_m : float
+    n_runs : int
+    site_id : str or None
+    solve_seconds : dict
+        Wall time of each route's joint cvxpy/Clarabel solve, s.
+    """
+
+    x: np.ndarray
+    j0_runs: np.ndarray
+    j0: np.ndarray
+    j0_bridge: np.ndarray
+    compliance_m_per_N: float
+    lam: dict
+    lines: dict
+    spacing_m: float
+    bridge_length_m: float
+    n_runs: int
+    site_id: str | None = None
+    solve_seconds: dict = field(default_factory=dict)
+    cross_x: np.ndarray | None = None
+    cross: np.ndarray | None = None
+
+    @property
+    def j0_mean(self) -> np.ndarray:
+        """Mean of the per-run J⁰ (the paper's mean MR-IL), m/N."""
+        return self.j0_runs.mean(0)
+
+    @property
+    def mid_span_runs(self) -> np.ndarray:
+        """Mid-span value of each run's J⁰, m/N (the box plots of Figures 12–13)."""
+        return np.array([np.interp(self.bridge_length_m / 2, self.x, j) for j in self.j0_runs])
+
+
+# --------------------------------------------------------------------------------------
+# Route builders
+
+
+def _check(refs):
+    if not refs:
+        raise InputError("the batch has no runs")
+    h, c = refs[0].h, refs[0].c
+    for r in refs:
+        if r.h != h or r.c != c or not np.array_equal(r.k, refs[0].k):
+            raise InputError(f"{r.file}: moving-reference grid differs from the batch's")
+    return h, c
+
+
+def _rows(mask, file, what):
+    if mask.sum() < 10:
+        raise InputError(f"{file}: too few samples over the bridge for the {what} MR-IL")
+    return mask
+
+
+def _bridge_basis(x: np.ndarray, L: float, n_seg: int = BRIDGE_SEGMENTS) -> np.ndarray:
+    """Cubic B-splines on ``n_seg`` uniform segments of 0 … L, evaluated at ``x``.
+
+    The first and last two coefficients set the value and the slope at the abutments.
+    """
+    from scipy.interpolate import BSpline
+
+    t = np.concatenate([[0.0] * 3, np.linspace(0.0, L, n_seg + 1), [L] * 3])
+    xc = np.clip(x, 0.0, L)
+    return BSpline.design_matrix(xc, t, 3).toarray()
+
+
+def _build_raw(refs, L, wbar, unit, split=True, degree=NUISANCE_DEGREE):
+    """Eq 16–17 rows.
+
+    ``split=True``: θ = [bridge part as B-spline coefficients, compliance]; the bridge
+    part is held to zero (value and slope) at the abutments and the compliance is
+    constant on 0 … L, so J⁰ = B θ_b + c. ``split=False``: θ = J⁰ free on the scans
+    0 … L (the paper's K − c ordinates, smoothness penalty only).
+
+    Returns the problem, the scan indices ``kj`` of 0 … L and the matrix ``B`` that maps
+    θ to the bridge part on them (``J⁰ = B θ + χ c``).
+    """
+    h, c = _check(refs)
+    kj = _knots(h, 0.0, L)
+    nj = len(kj)
+    if split:
+        B = _bridge_basis(kj * h, L)
+        nb = B.shape[1]
+        zero = np.zeros(nb + 1, bool)
+        zero[[0, 1, nb - 2, nb - 1]] = True
+        P = np.zeros((nb + 1, nb + 1))
+        P[:nb, :nb] = _smoothness(nb, pad=False)
+    else:
+        B = np.eye(nj)
+        nb = nj
+        zero = np.zeros(nj + 1, bool)
+        zero[nj] = True
+        P = np.zeros((nj + 1, nj + 1))
+        P[:nj, :nj] = _smoothness(nj, pad=False)
+    runs = []
+    for r in refs:
+        k = r.k
+        ib = np.arange(len(k)) - c  # index of scan k − c
+        ok = ib >= 0
+        rb_shift = np.full(len(k), np.nan)
+        rb_shift[ok] = r.r_b[ib[ok]]
+        y = (r.w_a * r.r_a - r.w_b * rb_shift) / (wbar * unit)
+        xs = k * h
+        m = np.isfinite(y)
+        _rows(m & (xs >= 0) & (xs <= L + r.spacing_m), r.file, "raw")
+        kr = k[m]
+        SA = _select(kr, kj)  # J⁰ at x_k
+        SB = _select(kr - c, kj)  # J⁰ at x_k − d
+        XJ = (r.w_a / wbar) ** 2 * SA - (r.w_b / wbar) ** 2 * SB
+        chi = np.asarray(XJ.sum(axis=1)).ravel()  # the compliance: J⁰ = b + c on 0..L
+        X = sp.hstack([sp.csr_matrix(XJ @ B), sp.csr_matrix(chi[:, None])]).tocsr()
+        N = _nuisance(kr * h, L, degree)
+        runs.append(_RunData(X, N, y[m]))
+    return _Problem(tuple(runs), P, np.zeros_like(P), zero), kj, B
+
+
+def _build_cross(
+    refs, L, wbar, unit, j0_known=None, kj=None, margin=CROSS_MARGIN_M, degree=NUISANCE_DEGREE
+):
+    """Profile-free rows ``r_A(x) − r_B(x)``; θ = g on d − m .. L + m (ends zero)."""
+    h, c = _check(refs)
+    d = refs[0].spacing_m
+    kg = _knots(h, d - margin, L + margin)
+    if len(kg) < 5:
+        raise InputError("the axle spacing leaves no cross MR-IL on this span")
+    p = len(kg)
+    zero = np.zeros(p, bool)
+    zero[[0, p - 1]] = True
+    runs = []
+    for r in refs:
+        y = (r.r_a - r.r_b) / unit
+        if j0_known is not None and r.w_a != r.w_b:
+            # (W_A − W_B) J⁰(x): static loads of a bogie's axles are equal for the
+            # project's vehicles; otherwise the raw route's J⁰ stands in for it.
+            y = y - (r.w_a - r.w_b) * np.interp(r.k * h, kj * h, j0_known, 0, 0) / unit
+        m = np.isfinite(y)
+        _rows(m & (r.k * h >= 0) & (r.k * h <= L), r.file, "cross")
+        kr = r.k[m]
+        X = (r.w_b / wbar) * _select(kr, kg) - (r.w_a / wbar) * _select(kr + c, kg)
+        runs.append(_RunData(X.tocsr(), _nuisance(kr * h, L, degree), y[m]))
+    D = _second_difference(p)
+    return _Problem(tuple(runs), (D.T @ D).toarray(), np.zeros((p, p)), zero), kg
+
+
+def _profile_prior(refs, h, L):
+    """RMS of the profile and of its second difference, from the batch-mean AP off the
+    bridge (both axles, all runs), m."""
+    stack = np.array([[r.r_a, r.r_b] for r in refs])
+    with np.errstate(all="ignore"):
+        mean = np.nanmean(stack, axis=(0, 1))
+    xs = refs[0].k * h
+    off = np.isfinite(mean) & (xs < -refs[0].spacing_m)
+    seg = mean[off]
+    seg = seg - np.polyval(np.polyfit(xs[off], seg, NUISANCE_DEGREE), xs[off])
+    if len(seg) < 10:
+        raise InputError("too little off-bridge track for the profile prior")
+    return float(np.std(seg)), float(np.std(np.diff(seg, 2)))
+
+
+def _build_profile(refs, L, wbar, unit, margin=CROSS_MARGIN_M, degree=NUISANCE_DEGREE):
+    """APs of both axles; θ = [bridge part (B-spline), compliance, g, profile p]."""
+    h, c = _check(refs)
+    d = refs[0].spacing_m
+    kj = _knots(h, 0.0, L)
+    kg = _knots(h, d - margin, L + margin)
+    kp = refs[0].k
+    Bj = _bridge_basis(kj * h, L)
+    nj, ng, npf = Bj.shape[1], len(kg), len(kp)
+    sj, sc = slice(0, nj), slice(nj, nj + 1)
+    sg, spf = slice(nj + 1, nj + 1 + ng), slice(nj + 1 + ng, nj + 1 + ng + npf)
+    p = spf.stop
+    zero = np.zeros(p, bool)
+    zero[[0, 1, nj - 2, nj - 1, sg.start, sg.stop - 1]] = True
+    runs = []
+    for r in refs:
+        rows_X, rows_y, rows_N = [], [], []
+        for axle in (0, 1):
+            rr = (r.r_a if axle == 0 else r.r_b) / unit
+            m = np.isfinite(rr)
+            kr = r.k[m]
+            SJ = _select(kr, kj)
+            wj = (r.w_a if axle == 0 else r.w_b) / wbar
+            wg = (r.w_b if axle == 0 else r.w_a) / wbar
+            SG = _select(kr, kg) if axle == 0 else _select(kr + c, kg)
+            chi = np.asarray(SJ.sum(axis=1)).ravel()
+            X = sp.hstack(
+                [
+                    sp.csr_matrix(wj * (SJ @ Bj)),
+                    sp.csr_matrix(wj * chi[:, None]),
+                    wg * SG,
+                    _select(kr, kp),
+                ]
+            ).tocsr()
+            Nn = _nuisance(kr * h, L, degree)
+            Nfull = np.zeros((len(kr), 2 * Nn.shape[1]))
+            Nfull[:, axle * Nn.shape[1] : (axle + 1) * Nn.shape[1]] = Nn
+            rows_X.append(X)
+            rows_y.append(rr[m])
+            rows_N.append(Nfull)
+        runs.append(_RunData(sp.vstack(rows_X).tocsr(), np.vstack(rows_N), np.concatenate(rows_y)))
+    # Penalties: smoothness of the bridge part and of g (scaled by λ); the profile's
+    # Gaussian prior is fixed by its off-bridge statistics relative to the data noise.
+    P = np.zeros((p, p))
+    P[sj, sj] = _smoothness(nj, pad=False)
+    P[sg, sg] = _smoothness(ng, pad=False)
+    rms, rms_d2 = _profile_prior(refs, h, L)
+    sigma_e = _noise_rms(refs, unit)
+    Dp = _second_difference(npf).toarray()
+    Q = np.zeros((p, p))
+    Q[spf, spf] = (sigma_e / (rms_d2 / unit)) ** 2 * (Dp.T @ Dp) + (
+        sigma_e / (rms / unit)
+    ) ** 2 * np.eye(npf)
+    return _Problem(tuple(runs), P, Q, zero), kj, Bj, (sj, sc, sg, spf)
+
+
+def _noise_rms(refs, unit) -> float:
+    """RMS scatter of the runs' APs about the batch mean off the bridge (scaled units)."""
+    stack = np.array([[r.r_a, r.r_b] for r in refs]) / unit
+    xs = refs[0].k * refs[0].h
+    off = xs < -refs[0].spacing_m
+    with np.errstate(all="ignore"):
+        dev = stack[..., off] - np.nanmean(stack[..., off], axis=0, keepdims=True)
+    s = float(np.sqrt(np.nanmean(dev**2)))
+    return max(s, 1e-6)
+
+
+# --------------------------------------------------------------------------------------
+# Statistics and bootstrap
+
+
+def _line_stats(xk, values, L, x_mid):
+    """Mid value (interpolated at x_mid) and area (trapezoid over the line's support)."""
+    return float(np.interp(x_mid, xk, values)), float(np.trapezoid(values, xk))
+
+
+def _boot_indices(n_runs, n_boot, seed):
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, n_runs, size=(n_boot, n_runs))
+
+
+def _boot_joint(red: _Reduced, prob: _Problem, lam, idx, post):
+    """Bootstrap over runs of a joint fit: resampled normal equations, same λ."""
+    free = prob.free
+    P, Q = prob.P[np.ix_(free, free)], prob.Q[np.ix_(free, free)]
+    mids, areas = [], []
+    for sel in idx:
+        cnt = np.bincount(sel, minlength=red.A.shape[0]).astype(float)
+        A = np.tensordot(cnt, red.A, 1)[np.ix_(free, free)]
+        b = (cnt @ red.b)[free]
+        th = np.zeros(prob.p)
+        th[free] = _solve_normal(A, b, P, Q, lam)
+        mids_areas = post(th)
+        mids.append(mids_areas[0])
+        areas.append(mids_areas[1])
+    return np.array(mids), np.array(areas)
+
+
+def _fit(prob: _Problem, lam=None, solver="clarabel", compress="normal", red=None):
+    """Reduced normal equations, λ (GCV unless given) and the joint solution θ."""
+    red = red if red is not None else _reduce(prob, per_run=prob.p <= 1000)
+    free = prob.free
+    P, Q = prob.P[np.ix_(free, free)], prob.Q[np.ix_(free, free)]
+    if lam is None:
+        lam, _ = _gcv(red, free, P, Q, _lam_grid(red, free, P))
+    secs = 0.0
+    if solver == "clarabel":
+        theta, secs = _solve_cvxpy(prob, lam, red, compress)
+    elif solver == "numpy":
+        theta = np.zeros(prob.p)
+        A, b = red.A.sum(0)[np.ix_(free, free)], red.b.sum(0)[free]
+        theta[free] = _solve_normal(A, b, P, Q, lam)
+    else:
+        raise InputError(f"unknown MR-IL solver {solver!r} (use clarabel or numpy)")
+    return red, lam, theta, secs
+
+
+def lowpass(values, dx, cutoff_wavelength_m, order=4):
+    """Zero-phase Butterworth low-pass in space (Table 3's filter), zero-padded ends.
+
+    Parameters
+    ----------
+    values : ndarray (n,)
+        A line sampled every ``dx`` m.
+    cutoff_wavelength_m : float
+        Wavelengths shorter than this are removed, m.
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    nyq_wavelength = 2 * dx
+    if cutoff_wavelength_m <= nyq_wavelength:
+        return np.asarray(values, float)
+    sos = butter(order, nyq_wavelength / cutoff_wavelength_m, output="sos")
+    pad = len(values)
+    z = np.concatenate([np.zeros(pad), values, np.zeros(pad)])
+    return sosfiltfilt(sos, z)[pad:-pad]
+
+
+# --------------------------------------------------------------------------------------
+# Eq 18 (derived) and the paper's Matrix Method on its own
+
+
+def eq18_normal_equations(y, w_a, w_b, c: int) -> tuple[np.ndarray, np.ndarray]:
+    """The normal equations ``[A]{J⁰} = {b}`` of Eq 17 (Eq 18, missing from the paper).
+
+    With ``e_k = y_k − W_A² J_k + W_B² J_{k−c}`` over the K scans k = 0 … K−1 during which
+    an axle is on the bridge (``J_k = 0`` outside 0 … K−c−1), ``∂E/∂J_j = 0`` gives
+    ``W_A² e_j − W_B² e_{j+c} = 0``, i.e. for j = 0 … K−c−1::
+
+        (W_A⁴ + W_B⁴) J_j − W_A² W_B² (J_{j−c} + J_{j+c}) = W_A² y_j − W_B² y_{j+c}
+
+    (terms with an index outside 0 … K−c−1 dropped). Several runs: sum their A and b.
+
+    Parameters
+    ----------
+    y : ndarray (n_runs, K) or (K,)
+        ``W_A δ_A − W_B δ_B`` per scan (left of Eq 16), N m.
+    w_a, w_b : float or ndarray (n_runs,)
+        Axle weights, N.
+    c : int
+        Scans per axle spacing.
+
+    Returns
+    -------
+    A : ndarray (K−c, K−c), b : ndarray (K−c,)
+    """
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    n_runs, K = y.shape
+    n = K - c
+    if n < 1:
+        raise InputError("Eq 18 needs more scans than the axle spacing")
+    wa = np.broadcast_to(np.asarray(w_a, float), (n_runs,))
+    wb = np.broadcast_to(np.asarray(w_b, float), (n_runs,))
+    A = np.zeros((n, n))
+    b = np.zeros(n)
+    j = np.arange(n)
+    for r in range(n_runs):
+        A[j, j] += wa[r] ** 4 + wb[r] ** 4
+        if c < n:
+            A[j[c:], j[c:] - c] -= wa[r] ** 2 * wb[r] ** 2
+            A[j[:-c], j[:-c] + c] -= wa[r] ** 2 * wb[r] ** 2
+        b += wa[r] ** 2 * y[r, :n] - wb[r] ** 2 * y[r, c : c + n]
+    return A, b
+
+
+def matrix_method(
+    refs: tuple[MovingReference, ...],
+    bridge_length_m: float,
+    lam: float | None = 0.0,
+    nuisance_degree: int = -1,
+    solver: str = "clarabel",
+    compress: str = "none",
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """J⁰ alone by the paper's Matrix Method (Eq 17), jointly over ``refs``.
+
+    Returns the positions (m), J⁰ (m/N) on 0 … L, and λ (GCV when ``lam`` is None).
+    With ``lam=0`` and no nuisance it is the solution of :func:`eq18_normal_equations`.
+    """
+    L = float(bridge_length_m)
+    wbar = float(np.mean([0.5 * (r.w_a + r.w_b) for r in refs]))
+    prob, kj, _ = _build_raw(refs, L, wbar, 1.0, split=False, degree=nuisance_degree)
+    _, lam, th, _ = _fit(prob, lam, solver, compress)
+    return kj * refs[0].h, th[: len(kj)] / wbar, lam
+
+
+# --------------------------------------------------------------------------------------
+# Public entry point
+
+
+def mr_il(
+    profiles: BatchProfiles,
+    bridge_length_m: float,
+    *,
+    bogie: int = 1,
+    routes: tuple[str, ...] = ("raw", "cross"),
+    lam: dict | None = None,
+    lowpass_wavelength_m: float | None = None,
+    margin_m: float | None = None,
+    n_boot: int = N_BOOT,
+    seed: int = 0,
+    site_id: str | None = None,
+    solver: str = "clarabel",
+    compress: str = "normal",
+) -> InfluenceLine:
+    """Moving-reference influence lines of one batch (Section 5), by every route asked.
+
+    Parameters
+    ----------
+    profiles : BatchProfiles
+        APs of the batch (:func:`railopt.profiles.profile_batch`).
+    bridge_length_m : float
+        Span L, m.
+    bogie : int
+        Which bogie's two axles (1 = leading; the half-car has only bogie 1).
+    routes : tuple of str
+        Any of ``"raw"`` (always computed: the paper's J⁰), ``"cross"``, ``"profile"``.
+    lam : dict, optional
+        Fixed regularisation weights per route (``"raw"``, ``"cross"``, ``"profile"``,
+        ``"raw_runs"``); the default chooses each by GCV.
+    lowpass_wavelength_m : float, optional
+        Apply Table 3's low-pass (wavelengths below this removed) to the mean lines
+        before their mid-span values are read.
+    margin_m : float, optional
+        Off-bridge track used on each side, m (default L).
+    n_boot : int
+        Bootstrap replicates over runs (0: none).
+    seed : int
+        Seed of the bootstrap.
+    site_id : str, optional
+        Carried to the result for the baseline check of :func:`railopt.damage.damage`.
+    solver : {"clarabel", "numpy"}
+        Joint solves in cvxpy/Clarabel (default) or by the normal equations.
+    compress : {"normal", "qr", "none"}
+        Form of the data term given to cvxpy (equal minimisers; see ``_solve_cvxpy``).
+
+    Returns
+    -------
+    InfluenceLine
+    """
+    L = float(bridge_length_m)
+    unknown = set(routes) - set(ROUTES)
+    if unknown:
+        raise InputError(f"unknown MR-IL route {sorted(unknown)[0]!r} (use {ROUTES})")
+    lam = dict(lam or {})
+    refs = moving_reference(profiles, L, bogie, margin_m)
+    h = refs[0].h
+    d = refs[0].spacing_m
+    wbar = float(np.mean([0.5 * (r.w_a + r.w_b) for r in refs]))
+    unit = 1e-3  # m: APs and deflections are of this order
+    scale_j = unit / wbar  # J (m/N) = θ × scale_j
+    n_runs = len(refs)
+    idx = _boot_indices(n_runs, n_boot, seed) if n_boot else np.zeros((0, n_runs), int)
+    lines, lams, secs = {}, {}, {}
+
+    def filt(v):
+        return lowpass(v, h, lowpass_wavelength_m) if lowpass_wavelength_m else v
+
+    # Raw route, joint fit: J⁰ = bridge part + compliance.
+    prob, kj, B = _build_raw(refs, L, wbar, unit)
+    xj = kj * h
+    nb = B.shape[1]
+
+    def post_raw(th):
+        return _line_stats(xj, filt(B @ th[:nb] * scale_j), L, L / 2)
+
+    red, lams["raw"], th, secs["raw"] = _fit(prob, lam.get("raw"), solver, compress)
+    j0_bridge = B @ th[:nb] * scale_j
+    comp = float(th[nb] * scale_j)
+    j0 = j0_bridge + comp
+    bm, ba = _boot_joint(red, prob, lams["raw"], idx, post_raw)
+    lines["bridge"] = Line(xj, filt(j0_bridge), *post_raw(th), bm, ba)
+
+    # Raw route per run (the paper's per-vehicle MR-ILs): J⁰ free on the bridge.
+    probf, _, _ = _build_raw(refs, L, wbar, unit, split=False)
+    redf = _reduce(probf)
+    nj = len(kj)
+    j0_runs, lam_runs = [], []
+    for i in range(n_runs):
+        sub = _Problem((probf.runs[i],), probf.P, probf.Q, probf.zero)
+        red_i = _Reduced(
+            redf.A[i : i + 1],
+            redf.b[i : i + 1],
+            redf.yy[i : i + 1],
+            redf.n[i : i + 1],
+            redf.q[i : i + 1],
+        )
+        _, lr, thr, _ = _fit(sub, lam.get("raw_runs"), "numpy", red=red_i)
+        j0_runs.append(thr[:nj] * scale_j)
+        lam_runs.append(lr)
+    j0_runs = np.array(j0_runs)
+    lams["raw_runs"] = lam_runs
+    mids = np.array([np.interp(L / 2, xj, filt(j)) for j in j0_runs])
+    areas_mean = float(np.trapezoid(filt(j0_runs.mean(0)), xj))
+    pb_mid = np.array([mids[s].mean() for s in idx])
+    pb_area = np.array([np.trapezoid(filt(j0_runs[s].mean(0)), xj) for s in idx])
+    lines["paper"] = Line(
+        xj, filt(j0_runs.mean(0)), float(mids.mean()), areas_mean, pb_mid, pb_area
+    )
+
+    cross_x = cross_v = None
+    if "cross" in routes:
+        probc, kg = _build_cross(refs, L, wbar, unit, j0, kj)
+        xg = kg * h
+        x_mid = 0.5 * (L + d)
+
+        def post_cross(th):
+            return _line_stats(xg, filt(th * scale_j), L, x_mid)
+
+        redc, lams["cross"], thc, secs["cross"] = _fit(probc, lam.get("cross"), solver, compress)
+        bm, ba = _boot_joint(redc, probc, lams["cross"], idx, post_cross)
+        cross_x, cross_v = xg, thc * scale_j
+        lines["cross"] = Line(xg, filt(cross_v), *post_cross(thc), bm, ba)
+
+    if "profile" in routes:
+        probp, _, Bj, (sj, sc, sg, spf) = _build_profile(refs, L, wbar, unit)
+
+        def post_prof(th):
+            return _line_stats(xj, filt(Bj @ th[sj] * scale_j), L, L / 2)
+
+        redp, lams["profile"], thp, secs["profile"] = _fit(
+            probp, lam.get("profile"), solver, compress
+        )
+        # Its normal matrix is large: per-run parts are not kept, so no bootstrap.
+        bm = ba = np.zeros(0)
+        if redp.A.shape[0] == n_runs:
+            bm, ba = _boot_joint(redp, probp, lams["profile"], idx, post_prof)
+        lines["profile"] = Line(xj, filt(Bj @ thp[sj] * scale_j), *post_prof(thp), bm, ba)
+
+    return InfluenceLine(
+        x=xj,
+        j0_runs=j0_runs,
+        j0=j0,
+        j0_bridge=j0_bridge,
+        compliance_m_per_N=comp,
+        lam=lams,
+        lines=lines,
+        spacing_m=d,
+        bridge_length_m=L,
+        n_runs=n_runs,
+        site_id=site_id,
+        solve_seconds=secs,
+        cross_x=cross_x,
+        cross=cross_v,
+    )

@@ -1,0 +1,98 @@
+"""Damage indicators (Eq 24): profile bias, track-compliance bias and their removal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_influence import synthetic_batch
+
+from railopt.damage import NoBaselineError, best_route, damage, eq24
+from railopt.errors import InputError, RailoptError
+from railopt.influence import mr_il
+
+L, EI = 15.0, 5e9
+
+
+def pair(loss, n_runs=6, **kw):
+    """MR-ILs of a healthy batch and of one with ``loss`` (fraction) of EI, same site."""
+    h = synthetic_batch(n_runs=n_runs, L=L, EI=EI, seed=1, **kw)
+    d = synthetic_batch(n_runs=n_runs, L=L, EI=EI * (1 - loss), seed=2, **kw)
+    return (mr_il(b, L, site_id="s", n_boot=40) for b in (h, d))
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.floats(1e-10, 1e-7), st.floats(0.0, 0.5))
+def test_eq24_is_the_loss_of_stiffness_for_a_scaled_line(j, loss):
+    assert eq24(j, j / (1 - loss)) == pytest.approx(100 * loss, abs=1e-9)
+
+
+def test_profile_bias_and_its_removal():
+    """A 1 mm RMS profile makes the paper's D wrong by many points; the profile-free
+    cross MR-IL gives the loss of EI within half a point."""
+    h, d = pair(0.10, profile_rms=1e-3)
+    res = damage(d, [h])
+    assert res.route == "cross"
+    assert abs(res.D1_percent - 10) < 0.5 and abs(res.D2_percent - 10) < 0.5
+    assert max(abs(res.D1_paper_percent - 10), abs(res.D2_paper_percent - 10)) > 5
+    assert res.D1_ci95[0] <= res.D1_percent <= res.D1_ci95[1]
+
+
+def test_paper_indicators_right_without_profile():
+    h, d = pair(0.05)
+    res = damage(d, [h])
+    assert res.D1_paper_percent == pytest.approx(5, abs=0.5)
+    assert res.D2_paper_percent == pytest.approx(5, abs=0.5)
+    assert res.by_route["bridge"][0] == pytest.approx(5, abs=0.5)
+
+
+def test_track_compliance_bias_and_its_removal():
+    """Compliance under the wheel (not scaled by EI) shrinks the paper's D by the share
+    it has of J⁰; the bridge part (compliance removed) and the cross route do not."""
+    c_t = 4.7e-9
+    h, d = pair(0.10, compliance=c_t)
+    res = damage(d, [h])
+    jm = L**3 / (48 * EI)
+    expected_paper = 100 * (1 - (jm + c_t) / (jm / 0.9 + c_t))
+    assert res.D1_paper_percent == pytest.approx(expected_paper, abs=0.7)
+    assert res.D1_paper_percent < 8.5
+    for route in ("bridge", "cross"):
+        d1, d2 = res.by_route[route]
+        assert d1 == pytest.approx(10, abs=1.0) and d2 == pytest.approx(10, abs=1.0)
+
+
+def test_healthy_against_itself_and_pooled_baselines():
+    h, d = pair(0.05, noise=2e-6)
+    res = damage(h, [h])
+    assert abs(res.D1_percent) < 1e-9 and abs(res.D2_percent) < 1e-9
+    res2 = damage(d, [h, h])
+    assert res2.D1_percent == pytest.approx(damage(d, [h]).D1_percent)
+    assert res2.n_baseline_runs == 2 * h.n_runs
+    lo, hi = res2.D2_ci95
+    assert lo < res2.D2_percent < hi and hi - lo > 0
+
+
+def test_no_baseline_is_a_clear_error():
+    (il,) = (mr_il(synthetic_batch(n_runs=2), L, site_id="culvert-A", n_boot=0),)
+    with pytest.raises(NoBaselineError) as exc:
+        damage(il, [])
+    msg = str(exc.value)
+    assert isinstance(exc.value, RailoptError) and exc.value.exit_status == 2
+    assert "culvert-A" in msg and "baseline" in msg and "\n" not in msg
+
+
+def test_baseline_of_another_site_or_span_is_refused():
+    a = mr_il(synthetic_batch(n_runs=2), L, site_id="A", n_boot=0)
+    b = mr_il(synthetic_batch(n_runs=2), L, site_id="B", n_boot=0)
+    with pytest.raises(InputError, match="site"):
+        damage(a, [b])
+    c = mr_il(synthetic_batch(n_runs=2, L=12.0), 12.0, site_id="A", n_boot=0)
+    with pytest.raises(InputError, match="span"):
+        damage(a, [c])
+
+
+def test_best_route_rule_uses_bridge_part_when_axles_span_most_of_the_bridge():
+    il = mr_il(synthetic_batch(n_runs=2, L=20.0, d=17.0, pre=40), 20.0, n_boot=0, routes=("raw",))
+    assert best_route(il) == "bridge"
+    assert np.isfinite(damage(il, [il]).D1_percent)
