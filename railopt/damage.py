@@ -10,6 +10,13 @@ flexural rigidity.
 the line of the chosen route (:data:`BEST_ROUTE_RULE`), where the profile and the track
 compliance are removed. Intervals are bootstrap 95 % percentile intervals over the runs
 of the batch and of its baselines (independent resamples, same λ).
+
+Speed adjustment (best estimates only): the faster a run, the more of the bridge's
+dynamic response its MR-IL holds (on the independent sample its area grows ~1 % per m/s),
+so batches whose speed distributions differ would differ without any damage. Each
+batch's statistic is moved to one reference speed, the mean over the runs of the batch
+and its baselines, along a relative slope fitted to the per-run statistics, pooled over
+the within-batch variation of all of them: ``s(v_ref) = s (1 + β (v_ref − v̄))``.
 """
 
 from __future__ import annotations
@@ -26,6 +33,10 @@ from .influence import InfluenceLine
 #: bogie's axle spacing leaves it at least half the span (L − d ≥ L/2), else the bridge
 #: part of the joint J⁰ (compliance removed; the profile is then not removed).
 BEST_ROUTE_RULE = "cross if L - d >= L/2 else bridge"
+
+
+#: Below this pooled within-batch SD of speed (m/s) no speed adjustment is made.
+MIN_SPEED_SD_MPS = 0.5
 
 
 class NoBaselineError(RailoptError):
@@ -57,6 +68,8 @@ class DamageIndicators:
     by_route : dict
         ``{route: (D1, D2)}`` for every route both lines have, %.
     n_runs, n_baseline_runs : int
+    speed_slope_per_mps : tuple of float
+        Relative slopes β (1/(m/s)) of the speed adjustment of D1 and D2 (0: none).
     """
 
     D1_percent: float
@@ -73,6 +86,7 @@ class DamageIndicators:
     by_route: dict = field(default_factory=dict)
     n_runs: int = 0
     n_baseline_runs: int = 0
+    speed_slope_per_mps: tuple[float, float] = (0.0, 0.0)
 
     def to_json(self) -> dict:
         """The fields of ``assessment.json`` (issue 6) plus the per-route values."""
@@ -103,34 +117,77 @@ def best_route(il: InfluenceLine) -> str:
     return "bridge"
 
 
-def _pooled(baselines: Sequence[InfluenceLine], route: str, what: str):
+def speed_slope(ils: Sequence[InfluenceLine], route: str, what: str) -> float:
+    """Relative change of a per-run statistic per m/s, pooled within batches (1/(m/s)).
+
+    0 when the runs' speeds barely vary (pooled SD below :data:`MIN_SPEED_SD_MPS`) or the
+    route has no per-run statistics.
+    """
+    num = den = 0.0
+    n = 0
+    for il in ils:
+        vals = getattr(il.lines[route], f"run_{what}")
+        v = il.speeds_mps
+        if len(vals) != len(v) or len(v) < 2:
+            return 0.0
+        dv = v - v.mean()
+        num += float(dv @ (vals / vals.mean() - 1.0))
+        den += float(dv @ dv)
+        n += len(v)
+    if n == 0 or den < n * MIN_SPEED_SD_MPS**2:
+        return 0.0
+    return num / den
+
+
+def _adjusted(il, route, what, beta, v_ref):
+    """A batch's statistic and its replicates moved to the reference speed."""
+    line = il.lines[route]
+    value = getattr(line, what)
+    boot = getattr(line, f"boot_{what}")
+    if beta == 0.0:
+        return value, boot
+    vb = il.boot_speed_mps[: len(boot)]
+    return (
+        value * (1 + beta * (v_ref - il.speeds_mps.mean())),
+        boot * (1 + beta * (v_ref - vb)),
+    )
+
+
+def _pooled(baselines: Sequence[InfluenceLine], route, what, beta=0.0, v_ref=0.0):
     """Run-weighted mean over the baselines of a statistic and of its replicates."""
     w = np.array([b.n_runs for b in baselines], float)
-    vals = np.array([getattr(b.lines[route], what) for b in baselines])
-    value = float(w @ vals / w.sum())
-    reps = [getattr(b.lines[route], f"boot_{what}") for b in baselines]
+    adj = [_adjusted(b, route, what, beta, v_ref) for b in baselines]
+    value = float(w @ np.array([a[0] for a in adj]) / w.sum())
+    reps = [a[1] for a in adj]
     nb = min(len(r) for r in reps)
     boot = (w @ np.array([r[:nb] for r in reps]) / w.sum()) if nb else np.zeros(0)
     return value, boot
 
 
-def _indicator(il, baselines, route, what):
-    """Eq 24 on one statistic with its bootstrap interval."""
-    h, hb = _pooled(baselines, route, what)
-    line = il.lines[route]
-    dval = float(eq24(h, getattr(line, what)))
-    db = getattr(line, f"boot_{what}")
+def _indicator(il, baselines, route, what, adjust=False):
+    """Eq 24 on one statistic with its bootstrap interval (and the slope used)."""
+    beta, v_ref = 0.0, 0.0
+    if adjust:
+        group = [il] + [b for b in baselines if b is not il]
+        beta = speed_slope(group, route, what)
+        v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
+    h, hb = _pooled(baselines, route, what, beta, v_ref)
+    dvalue, db = _adjusted(il, route, what, beta, v_ref)
+    dval = float(eq24(h, dvalue))
     nb = min(len(db), len(hb))
     if nb >= 10:
         reps = eq24(hb[:nb], db[:nb])
         ci = (float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5)))
     else:
         ci = (float("nan"), float("nan"))
-    return dval, ci
+    return dval, ci, beta
 
 
 def damage(
-    il: InfluenceLine, baseline_ils: Sequence[InfluenceLine], route: str = "auto"
+    il: InfluenceLine,
+    baseline_ils: Sequence[InfluenceLine],
+    route: str = "auto",
+    speed_adjust: bool = True,
 ) -> DamageIndicators:
     """Damage indicators D1, D2 (Eq 24) of a batch against healthy baselines.
 
@@ -142,6 +199,9 @@ def damage(
         MR-ILs of the healthy baseline batches of the same site (pooled by run count).
     route : str
         ``"auto"`` (:data:`BEST_ROUTE_RULE`), ``"cross"``, ``"bridge"`` or ``"profile"``.
+    speed_adjust : bool
+        Compare the best estimates at one reference speed (module doc); the paper's
+        indicators never are.
 
     Raises
     ------
@@ -166,16 +226,17 @@ def damage(
     route = best_route(il) if route == "auto" else route
     if route not in il.lines or any(route not in b.lines for b in baseline_ils):
         raise InputError(f"site {site}: the {route!r} MR-IL was not computed for every batch")
-    d1, c1 = _indicator(il, baseline_ils, route, "mid")
-    d2, c2 = _indicator(il, baseline_ils, route, "area")
-    p1, pc1 = _indicator(il, baseline_ils, "paper", "mid")
-    p2, pc2 = _indicator(il, baseline_ils, "paper", "area")
+    d1, c1, b1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
+    d2, c2, b2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
+    p1, pc1, _ = _indicator(il, baseline_ils, "paper", "mid")
+    p2, pc2, _ = _indicator(il, baseline_ils, "paper", "area")
     by_route = {}
     for r in il.lines:
         if all(r in b.lines for b in baseline_ils):
+            adj = speed_adjust and r != "paper"
             by_route[r] = (
-                float(eq24(_pooled(baseline_ils, r, "mid")[0], il.lines[r].mid)),
-                float(eq24(_pooled(baseline_ils, r, "area")[0], il.lines[r].area)),
+                _indicator(il, baseline_ils, r, "mid", adj)[0],
+                _indicator(il, baseline_ils, r, "area", adj)[0],
             )
     return DamageIndicators(
         D1_percent=d1,
@@ -192,4 +253,5 @@ def damage(
         by_route=by_route,
         n_runs=il.n_runs,
         n_baseline_runs=int(sum(b.n_runs for b in baseline_ils)),
+        speed_slope_per_mps=(b1, b2),
     )

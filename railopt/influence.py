@@ -427,6 +427,8 @@ class Line:
     mid : float  value at ``x_mid`` (m/N)
     area : float  area under the line, m²/N
     boot_mid, boot_area : ndarray (B,)  bootstrap replicates over runs
+    run_mid, run_area : ndarray (n_runs,)  the same statistics of each run's own fit
+        (same penalty per unit of data as the joint fit; empty where not computed)
     """
 
     x: np.ndarray
@@ -435,6 +437,8 @@ class Line:
     area: float
     boot_mid: np.ndarray
     boot_area: np.ndarray
+    run_mid: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    run_area: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -466,6 +470,12 @@ class InfluenceLine:
     site_id : str or None
     solve_seconds : dict
         Wall time of each route's joint cvxpy/Clarabel solve, s.
+    cross_x, cross : ndarray
+        The profile-free cross MR-IL g(x) = J¹(x, x − d) and its positions (m/N, m).
+    speeds_mps : ndarray (n_runs,)
+        Run speeds (for the speed adjustment of :func:`railopt.damage.damage`).
+    boot_speed_mps : ndarray (B,)
+        Mean speed of the runs of each bootstrap replicate.
     """
 
     x: np.ndarray
@@ -482,6 +492,8 @@ class InfluenceLine:
     solve_seconds: dict = field(default_factory=dict)
     cross_x: np.ndarray | None = None
     cross: np.ndarray | None = None
+    speeds_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    boot_speed_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def j0_mean(self) -> np.ndarray:
@@ -717,6 +729,20 @@ def _boot_joint(red: _Reduced, prob: _Problem, lam, idx, post):
     return np.array(mids), np.array(areas)
 
 
+def _per_run(red: _Reduced, prob: _Problem, lam, post):
+    """Statistics of each run's own fit, with λ / n_runs (the joint fit's penalty per
+    unit of data)."""
+    free = prob.free
+    P, Q = prob.P[np.ix_(free, free)], prob.Q[np.ix_(free, free)]
+    n = red.A.shape[0]
+    out = []
+    for i in range(n):
+        th = np.zeros(prob.p)
+        th[free] = _solve_normal(red.A[i][np.ix_(free, free)], red.b[i][free], P, Q, lam / n)
+        out.append(post(th))
+    return np.array(out).reshape(n, 2).T
+
+
 def _fit(prob: _Problem, lam=None, solver="clarabel", compress="normal", red=None):
     """Reduced normal equations, λ (GCV unless given) and the joint solution θ."""
     red = red if red is not None else _reduce(prob, per_run=prob.p <= 1000)
@@ -909,7 +935,9 @@ def mr_il(
     comp = float(th[nb] * scale_j)
     j0 = j0_bridge + comp
     bm, ba = _boot_joint(red, prob, lams["raw"], idx, post_raw)
-    lines["bridge"] = Line(xj, filt(j0_bridge), *post_raw(th), bm, ba)
+    lines["bridge"] = Line(
+        xj, filt(j0_bridge), *post_raw(th), bm, ba, *_per_run(red, prob, lams["raw"], post_raw)
+    )
 
     # Raw route per run (the paper's per-vehicle MR-ILs): J⁰ free on the bridge.
     probf, _, _ = _build_raw(refs, L, wbar, unit, split=False)
@@ -934,8 +962,16 @@ def mr_il(
     areas_mean = float(np.trapezoid(filt(j0_runs.mean(0)), xj))
     pb_mid = np.array([mids[s].mean() for s in idx])
     pb_area = np.array([np.trapezoid(filt(j0_runs[s].mean(0)), xj) for s in idx])
+    run_areas = np.array([np.trapezoid(filt(j), xj) for j in j0_runs])
     lines["paper"] = Line(
-        xj, filt(j0_runs.mean(0)), float(mids.mean()), areas_mean, pb_mid, pb_area
+        xj,
+        filt(j0_runs.mean(0)),
+        float(mids.mean()),
+        areas_mean,
+        pb_mid,
+        pb_area,
+        mids,
+        run_areas,
     )
 
     cross_x = cross_v = None
@@ -950,7 +986,8 @@ def mr_il(
         redc, lams["cross"], thc, secs["cross"] = _fit(probc, lam.get("cross"), solver, compress)
         bm, ba = _boot_joint(redc, probc, lams["cross"], idx, post_cross)
         cross_x, cross_v = xg, thc * scale_j
-        lines["cross"] = Line(xg, filt(cross_v), *post_cross(thc), bm, ba)
+        rm, ra = _per_run(redc, probc, lams["cross"], post_cross)
+        lines["cross"] = Line(xg, filt(cross_v), *post_cross(thc), bm, ba, rm, ra)
 
     if "profile" in routes:
         probp, _, Bj, (sj, sc, sg, spf) = _build_profile(refs, L, wbar, unit)
@@ -967,7 +1004,10 @@ def mr_il(
             bm, ba = _boot_joint(redp, probp, lams["profile"], idx, post_prof)
         lines["profile"] = Line(xj, filt(Bj @ thp[sj] * scale_j), *post_prof(thp), bm, ba)
 
+    speeds = np.array([r.speed_mps for r in refs])
     return InfluenceLine(
+        speeds_mps=speeds,
+        boot_speed_mps=np.array([speeds[s].mean() for s in idx]),
         x=xj,
         j0_runs=j0_runs,
         j0=j0,
