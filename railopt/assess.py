@@ -13,9 +13,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from .batch import Batch
-from .errors import RailoptError
+from .errors import RailoptError, SolverError
 from .profiles import BatchProfiles, profile_batch
-from .properties import Properties, default_properties
+from .properties import Properties
 from .track import TrackCondition, track_condition
 
 
@@ -81,12 +81,13 @@ def analyse_batch(
     from .influence import mr_il
 
     t0 = time.perf_counter()
-    calib = None
-    if model == "carriage":
-        calib = calibrate(batch, method=method, analysis=model, progress=progress is not None)
-        props = calib.properties
-    else:
-        props = default_properties(batch)
+    # The half-car keeps the site means for the body (Section 6.2); only its speeds are
+    # calibrated, by the same objective on the two axles of bogie 1.
+    calib = calibrate(batch, method=method, analysis=model, progress=progress is not None)
+    if not calib.converged:
+        raise SolverError(f"{path}: {method} calibration did not converge "
+                          f"(objective {calib.objective:.3g})")
+    props = calib.properties
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     tc = track_condition(profiles)
