@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from .batch import Batch
-from .errors import RailoptError, SolverError
+from .errors import RailoptError
 from .profiles import BatchProfiles, profile_batch
 from .properties import Properties
 from .track import TrackCondition, track_condition
@@ -61,6 +61,16 @@ class Assessment:
     def failed(self) -> list[BatchAssessment]:
         return [b for b in self.batches if b.error]
 
+    @property
+    def unconverged(self) -> list[BatchAssessment]:
+        return [
+            b
+            for b in self.batches
+            if b.analysis is not None
+            and b.analysis.calibration is not None
+            and not b.analysis.calibration.converged
+        ]
+
 
 def analyse_batch(
     path: str, batch: Batch, model: str = "carriage", method: str = "ipopt", progress=None
@@ -83,10 +93,9 @@ def analyse_batch(
     t0 = time.perf_counter()
     # The half-car keeps the site means for the body (Section 6.2); only its speeds are
     # calibrated, by the same objective on the two axles of bogie 1.
+    # A calibration that did not converge still gives its best estimate: the batch is
+    # assessed with it and marked (the CLI then exits with status 3).
     calib = calibrate(batch, method=method, analysis=model, progress=progress is not None)
-    if not calib.converged:
-        raise SolverError(f"{path}: {method} calibration did not converge "
-                          f"(objective {calib.objective:.3g})")
     props = calib.properties
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)

@@ -124,9 +124,15 @@ def cmd_assess(args) -> int:
                 f"D2 {d.D2_percent:.2f} % [{d.D2_ci95[0]:.2f}, {d.D2_ci95[1]:.2f}]"
             )
     print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
-    if any(b.error and "converge" in b.error for b in result.batches):
-        return 3
-    return 2 if result.failed else 0
+    for b in result.unconverged:
+        print(
+            f"railopt: warning: {b.path}: calibration did not converge (best estimate used, "
+            "marked in assessment.json)",
+            file=sys.stderr,
+        )
+    if result.failed:
+        return 2
+    return 3 if result.unconverged else 0
 
 
 def cmd_blind_test(args) -> int:
