@@ -168,7 +168,7 @@ def _indicator(il, baselines, route, what, adjust=False):
     """Eq 24 on one statistic with its bootstrap interval (and the slope used)."""
     beta, v_ref = 0.0, 0.0
     if adjust:
-        group = [il] + [b for b in baselines if b is not il]
+        group = list({id(g): g for g in [il, *baselines]}.values())  # each batch once
         beta = speed_slope(group, route, what)
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
     h, hb = _pooled(baselines, route, what, beta, v_ref)
