@@ -1,0 +1,266 @@
+"""The bridge of the paper's Figure 3 and the assembled track–bridge structure.
+
+The deck is a simply supported Euler–Bernoulli beam of finite elements from x = 0 to
+x = span. The track runs on over it: on the deck the sub-ballast springs rest on the
+deck (through the deck's shape functions) instead of the ground. Behind each abutment
+the backfill is a further layer of soil springs (with a participating soil mass) under
+the sub-ballast, over ``soil.length`` metres. Damage is a global loss of flexural
+rigidity with a random scatter (5 % standard deviation in the paper) between elements.
+
+Without a track (``track=None``) the structure is the bare beam of Section 5: the
+wheels run on the deck itself and on rigid ground before and after it.
+
+The static "fundamental moving-reference influence line" (MR-IL) of Section 5, J⁰(x),
+is the deflection at x under a unit load at x: :func:`static_mril` gives it for the rail
+(total, what the wheels feel) and for the deck alone (the bridge's own part).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+from .fe import GROUND, Assembler, BeamLine, remap
+from .track import TrackFields, TrackParams, add_track
+
+
+@dataclass(frozen=True)
+class SoilParams:
+    """Backfill behind each abutment, per sleeper: spring N/m, damper N s/m, mass kg."""
+
+    length: float = 3.0
+    k: float = 2 * 150e6
+    c: float = 2 * 40e3
+    mass: float = 2 * 400.0
+
+
+@dataclass(frozen=True)
+class BridgeParams:
+    """Deck of a simply supported bridge.
+
+    ``span`` m; ``EI`` healthy flexural rigidity N m²; ``mass`` kg/m (deck and
+    superstructure, the track's own masses excluded); ``damping_ratio`` of the deck's
+    Rayleigh damping at its first two modes; ``element`` target element length m.
+    """
+
+    span: float
+    EI: float
+    mass: float
+    damping_ratio: float = 0.02
+    element: float = 0.6
+    soil: SoilParams | None = field(default_factory=SoilParams)
+
+    @property
+    def n_elements(self) -> int:
+        return max(2, int(round(self.span / self.element)))
+
+    def first_frequency_hz(self) -> float:
+        """Closed-form first frequency of the uniform healthy deck, Hz."""
+        return np.pi / (2 * self.span**2) * np.sqrt(self.EI / self.mass)
+
+
+def deck_rigidity(
+    bridge: BridgeParams, damage_percent: float, scatter_sd: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Flexural rigidity of every deck element, N m².
+
+    ``EI (1 − d/100) (1 + sd ε_e)`` with one standard normal ``ε_e`` per element; the
+    healthy bridge (``damage_percent`` 0) has no scatter.
+    """
+    n = bridge.n_elements
+    if damage_percent == 0:
+        return np.full(n, bridge.EI)
+    eps = rng.standard_normal(n)
+    return bridge.EI * (1 - damage_percent / 100) * np.clip(1 + scatter_sd * eps, 0.2, None)
+
+
+@dataclass(frozen=True, eq=False)
+class Structure:
+    """An assembled track–bridge (or bare-beam) model.
+
+    Attributes
+    ----------
+    M, C, K : scipy.sparse.csr_matrix
+        Mass, damping and stiffness (SI), DOFs numbered along x.
+    contact : BeamLine
+        The beam the wheels run on (rail, or the bare deck); off it is rigid ground.
+    deck : BeamLine or None
+        The bridge deck, for its own deflection.
+    span : float
+        Bridge length, m (the bridge is x in [0, span]).
+    deck_EI : ndarray
+        Flexural rigidity of each deck element, N m².
+    """
+
+    M: sp.csr_matrix
+    C: sp.csr_matrix
+    K: sp.csr_matrix
+    contact: BeamLine
+    deck: BeamLine | None
+    span: float
+    deck_EI: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.K.shape[0]
+
+
+def _add_deck(asm: Assembler, bridge: BridgeParams, deck_EI: np.ndarray) -> BeamLine:
+    n_el = len(deck_EI)
+    le = bridge.span / n_el
+    x = le * np.arange(n_el + 1)
+    # Simply supported: no vertical displacement at the supports (no DOF there).
+    w = np.concatenate([[GROUND], asm.new_dofs(x[1:-1]), [GROUND]])
+    th = asm.new_dofs(x)
+    dofs = np.stack([w, th], axis=1)
+    w1 = np.pi**2 / bridge.span**2 * np.sqrt(bridge.EI / bridge.mass)
+    w2 = 4 * w1
+    z = bridge.damping_ratio
+    alpha, beta = 2 * z * w1 * w2 / (w1 + w2), 2 * z / (w1 + w2)
+    # Damping from the healthy deck: damage changes stiffness, not the energy dissipated.
+    el = np.concatenate([dofs[:-1], dofs[1:]], axis=1)
+    asm.add_beam(el, le, deck_EI, bridge.mass)
+    if z:
+        asm.add_beam_damping(el, np.full(n_el, le), bridge.EI, bridge.mass, alpha, beta)
+    return BeamLine(0.0, le, dofs)
+
+
+def build_structure(
+    bridge: BridgeParams | None,
+    deck_EI: np.ndarray | None,
+    track: TrackParams | None = None,
+    fields: TrackFields | None = None,
+) -> Structure:
+    """Assemble a track on a bridge, a plain track (``bridge=None``) or a bare beam.
+
+    Parameters
+    ----------
+    bridge : BridgeParams or None
+    deck_EI : ndarray or None
+        Element rigidities from :func:`deck_rigidity` (N m²).
+    track, fields : TrackParams and TrackFields, or None
+        The track and its stiffness field (sleeper positions set the model's extent).
+
+    Returns
+    -------
+    Structure
+    """
+    asm = Assembler()
+    deck = _add_deck(asm, bridge, np.asarray(deck_EI, float)) if bridge is not None else None
+    if track is None:
+        if deck is None:
+            raise ValueError("a structure needs a track or a bridge")
+        contact = deck
+    else:
+        soil_idx = {}
+        soil = bridge.soil if bridge is not None else None
+        if soil is not None and soil.length > 0:
+            xs = fields.x_sleepers
+            behind = ((xs < 0) & (xs >= -soil.length)) | (
+                (xs > bridge.span) & (xs <= bridge.span + soil.length)
+            )
+            xsoil = xs[behind]
+            sdofs = asm.new_dofs(xsoil)
+            asm.add_mass(sdofs, soil.mass)
+            one = np.ones((len(xsoil), 1))
+            asm.add_link(sdofs[:, None], one, np.full((len(xsoil), 1), GROUND), one, soil.k, soil.c)
+            soil_idx = dict(zip(np.round(xsoil, 9), sdofs, strict=True))
+
+        def support(x):
+            n = len(x)
+            idx = np.full((n, 4), GROUND)
+            w = np.zeros((n, 4))
+            if deck is not None:
+                on = (x >= 0) & (x <= bridge.span)
+                i, N, _, _ = deck.shape(x[on])
+                idx[on], w[on] = i, N
+            for k, xk in enumerate(np.round(x, 9)):
+                if xk in soil_idx:
+                    idx[k, 0], w[k, 0] = soil_idx[xk], 1.0
+            return idx, w
+
+        contact = add_track(asm, track, fields, support).rail
+    M, C, K, perm = asm.finish()
+
+    def moved(line: BeamLine | None) -> BeamLine | None:
+        if line is None:
+            return None
+        return BeamLine(line.x0, line.le, remap(line.dofs, perm))
+
+    return Structure(
+        M=M,
+        C=C,
+        K=K,
+        contact=moved(contact),
+        deck=moved(deck),
+        span=bridge.span if bridge is not None else 0.0,
+        deck_EI=np.asarray(deck_EI, float) if deck_EI is not None else np.zeros(0),
+    )
+
+
+def _load_vectors(line: BeamLine, x, n: int) -> np.ndarray:
+    """Dense (n, len(x)) consistent nodal loads of unit point loads at ``x`` on ``line``."""
+    idx, N, _, _ = line.shape(x)
+    F = np.zeros((n + 1, len(x)))
+    cols = np.repeat(np.arange(len(x))[:, None], 4, axis=1)
+    np.add.at(F, (np.where(idx == GROUND, n, idx), cols), N)
+    return F[:n]
+
+
+def _point_values(line: BeamLine, x, Q: np.ndarray) -> np.ndarray:
+    """Displacement at points ``x`` of ``line`` for each column ``Q[:, k]`` (k = point)."""
+    idx, N, _, _ = line.shape(x)
+    Qx = np.vstack([Q, np.zeros((1, Q.shape[1]))])
+    safe = np.where(idx == GROUND, Q.shape[0], idx)
+    return np.sum(N * Qx[safe, np.arange(len(x))[:, None]], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class StaticMrIl:
+    """Static fundamental MR-IL over the bridge: deflection at x under a unit load at x.
+
+    ``x`` positions (m, 0 at the bridge start); ``total`` rail (or bare deck) deflection
+    and ``deck`` the deck's own deflection under the point, m/N.
+    """
+
+    x: np.ndarray
+    total: np.ndarray
+    deck: np.ndarray
+
+    def mid(self, which: str = "total") -> float:
+        y = getattr(self, which)
+        return float(np.interp(0.5 * (self.x[0] + self.x[-1]), self.x, y))
+
+    def area(self, which: str = "total") -> float:
+        y = getattr(self, which)
+        return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(self.x)))
+
+
+def static_mril(structure: Structure, n_points: int = 201) -> StaticMrIl:
+    """Static fundamental MR-IL of a structure over its bridge (unit-load analysis)."""
+    x = np.linspace(0.0, structure.span, n_points)
+    lu = splu(sp.csc_matrix(structure.K))
+    F = _load_vectors(structure.contact, x, structure.n)
+    Q = lu.solve(F)
+    total = _point_values(structure.contact, x, Q)
+    deck = _point_values(structure.deck, x, Q) if structure.deck is not None else total
+    return StaticMrIl(x, total, deck)
+
+
+def static_deflection(structure: Structure, line: BeamLine, x_load, P, x_out) -> np.ndarray:
+    """Static deflection (m) at ``x_out`` on ``line`` under loads ``P`` (N) at ``x_load``."""
+    lu = splu(sp.csc_matrix(structure.K))
+    F = _load_vectors(line, np.atleast_1d(x_load), structure.n) @ np.atleast_1d(P)
+    q = lu.solve(F)
+    return _point_values(line, np.atleast_1d(x_out), np.repeat(q[:, None], np.size(x_out), 1))
+
+
+def eigenfrequencies(structure: Structure, k: int = 3) -> np.ndarray:
+    """Lowest ``k`` undamped natural frequencies of the structure, Hz."""
+    from scipy.linalg import eigh
+
+    lam = eigh(structure.K.toarray(), structure.M.toarray(), eigvals_only=True)
+    return np.sqrt(np.clip(lam[:k], 0, None)) / (2 * np.pi)

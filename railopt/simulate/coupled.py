@@ -1,0 +1,341 @@
+"""Vehicle–track–bridge interaction solved by Newmark-β (average acceleration).
+
+Subsystems (all vertical displacements positive downward, absolute, gravity included):
+
+- structure ``M_T q̈ + C_T q̇ + K_T q = Σ_j N_j(x_j) P_j`` (``bridge.Structure``);
+- vehicle ``y = (u, z)``: the sprung DOFs ``u`` of :mod:`railopt.vehicles` and one
+  wheelset displacement ``z_j`` per axle, ``M_V ÿ + C_V ẏ + K_V y = W − E P`` with the
+  primary suspension between each wheelset and its bogie and ``W`` the weights;
+- contact: the wheels stay on the rail, ``z_j = N_j(x_j)ᵀ q + r(x_j)`` with ``N_j`` the
+  Hermite shape vector of the rail at the contact point and ``r`` the unloaded profile.
+  ``P_j`` is the wheel–rail contact force (positive pressing the rail down).
+
+Each Newmark step solves the constant, pre-factorised effective structure matrix
+``K̂_T = K_T + a0 M_T + a1 C_T`` once, and the contact forces from a small Schur
+complement ``(N K̂_T⁻¹ Nᵀ + E K̂_V⁻¹ Eᵀ) P = …`` (one row per axle): only the contact
+shape vectors change, and the columns of ``K̂_T⁻¹`` at the rail DOFs are computed once.
+
+A run starts in static equilibrium (vehicle and structure under the vehicle's weight)
+with the vehicle already at speed: sprung DOFs and structure at rest, wheel velocities
+and all initial accelerations consistent with the contact constraint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg.lapack import dgesv, dpbtrs
+from scipy.sparse.linalg import splu
+
+from ..newmark import Newmark
+from ..vehicles import G, LinearVehicle
+from .bridge import Structure
+from .fe import GROUND, BandedSPD
+from .irregularity import Profile
+
+
+class StructureSolver:
+    """A structure with its effective matrix factorised for one time step.
+
+    Parameters
+    ----------
+    structure : Structure
+    dt : float
+        Integration time step, s.
+    """
+
+    def __init__(self, structure: Structure, dt: float) -> None:
+        self.structure = structure
+        self.dt = dt
+        self.a = Newmark(dt).a
+        a0, a1 = self.a[0], self.a[1]
+        n = structure.n
+        self.n = n
+        Kh = (structure.K + a0 * structure.M + a1 * structure.C).tocsr()
+        self.factor = BandedSPD(Kh)
+        dofs = structure.contact.dofs
+        cdofs = np.unique(dofs[dofs != GROUND])
+        self.colmap = np.full(n + 1, len(cdofs))
+        self.colmap[cdofs] = np.arange(len(cdofs))
+        # Rows of K̂⁻¹ at the contact DOFs (symmetric), plus a zero row / column that the
+        # grounded "dummy" index n points to.
+        E = np.zeros((n, len(cdofs)))
+        E[cdofs, np.arange(len(cdofs))] = 1.0
+        ZT = np.zeros((len(cdofs) + 1, n + 1))
+        ZT[: len(cdofs), :n] = self.factor.solve(E).T
+        self.ZT = ZT
+        M, C, K = _padded(structure.M), _padded(structure.C), _padded(structure.K)
+        a2 = self.a[2]
+        # Trapezoidal history operator (average acceleration, a3 = a4 = 1, a5 = 0).
+        self.H = sp.hstack([a0 * M + a1 * C - K, a2 * M]).tocsr()
+        self._static = None
+        self._mass = None
+
+    @property
+    def static_lu(self):
+        if self._static is None:
+            self._static = splu(sp.csc_matrix(self.structure.K))
+        return self._static
+
+    @property
+    def mass_lu(self):
+        if self._mass is None:
+            self._mass = splu(sp.csc_matrix(self.structure.M))
+        return self._mass
+
+
+def _padded(A):
+    """``A`` with one more zero row and column (for the dummy ground index)."""
+    A = sp.csr_matrix(A, copy=True)
+    A.resize((A.shape[0] + 1, A.shape[1] + 1))
+    return A
+
+
+@dataclass(frozen=True, eq=False)
+class RunRecord:
+    """Output of one crossing, sampled at the output rate.
+
+    Attributes
+    ----------
+    time_s : ndarray (N,)
+    signals : dict of str to ndarray (N,)
+        ``bogieB_acc`` (m/s², gravity removed) and ``bogieB_pitch_rate`` (rad/s).
+    wheel_m : ndarray (N, n_axles)
+        True wheel displacements (m, positive down, static deflection and profile
+        included): the apparent profile under each axle.
+    wheel_rate : ndarray (N, n_axles)
+        Their time derivatives, m/s.
+    contact_N : ndarray (N, n_axles)
+        Wheel–rail contact forces, N.
+    """
+
+    time_s: np.ndarray
+    signals: dict
+    wheel_m: np.ndarray
+    wheel_rate: np.ndarray
+    contact_N: np.ndarray
+
+
+def _gather(q, idx, w):
+    """Σ_k w[j, k] q[idx[j, k]] per axle j."""
+    return np.sum(w * q[idx], axis=-1)
+
+
+def static_state(solver: StructureSolver, vehicle: LinearVehicle, x_axles, profile: Profile):
+    """Static equilibrium of the vehicle standing with its axles at ``x_axles`` (m).
+
+    Returns
+    -------
+    q : ndarray (n,)
+        Structure displacements, m.
+    u : ndarray (n_s,)
+        Sprung DOFs (absolute, under gravity).
+    z : ndarray (n_axles,)
+        Wheel displacements, m.
+    P : ndarray (n_axles,)
+        Contact forces, N.
+    """
+    st = solver.structure
+    n, na = st.n, vehicle.n_axles
+    idx, w, _, _ = st.contact.shape(np.asarray(x_axles, float))
+    F = np.zeros((n + 1, na))
+    np.add.at(F, (np.where(idx == GROUND, n, idx), np.arange(na)[:, None]), w)
+    Gs = np.vstack([solver.static_lu.solve(F[:n]), np.zeros((1, na))])
+    safe = np.where(idx == GROUND, n, idx)
+    As = np.einsum("jk,jki->ji", w, Gs[safe])
+    kp, S = vehicle.k_p, vehicle.S
+    Kinv = np.linalg.inv(vehicle.K)
+    Kred = kp * np.eye(na) - kp**2 * S.T @ Kinv @ S
+    Pst = vehicle.axle_loads()
+    r0 = profile(np.asarray(x_axles, float))
+    wdef = np.linalg.solve(np.eye(na) + As @ Kred, As @ (Pst - Kred @ r0))
+    z = wdef + r0
+    P = Pst - Kred @ z
+    q = Gs @ P
+    u = Kinv @ (kp * S @ z + vehicle.gravity)
+    return q[:n], u, z, P
+
+
+def simulate_run(
+    solver: StructureSolver,
+    vehicle: LinearVehicle,
+    profile: Profile,
+    speed: float,
+    x1_start: float,
+    n_out: int,
+    substeps: int = 1,
+) -> RunRecord:
+    """One crossing at constant speed.
+
+    Parameters
+    ----------
+    solver : StructureSolver
+        Factorised structure; its time step is the integration step.
+    vehicle : LinearVehicle
+        The vehicle with its actual properties.
+    profile : Profile
+        Unloaded profile r(x), m, positive down.
+    speed : float
+        m/s.
+    x1_start : float
+        Position of axle 1 at t = 0, m.
+    n_out : int
+        Number of output samples; the output step is ``substeps × solver.dt``.
+    substeps : int
+        Integration steps per output sample.
+
+    Returns
+    -------
+    RunRecord
+    """
+    st = solver.structure
+    n, ns, na = st.n, vehicle.M.shape[0], vehicle.n_axles
+    dt = solver.dt
+    a0, a1, a2, a3, a4, a5, a6, a7 = solver.a
+    n_steps = (n_out - 1) * substeps
+    t = dt * np.arange(n_steps + 1)
+    X = x1_start + speed * t[:, None] - vehicle.axle_offsets_m[None, :]
+    IDX, W, dW, d2W = st.contact.shape(X)
+    IDX = np.where(IDX == GROUND, n, IDX)
+    CIDX = solver.colmap[IDX]
+    R = profile(X)
+
+    Rp = profile(X, 1)
+    Rpp = profile(X, 2)
+    NS = np.stack([W, dW, d2W], axis=1)  # (steps, 3, na, 4)
+    m_w, k_p, c_p, v = vehicle.m_w, vehicle.k_p, vehicle.c_p, float(speed)
+    S, Ms, Cs = vehicle.S, vehicle.M, vehicle.C
+    kappa = k_p + a1 * c_p
+    Ks_inv = np.linalg.inv(vehicle.K + a0 * Ms + a1 * Cs)
+    Qs = Ks_inv @ S
+    StQs = kappa * S.T @ Qs
+    # Sprung state sv = (u, u̇, ü): ha = Ta sv, hv = Tv sv (Newmark history terms).
+    I = np.eye(ns)
+    Ta = np.hstack([a0 * I, a2 * I, a3 * I])
+    Tv = np.hstack([a1 * I, a4 * I, a5 * I])
+    Tu = Ks_inv @ (Ms @ Ta + Cs @ Tv)
+    KW = Ks_inv @ vehicle.gravity
+    cStTv = c_p * S.T @ Tv
+    E1 = np.vstack([I, a1 * I, a0 * I])
+    E2 = np.vstack([np.zeros((ns, 3 * ns)), Tv, Ta])
+    # B·q and D·q of the wheel equation as combinations of N·q, N'·q, N''·q.
+    cB = np.array([m_w * a0 + kappa, 2 * m_w * v * a1 + c_p * v, m_w * v**2])
+    cD = np.array([kappa, c_p * v, 0.0])
+    eye = np.eye(na)
+    McH = np.hstack([cB[c] * eye - cD[c] * StQs for c in range(3)])
+    CDH = np.hstack([cD[c] * eye for c in range(3)])
+
+    def local_terms(xi):
+        """Right-hand side of the contact equations, us and bD: affine in ``xi``.
+
+        ``xi`` = (sv, r, r', r'', NL) with NL[c, j, m] = (N, N', N'')_c · (q, q̇, q̈,
+        qs)_m at wheel j, the predicted structure response ``qs`` without the new
+        contact forces.
+        """
+        sv_, r, rp, rpp = xi[: 3 * ns], *xi[3 * ns : 3 * ns + 3 * na].reshape(3, na)
+        NL = xi[3 * ns + 3 * na :].reshape(3, na, 4)
+        hv0 = a1 * NL[0, :, 0] + a4 * NL[0, :, 1] + a5 * NL[0, :, 2]
+        hv1 = a1 * NL[1, :, 0] + a4 * NL[1, :, 1] + a5 * NL[1, :, 2]
+        ha0 = a0 * NL[0, :, 0] + a2 * NL[0, :, 1] + a3 * NL[0, :, 2]
+        # Wheel kinematics at the new step, linear in the new q (local DOFs):
+        # z = N·q + r, ż = (a1 N + v N')·q + cz1, z̈ = (a0 N + 2 v a1 N' + v² N'')·q + cz2.
+        cz1 = v * rp - hv0
+        cz2 = v**2 * rpp - ha0 - 2 * v * hv1
+        # Wheel equation P = m_w g − m_w z̈ − k_p (z − Sᵀu) − c_p (ż − Sᵀu̇) = p0 − B·q + κ Sᵀu.
+        p0 = m_w * G - m_w * cz2 - k_p * r - c_p * cz1 - cStTv @ sv_
+        us = Tu @ sv_ + KW + Qs @ (k_p * r + c_p * cz1)
+        bB = cB @ NL[:, :, 3]
+        bD = cD @ NL[:, :, 3]
+        return np.concatenate([p0 - bB + kappa * (S.T @ us) + StQs @ bD, us, bD])
+
+    n_xi = 3 * ns + 3 * na + 12 * na
+    t_const = local_terms(np.zeros(n_xi))
+    T_loc = np.column_stack([local_terms(e) - t_const for e in np.eye(n_xi)])
+    RR = np.concatenate([R, Rp, Rpp], axis=1)  # (steps, 3 na)
+
+    # Initial state: static equilibrium, at speed.
+    q0, u0, z0, P0 = static_state(solver, vehicle, X[0], profile)
+    q = np.append(q0, 0.0)
+    zd0 = v * (_gather(q, IDX[0], dW[0]) + Rp[0])
+    udd0 = np.linalg.solve(Ms, c_p * S @ zd0)
+    c = v**2 * (_gather(q, IDX[0], d2W[0]) + Rpp[0])
+    F = np.zeros((n + 1, na))
+    np.add.at(F, (IDX[0], np.arange(na)[:, None]), W[0])
+    Hm = np.vstack([solver.mass_lu.solve(F[:n]), np.zeros((1, na))])
+    H0 = np.einsum("jk,jki->ji", W[0], Hm[IDX[0]])
+    dP = np.linalg.solve(m_w * H0 + np.eye(na), -c_p * zd0 - m_w * c)
+    qdd = Hm @ dP
+    sv = np.concatenate([u0, np.zeros(ns), udd0])
+
+    acc = np.array(vehicle.acc_dofs)
+    rate = ns + np.array(vehicle.rate_dofs)
+    accs = 2 * ns + acc
+    out_acc = np.empty((n_out, len(acc)))
+    out_rate = np.empty((n_out, len(rate)))
+    out_z = np.empty((n_out, na))
+    out_zd = np.empty((n_out, na))
+    out_P = np.empty((n_out, na))
+    out_acc[0], out_rate[0], out_z[0], out_zd[0], out_P[0] = (
+        sv[accs],
+        sv[rate],
+        z0,
+        zd0,
+        P0 + dP,
+    )
+
+    # The structure's history in trapezoidal form (equivalent to average-acceleration
+    # Newmark when every step is in equilibrium): K̂ q' = H (q, q̇) + f + f', with f the
+    # contact loads of the previous step. One sparse product and one banded solve.
+    H, ZT, cb = solver.H, solver.ZT, solver.factor.cb
+    n1 = n + 1
+    Y = np.zeros((4, n1))  # q, q̇, q̈ and the prediction qs
+    Y[0], Y[2] = q, qdd
+    Xs = Y[:2].reshape(-1)
+    dq = np.empty(n1)
+    tmp = np.empty(n1)
+    rows = np.ascontiguousarray(ZT[CIDX[0].ravel()])
+    Zs = rows[:, IDX[0].ravel()].reshape(na, 4, na, 4)
+    changed = np.any(CIDX[1:] != CIDX[:-1], axis=2)  # (steps, na)
+    any_changed = np.any(changed, axis=1)
+    f_prev = (W[0] * (P0 + dP)[:, None]).ravel()
+    for k in range(1, n_steps + 1):
+        idx, Nst = IDX[k], NS[k]
+        N = Nst[0]
+        x, info = dpbtrs(cb, (H @ Xs)[:n])
+        Y[3, :n] = x
+        Y[3] += f_prev @ rows
+        if any_changed[k - 1]:
+            for j in np.flatnonzero(changed[k - 1]):
+                rows[4 * j : 4 * j + 4] = ZT[CIDX[k, j]]
+            Zs = rows[:, idx.ravel()].reshape(na, 4, na, 4)
+        NL = np.einsum("cjk,mjk->cjm", Nst, Y[:, idx])
+        o = T_loc @ np.concatenate((sv, RR[k], NL.ravel())) + t_const
+        A = np.einsum("cik,ikjl,jl->cij", Nst, Zs, N, optimize=False).reshape(3 * na, na)
+        _, _, P, info = dgesv(eye + McH @ A, o[:na])
+        f_prev = (N * P[:, None]).ravel()
+        # New state: q' = qs + K̂⁻¹ N P, then Newmark acceleration and velocity.
+        np.subtract(Y[3], Y[0], out=dq)
+        dq += f_prev @ rows
+        np.multiply(Y[1], -a2, out=tmp)
+        tmp -= Y[2]
+        np.multiply(dq, a0, out=Y[2])
+        Y[2] += tmp
+        Y[0] += dq
+        np.multiply(dq, a1, out=tmp)
+        Y[1] *= -1.0
+        Y[1] += tmp
+        u_new = o[na : na + ns] + Qs @ (o[na + ns :] + (CDH @ A) @ P)
+        sv = E1 @ u_new - E2 @ sv
+        if k % substeps == 0:
+            i = k // substeps
+            out_acc[i], out_rate[i], out_P[i] = sv[accs], sv[rate], P
+            yl = Y[:2, idx]
+            out_z[i] = np.sum(N * yl[0], 1) + R[k]
+            out_zd[i] = np.sum(N * yl[1] + v * Nst[1] * yl[0], 1) + v * Rp[k]
+    signals = {}
+    for b in range(len(acc)):
+        signals[f"bogie{b + 1}_acc"] = out_acc[:, b]
+        signals[f"bogie{b + 1}_pitch_rate"] = out_rate[:, b]
+    return RunRecord(t[::substeps][:n_out], signals, out_z, out_zd, out_P)

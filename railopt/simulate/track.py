@@ -1,0 +1,153 @@
+"""Ballasted track of the paper's Figure 2: a rail on discrete three-layer supports.
+
+Both rails are lumped into one Euler–Bernoulli beam. At every sleeper the rail rests on
+a pad (spring and damper) on the sleeper mass, which rests on the ballast (spring and
+damper) on a ballast mass, which rests on the sub-ballast (spring and damper) on the
+ground — or on the bridge deck, or on the soil behind an abutment (``bridge.py``).
+
+Default values are those of the three-layer model of Zhai, Wang & Lin (2004),
+"Modelling and experiment of railway ballast vibrations", J. Sound Vib. 270, 673–683,
+for one rail, doubled for the two rails (rail EI 6.4 MN m² and 60 kg/m per rail, pad
+~80 MN/m per rail seat), as also used by Cantero et al. (2016), "Train–track–bridge
+modelling and review of parameters", Struct. Infrastruct. Eng. 12(9), 1051–1064.
+
+Ballast and sub-ballast stiffness vary along the track as a Gaussian process (smooth,
+small changes; squared-exponential covariance), one realisation per track profile.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .fe import GROUND, Assembler, BeamLine
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Track properties for both rails together (SI units, per sleeper where relevant).
+
+    ``rail_EI`` N m², ``rail_mass`` kg/m, ``sleeper_spacing`` m, ``elements_per_bay``
+    rail elements between two sleepers; pad, ballast and sub-ballast springs N/m and
+    dampers N s/m per sleeper; ``sleeper_mass`` and ``ballast_mass`` kg per sleeper;
+    ``gp_sd`` relative standard deviation and ``gp_length`` correlation length (m) of the
+    Gaussian-process variation of ballast and sub-ballast stiffness.
+    """
+
+    rail_EI: float = 2 * 6.4e6
+    rail_mass: float = 2 * 60.0
+    sleeper_spacing: float = 0.6
+    elements_per_bay: int = 2
+    pad_k: float = 2 * 80e6
+    pad_c: float = 2 * 30e3
+    sleeper_mass: float = 2 * 150.0
+    ballast_k: float = 2 * 120e6
+    ballast_c: float = 2 * 58.8e3
+    ballast_mass: float = 2 * 500.0
+    subballast_k: float = 2 * 65e6
+    subballast_c: float = 2 * 31.2e3
+    gp_sd: float = 0.05
+    gp_length: float = 10.0
+
+
+def sleeper_positions(x_min: float, x_max: float, spacing: float, offset: float = 0.0):
+    """Sleeper positions ``offset + k spacing`` (m) within [x_min, x_max].
+
+    With the default offset a sleeper stands over the bridge start (x = 0), so that on a
+    span that is a whole number of spacings the sleepers sit over deck nodes (a narrower
+    band in the structure's matrices).
+    """
+    k0 = int(np.ceil((x_min - offset) / spacing - 1e-9))
+    k1 = int(np.floor((x_max - offset) / spacing + 1e-9))
+    return offset + np.arange(k0, k1 + 1) * spacing
+
+
+def gaussian_process(x, sd: float, length: float, rng: np.random.Generator) -> np.ndarray:
+    """A zero-mean Gaussian process at positions ``x`` (m), squared-exponential covariance.
+
+    Sampled through the eigen-decomposition of the covariance matrix (robust where a
+    Cholesky factor of the smooth kernel is numerically singular).
+    """
+    x = np.asarray(x, dtype=float)
+    if sd == 0 or len(x) == 0:
+        return np.zeros_like(x)
+    cov = np.exp(-0.5 * ((x[:, None] - x[None, :]) / length) ** 2)
+    lam, vec = np.linalg.eigh(cov)
+    lam = np.clip(lam, 0.0, None)
+    return sd * (vec @ (np.sqrt(lam) * rng.standard_normal(len(x))))
+
+
+@dataclass(frozen=True, eq=False)
+class TrackFields:
+    """Stiffness of the ballast and sub-ballast at each sleeper (N/m)."""
+
+    x_sleepers: np.ndarray
+    ballast_k: np.ndarray
+    subballast_k: np.ndarray
+
+
+def track_fields(
+    track: TrackParams, x_min, x_max, rng: np.random.Generator, offset: float = 0.0
+) -> TrackFields:
+    """Draw the Gaussian-process stiffness of one track realisation over [x_min, x_max]."""
+    xs = sleeper_positions(x_min, x_max, track.sleeper_spacing, offset)
+    # Keep every stiffness positive even for a large sd (a multiplicative floor at 20 %).
+    fb = np.clip(1 + gaussian_process(xs, track.gp_sd, track.gp_length, rng), 0.2, None)
+    fs = np.clip(1 + gaussian_process(xs, track.gp_sd, track.gp_length, rng), 0.2, None)
+    return TrackFields(xs, track.ballast_k * fb, track.subballast_k * fs)
+
+
+@dataclass(frozen=True, eq=False)
+class TrackDofs:
+    """Where the track's DOFs are (pre-permutation indices)."""
+
+    rail: BeamLine
+    sleeper: np.ndarray
+    ballast: np.ndarray
+
+
+def add_track(asm: Assembler, track: TrackParams, fields: TrackFields, support) -> TrackDofs:
+    """Add the rail and its supports to an assembler.
+
+    Parameters
+    ----------
+    asm : Assembler
+    track : TrackParams
+    fields : TrackFields
+        Sleeper positions and their ballast / sub-ballast stiffness.
+    support : callable
+        ``support(x_sleepers) -> (idx (n, p), w (n, p))``: the point each ballast mass's
+        sub-ballast spring rests on (ground where ``idx`` is ``GROUND``).
+
+    Returns
+    -------
+    TrackDofs
+    """
+    xs = fields.x_sleepers
+    s = track.sleeper_spacing
+    nsub = int(track.elements_per_bay)
+    le = s / nsub
+    n_nodes = (len(xs) - 1) * nsub + 1
+    x_nodes = xs[0] + le * np.arange(n_nodes)
+    w = asm.new_dofs(x_nodes)
+    th = asm.new_dofs(x_nodes)
+    dofs = np.stack([w, th], axis=1)
+    asm.add_beam(np.concatenate([dofs[:-1], dofs[1:]], axis=1), le, track.rail_EI, track.rail_mass)
+    sleeper = asm.new_dofs(xs)
+    ballast = asm.new_dofs(xs)
+    asm.add_mass(sleeper, track.sleeper_mass)
+    asm.add_mass(ballast, track.ballast_mass)
+    one = np.ones((len(xs), 1))
+    rail_at_sleeper = w[::nsub][:, None]
+    asm.add_link(rail_at_sleeper, one, sleeper[:, None], one, track.pad_k, track.pad_c)
+    asm.add_link(sleeper[:, None], one, ballast[:, None], one, fields.ballast_k, track.ballast_c)
+    sup_idx, sup_w = support(xs)
+    asm.add_link(ballast[:, None], one, sup_idx, sup_w, fields.subballast_k, track.subballast_c)
+    return TrackDofs(BeamLine(float(x_nodes[0]), le, dofs), sleeper, ballast)
+
+
+def ground_support(x):
+    """Sub-ballast on rigid ground everywhere."""
+    n = len(x)
+    return np.full((n, 1), GROUND), np.zeros((n, 1))
