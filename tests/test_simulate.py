@@ -252,3 +252,14 @@ def test_profile_band_limits():
     outside = (f > 1 / 1.9) | ((f < 1 / 21) & (f > 0))
     assert power[outside].sum() < 1e-20 * power.sum() + 1e-30
     assert Profile.flat()(np.array([3.0, 7.0])).tolist() == [0.0, 0.0]
+
+
+def test_gaussian_process_covariance():
+    from railopt.simulate.track import gaussian_process
+
+    x = np.arange(300) * 0.6
+    g = np.array([gaussian_process(x, 0.05, 6.0, np.random.default_rng(i)) for i in range(1500)])
+    assert g.std() == pytest.approx(0.05, rel=0.05)
+    lag = 10  # 6 m: one correlation length
+    rho = np.mean([np.corrcoef(g[:, i], g[:, i + lag])[0, 1] for i in (50, 150, 250)])
+    assert rho == pytest.approx(np.exp(-0.5), abs=0.05)

@@ -64,18 +64,28 @@ def sleeper_positions(x_min: float, x_max: float, spacing: float, offset: float 
 
 
 def gaussian_process(x, sd: float, length: float, rng: np.random.Generator) -> np.ndarray:
-    """A zero-mean Gaussian process at positions ``x`` (m), squared-exponential covariance.
+    """A zero-mean stationary Gaussian process at evenly spaced positions ``x`` (m).
 
-    Sampled through the eigen-decomposition of the covariance matrix (robust where a
-    Cholesky factor of the smooth kernel is numerically singular).
+    Squared-exponential covariance ``sd² exp(−Δx² / (2 length²))``, sampled by filtering
+    white noise with the square root of its spectrum on a periodic grid padded by five
+    correlation lengths at each end (so that the wrap-around is negligible).
     """
     x = np.asarray(x, dtype=float)
     if sd == 0 or len(x) == 0:
         return np.zeros_like(x)
-    cov = np.exp(-0.5 * ((x[:, None] - x[None, :]) / length) ** 2)
-    lam, vec = np.linalg.eigh(cov)
-    lam = np.clip(lam, 0.0, None)
-    return sd * (vec @ (np.sqrt(lam) * rng.standard_normal(len(x))))
+    if len(x) == 1:
+        return sd * rng.standard_normal(1)
+    dx = x[1] - x[0]
+    pad = int(np.ceil(5 * length / dx))
+    m = len(x) + 2 * pad
+    k = 2 * np.pi * np.fft.rfftfreq(m, dx)
+    # Spectrum of the kernel (per unit of k) on the grid: the sum of its samples is 1.
+    S = np.exp(-0.5 * (k * length) ** 2)
+    S = np.concatenate([S, S[1 : (m + 1) // 2][::-1]])
+    S *= m / S.sum()
+    white = rng.standard_normal(m)
+    g = np.fft.ifft(np.fft.fft(white) * np.sqrt(S)).real
+    return sd * g[pad : pad + len(x)]
 
 
 @dataclass(frozen=True, eq=False)
