@@ -263,3 +263,21 @@ def test_gaussian_process_covariance():
     lag = 10  # 6 m: one correlation length
     rho = np.mean([np.corrcoef(g[:, i], g[:, i + lag])[0, 1] for i in (50, 150, 250)])
     assert rho == pytest.approx(np.exp(-0.5), abs=0.05)
+
+
+def test_window_of_track_around_the_vehicle_is_exact_enough():
+    """Holding the track more than 10 m from the vehicle changes nothing that matters."""
+    veh = parameter_sets()["table4"].system()
+    L = float(veh.axle_offsets_m[-1])
+    x0, speed, seconds = -70.0, 35.0, 3.0
+    _, s = track_bridge(x_min=x0 - L - 10, x_max=x0 + speed * seconds + 10, seed=6)
+    prof = synthesize(x0 - L - 15, x0 + speed * seconds + 15, np.random.default_rng(7))
+    n_out = int(seconds * 1000) + 1
+    windowed = StructureSolver(s, 5e-4)
+    whole = StructureSolver(s, 5e-4, pad=1e4)
+    a = simulate_run(windowed, veh, prof, speed, x0, n_out, 2)
+    b = simulate_run(whole, veh, prof, speed, x0, n_out, 2)
+    assert len(windowed._windows) > 3 and len(whole._windows) == 1
+    for c in veh.channels:
+        assert rel_rms(a.signals[c], b.signals[c]) < 1e-3
+    assert np.abs(a.wheel_m - b.wheel_m).max() < 1e-7

@@ -93,6 +93,8 @@ class Structure:
         Bridge length, m (the bridge is x in [0, span]).
     deck_EI : ndarray
         Flexural rigidity of each deck element, N m².
+    dof_x : ndarray
+        Position of every DOF along the track (m), ascending.
     """
 
     M: sp.csr_matrix
@@ -102,6 +104,7 @@ class Structure:
     deck: BeamLine | None
     span: float
     deck_EI: np.ndarray
+    dof_x: np.ndarray
 
     @property
     def n(self) -> int:
@@ -183,7 +186,7 @@ def build_structure(
             return idx, w
 
         contact = add_track(asm, track, fields, support).rail
-    M, C, K, perm = asm.finish()
+    M, C, K, perm, dof_x = asm.finish()
 
     def moved(line: BeamLine | None) -> BeamLine | None:
         if line is None:
@@ -198,6 +201,7 @@ def build_structure(
         deck=moved(deck),
         span=bridge.span if bridge is not None else 0.0,
         deck_EI=np.asarray(deck_EI, float) if deck_EI is not None else np.zeros(0),
+        dof_x=dof_x,
     )
 
 

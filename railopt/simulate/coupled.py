@@ -36,42 +36,105 @@ from .fe import GROUND, BandedSPD
 from .irregularity import Profile
 
 
+@dataclass(frozen=True, eq=False)
+class Window:
+    """The structure's DOFs ``lo:hi`` (a stretch of track), factorised for one time step.
+
+    DOFs outside a window are held at their displacement, at rest: the window spans the
+    vehicle with ``pad`` metres of track on either side, beyond which the response of the
+    track to the moving loads has died out (it decays like e^(−β x), β ≈ 1/m). Local
+    arrays have one more "dummy" entry, index ``n``, that grounded contacts point to.
+    """
+
+    lo: int
+    hi: int
+    cb: np.ndarray  # banded Cholesky factor of K̂[lo:hi, lo:hi] (LAPACK upper form)
+    H: sp.csr_matrix  # trapezoidal history operator on (q, q̇) of the window, padded
+    K_out: sp.csr_matrix  # −2 K[lo:hi, outside]: the pull of the held DOFs
+    ZT: np.ndarray  # rows of K̂_ww⁻¹ at the window's contact DOFs, padded
+    colmap: np.ndarray  # local DOF → row of ZT (dummy → the zero row)
+
+    @property
+    def n(self) -> int:
+        return self.hi - self.lo
+
+
 class StructureSolver:
-    """A structure with its effective matrix factorised for one time step.
+    """A structure prepared for Newmark-β (average acceleration) with time step ``dt``.
 
     Parameters
     ----------
     structure : Structure
     dt : float
         Integration time step, s.
+    pad : float
+        Track kept on either side of the vehicle, m.
+    shift : float
+        The windows' stations are this far apart, m (a window spans the vehicle, twice
+        ``pad`` and ``shift``). A structure shorter than two windows is one window.
     """
 
-    def __init__(self, structure: Structure, dt: float) -> None:
+    def __init__(self, structure: Structure, dt: float, pad: float = 10.0, shift: float = 10.0):
         self.structure = structure
         self.dt = dt
         self.a = Newmark(dt).a
+        self.n = structure.n
+        self.pad, self.shift = pad, shift
         a0, a1 = self.a[0], self.a[1]
-        n = structure.n
-        self.n = n
-        Kh = (structure.K + a0 * structure.M + a1 * structure.C).tocsr()
-        self.factor = BandedSPD(Kh)
+        self._Kh = (structure.K + a0 * structure.M + a1 * structure.C).tocsr()
+        self._A = (a0 * structure.M + a1 * structure.C - structure.K).tocsr()
+        self._M2 = (self.a[2] * structure.M).tocsr()
         dofs = structure.contact.dofs
-        cdofs = np.unique(dofs[dofs != GROUND])
-        self.colmap = np.full(n + 1, len(cdofs))
-        self.colmap[cdofs] = np.arange(len(cdofs))
-        # Rows of K̂⁻¹ at the contact DOFs (symmetric), plus a zero row / column that the
-        # grounded "dummy" index n points to.
-        E = np.zeros((n, len(cdofs)))
-        E[cdofs, np.arange(len(cdofs))] = 1.0
-        ZT = np.zeros((len(cdofs) + 1, n + 1))
-        ZT[: len(cdofs), :n] = self.factor.solve(E).T
-        self.ZT = ZT
-        M, C, K = _padded(structure.M), _padded(structure.C), _padded(structure.K)
-        a2 = self.a[2]
-        # Trapezoidal history operator (average acceleration, a3 = a4 = 1, a5 = 0).
-        self.H = sp.hstack([a0 * M + a1 * C - K, a2 * M]).tocsr()
+        self._contact = np.unique(dofs[dofs != GROUND])
+        self._windows: dict = {}
         self._static = None
         self._mass = None
+
+    def window(self, lo: int, hi: int) -> Window:
+        """The (cached) window of DOFs ``lo:hi``."""
+        key = (lo, hi)
+        if key not in self._windows:
+            self._windows[key] = self._make_window(lo, hi)
+        return self._windows[key]
+
+    def _make_window(self, lo: int, hi: int) -> Window:
+        n, w = self.n, slice(lo, hi)
+        nw = hi - lo
+        factor = BandedSPD(self._Kh[w, w])
+        K_out = -2 * self.structure.K[w, :].tolil()
+        K_out[:, lo:hi] = 0
+        cdofs = self._contact[(self._contact >= lo) & (self._contact < hi)] - lo
+        colmap = np.full(nw + 1, len(cdofs))
+        colmap[cdofs] = np.arange(len(cdofs))
+        E = np.zeros((nw, len(cdofs)))
+        E[cdofs, np.arange(len(cdofs))] = 1.0
+        ZT = np.zeros((len(cdofs) + 1, nw + 1))
+        ZT[: len(cdofs), :nw] = factor.solve(E).T
+        H = sp.hstack([_padded(self._A[w, w]), _padded(self._M2[w, w])]).tocsr()
+        del n
+        return Window(lo, hi, factor.cb, H, sp.csr_matrix(K_out), ZT, colmap)
+
+    def windows_for(self, x_rear, x_front):
+        """Window DOF ranges ``(lo, hi)`` for vehicle positions (arrays, m)."""
+        x = self.structure.dof_x
+        length = float(np.max(x_front - x_rear))
+        span = length + 2 * self.pad + self.shift
+        if x[-1] - x[0] <= 2 * span:
+            return np.zeros(len(x_rear), int), np.full(len(x_rear), self.n)
+        j = np.floor((x_rear - self.pad - x[0]) / self.shift)
+        start = x[0] + self.shift * np.clip(j, 0, None)
+        end = start + span
+        deck = self.structure.deck
+        if deck is not None:
+            # Never cut through the bridge: its deck keeps vibrating after the vehicle
+            # has passed and carries the loads far along it.
+            b0, b1 = deck.x0 - self.pad, deck.x_end + self.pad
+            near = (end >= b0) & (start <= b1)
+            start = np.where(near, np.minimum(start, b0), start)
+            end = np.where(near, np.maximum(end, b1), end)
+        lo = np.searchsorted(x, start, "left")
+        hi = np.searchsorted(x, end, "right")
+        return lo, hi
 
     @property
     def static_lu(self):
@@ -199,7 +262,6 @@ def simulate_run(
     X = x1_start + speed * t[:, None] - vehicle.axle_offsets_m[None, :]
     IDX, W, dW, d2W = st.contact.shape(X)
     IDX = np.where(IDX == GROUND, n, IDX)
-    CIDX = solver.colmap[IDX]
     R = profile(X)
 
     Rp = profile(X, 1)
@@ -287,53 +349,77 @@ def simulate_run(
 
     # The structure's history in trapezoidal form (equivalent to average-acceleration
     # Newmark when every step is in equilibrium): K̂ q' = H (q, q̇) + f + f', with f the
-    # contact loads of the previous step. One sparse product and one banded solve.
-    H, ZT, cb = solver.H, solver.ZT, solver.factor.cb
-    n1 = n + 1
-    Y = np.zeros((4, n1))  # q, q̇, q̈ and the prediction qs
-    Y[0], Y[2] = q, qdd
-    Xs = Y[:2].reshape(-1)
-    dq = np.empty(n1)
-    tmp = np.empty(n1)
-    rows = np.ascontiguousarray(ZT[CIDX[0].ravel()])
-    Zs = rows[:, IDX[0].ravel()].reshape(na, 4, na, 4)
-    changed = np.any(CIDX[1:] != CIDX[:-1], axis=2)  # (steps, na)
-    any_changed = np.any(changed, axis=1)
+    # contact loads of the previous step: one sparse product and one banded solve per
+    # step, over the window of track around the vehicle.
+    qdd_g = qdd
+    qd_g = np.zeros(n + 1)
+    q_g = q
+    lo_k, hi_k = solver.windows_for(X[:, -1], X[:, 0])
+    cuts = np.flatnonzero((np.diff(lo_k[1:]) != 0) | (np.diff(hi_k[1:]) != 0)) + 2
+    bounds = [1, *cuts.tolist(), n_steps + 1]
     f_prev = (W[0] * (P0 + dP)[:, None]).ravel()
-    for k in range(1, n_steps + 1):
-        idx, Nst = IDX[k], NS[k]
-        N = Nst[0]
-        x, info = dpbtrs(cb, (H @ Xs)[:n])
-        Y[3, :n] = x
-        Y[3] += f_prev @ rows
-        if any_changed[k - 1]:
-            for j in np.flatnonzero(changed[k - 1]):
-                rows[4 * j : 4 * j + 4] = ZT[CIDX[k, j]]
-            Zs = rows[:, idx.ravel()].reshape(na, 4, na, 4)
-        NL = np.einsum("cjk,mjk->cjm", Nst, Y[:, idx])
-        o = T_loc @ np.concatenate((sv, RR[k], NL.ravel())) + t_const
-        A = np.einsum("cik,ikjl,jl->cij", Nst, Zs, N, optimize=False).reshape(3 * na, na)
-        _, _, P, info = dgesv(eye + McH @ A, o[:na])
-        f_prev = (N * P[:, None]).ravel()
-        # New state: q' = qs + K̂⁻¹ N P, then Newmark acceleration and velocity.
-        np.subtract(Y[3], Y[0], out=dq)
-        dq += f_prev @ rows
-        np.multiply(Y[1], -a2, out=tmp)
-        tmp -= Y[2]
-        np.multiply(dq, a0, out=Y[2])
-        Y[2] += tmp
-        Y[0] += dq
-        np.multiply(dq, a1, out=tmp)
-        Y[1] *= -1.0
-        Y[1] += tmp
-        u_new = o[na : na + ns] + Qs @ (o[na + ns :] + (CDH @ A) @ P)
-        sv = E1 @ u_new - E2 @ sv
-        if k % substeps == 0:
-            i = k // substeps
-            out_acc[i], out_rate[i], out_P[i] = sv[accs], sv[rate], P
-            yl = Y[:2, idx]
-            out_z[i] = np.sum(N * yl[0], 1) + R[k]
-            out_zd[i] = np.sum(N * yl[1] + v * Nst[1] * yl[0], 1) + v * Rp[k]
+    for k0, k1 in zip(bounds[:-1], bounds[1:], strict=False):
+        if k1 <= k0:
+            continue
+        lo, hi = int(lo_k[k0]), int(hi_k[k0])
+        win = solver.window(lo, hi)
+        nw = win.n
+        # Local DOF indices of the contacts for steps k0 − 1 … k1 − 1.
+        IDXl = IDX[k0 - 1 : k1] - lo
+        outside = (IDXl < 0) | (IDXl >= nw)
+        if np.any(outside & (IDX[k0 - 1 : k1] != n)):  # pragma: no cover - window too short
+            raise RuntimeError("a wheel left the structure window")
+        IDXl[outside] = nw
+        CIDXl = win.colmap[IDXl]
+        changed = np.any(CIDXl[1:] != CIDXl[:-1], axis=2)
+        any_changed = np.any(changed, axis=1)
+        H, ZT, cb = win.H, win.ZT, win.cb
+        Y = np.zeros((4, nw + 1))  # q, q̇, q̈ and the prediction qs
+        Y[0, :nw], Y[1, :nw], Y[2, :nw] = q_g[lo:hi], qd_g[lo:hi], qdd_g[lo:hi]
+        c_out = win.K_out @ q_g[:n]
+        Xs = Y[:2].reshape(-1)
+        dq = np.empty(nw + 1)
+        tmp = np.empty(nw + 1)
+        rows = np.ascontiguousarray(ZT[CIDXl[0].ravel()])
+        Zs = rows[:, IDXl[0].ravel()].reshape(na, 4, na, 4)
+        for m, k in enumerate(range(k0, k1), start=1):
+            idx, Nst = IDXl[m], NS[k]
+            N = Nst[0]
+            x, info = dpbtrs(cb, (H @ Xs)[:nw] + c_out)
+            Y[3, :nw] = x
+            Y[3] += f_prev @ rows
+            if any_changed[m - 1]:
+                for j in np.flatnonzero(changed[m - 1]):
+                    rows[4 * j : 4 * j + 4] = ZT[CIDXl[m, j]]
+                Zs = rows[:, idx.ravel()].reshape(na, 4, na, 4)
+            NL = np.einsum("cjk,mjk->cjm", Nst, Y[:, idx])
+            o = T_loc @ np.concatenate((sv, RR[k], NL.ravel())) + t_const
+            A = np.einsum("cik,ikjl,jl->cij", Nst, Zs, N, optimize=False).reshape(3 * na, na)
+            _, _, P, info = dgesv(eye + McH @ A, o[:na])
+            f_prev = (N * P[:, None]).ravel()
+            # New state: q' = qs + K̂⁻¹ N P, then Newmark acceleration and velocity.
+            np.subtract(Y[3], Y[0], out=dq)
+            dq += f_prev @ rows
+            np.multiply(Y[1], -a2, out=tmp)
+            tmp -= Y[2]
+            np.multiply(dq, a0, out=Y[2])
+            Y[2] += tmp
+            Y[0] += dq
+            np.multiply(dq, a1, out=tmp)
+            Y[1] *= -1.0
+            Y[1] += tmp
+            u_new = o[na : na + ns] + Qs @ (o[na + ns :] + (CDH @ A) @ P)
+            sv = E1 @ u_new - E2 @ sv
+            if k % substeps == 0:
+                i = k // substeps
+                out_acc[i], out_rate[i], out_P[i] = sv[accs], sv[rate], P
+                yl = Y[:2, idx]
+                out_z[i] = np.sum(N * yl[0], 1) + R[k]
+                out_zd[i] = np.sum(N * yl[1] + v * Nst[1] * yl[0], 1) + v * Rp[k]
+        # Back to the whole structure; DOFs that the next window leaves out stay put.
+        q_g[lo:hi], qd_g[lo:hi], qdd_g[lo:hi] = Y[0, :nw], Y[1, :nw], Y[2, :nw]
+        qd_g[:lo] = qd_g[hi:] = 0.0
+        qdd_g[:lo] = qdd_g[hi:] = 0.0
     signals = {}
     for b in range(len(acc)):
         signals[f"bogie{b + 1}_acc"] = out_acc[:, b]

@@ -177,7 +177,8 @@ class Assembler:
         self._add("M", idx[:, None], m[:, None, None])
 
     def finish(self):
-        """Sparse ``M, C, K`` (CSR) in x-order, and ``perm`` mapping old to new indices."""
+        """Sparse ``M, C, K`` (CSR) in x-order, ``perm`` (old → new index) and the sorted
+        DOF positions (m)."""
         x = np.concatenate(self._x) if self._x else np.zeros(0)
         order = np.argsort(x, kind="stable")
         perm = np.empty(self.n, dtype=int)
@@ -195,7 +196,7 @@ class Assembler:
             A = sp.coo_matrix((v, (perm[r], perm[c])), shape=(self.n, self.n)).tocsr()
             A.sum_duplicates()
             out.append(A)
-        return out[0], out[1], out[2], perm
+        return out[0], out[1], out[2], perm, x[order]
 
 
 def remap(idx, perm):
