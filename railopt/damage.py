@@ -17,6 +17,11 @@ so batches whose speed distributions differ would differ without any damage. Eac
 batch's statistic is moved to one reference speed, the mean over the runs of the batch
 and its baselines, along a relative slope fitted to the per-run statistics, pooled over
 the within-batch variation of all of them: ``s(v_ref) = s (1 + β (v_ref − v̄))``.
+
+Shared compliance (routes with a track-compliance term): the compliance belongs to the
+track, not to the deck, so a batch and its baselines are given one value, their
+run-weighted mean; each batch's own estimate of it also holds part of its dynamic
+response, which would otherwise move its bridge part by as much.
 """
 
 from __future__ import annotations
@@ -117,7 +122,39 @@ def best_route(il: InfluenceLine) -> str:
     return "bridge"
 
 
-def speed_slope(ils: Sequence[InfluenceLine], route: str, what: str) -> float:
+def _shared_offset(group: Sequence[InfluenceLine], route: str):
+    """Run-weighted mean track-compliance term of a route over a site's batches, and of
+    its replicates (None when the route has none)."""
+    lines = [g.lines[route] for g in group]
+    if all(ln.offset == 0.0 and len(ln.boot_offset) == 0 for ln in lines):
+        return None
+    w = np.array([g.n_runs for g in group], float)
+    c = float(w @ np.array([ln.offset for ln in lines]) / w.sum())
+    nb = min(len(ln.boot_offset) for ln in lines)
+    cb = w @ np.array([ln.boot_offset[:nb] for ln in lines]) / w.sum() if nb else np.zeros(0)
+    return c, cb
+
+
+def _stats(il, route, what, shared):
+    """A batch's statistic, replicates and per-run values, with the site's shared
+    compliance in place of its own (``stat + (c_own − c_site) k``, k = 1 at mid-span,
+    k = span for the area)."""
+    line = il.lines[route]
+    value = getattr(line, what)
+    boot = getattr(line, f"boot_{what}")
+    runs = getattr(line, f"run_{what}")
+    if shared is not None:
+        k = 1.0 if what == "mid" else float(line.x[-1] - line.x[0])
+        c, cb = shared
+        value = value + (line.offset - c) * k
+        nb = min(len(boot), len(cb), len(line.boot_offset))
+        boot = boot[:nb] + (line.boot_offset[:nb] - cb[:nb]) * k
+        if len(runs) == len(line.run_offset):
+            runs = runs + (line.run_offset - c) * k
+    return value, boot, runs
+
+
+def speed_slope(ils: Sequence[InfluenceLine], route: str, what: str, shared=None) -> float:
     """Relative change of a per-run statistic per m/s, pooled within batches (1/(m/s)).
 
     0 when the runs' speeds barely vary (pooled SD below :data:`MIN_SPEED_SD_MPS`) or the
@@ -126,7 +163,7 @@ def speed_slope(ils: Sequence[InfluenceLine], route: str, what: str) -> float:
     num = den = 0.0
     n = 0
     for il in ils:
-        vals = getattr(il.lines[route], f"run_{what}")
+        vals = _stats(il, route, what, shared)[2]
         v = il.speeds_mps
         if len(vals) != len(v) or len(v) < 2:
             return 0.0
@@ -139,11 +176,9 @@ def speed_slope(ils: Sequence[InfluenceLine], route: str, what: str) -> float:
     return num / den
 
 
-def _adjusted(il, route, what, beta, v_ref):
-    """A batch's statistic and its replicates moved to the reference speed."""
-    line = il.lines[route]
-    value = getattr(line, what)
-    boot = getattr(line, f"boot_{what}")
+def _adjusted(il, route, what, beta, v_ref, shared=None):
+    """A batch's statistic and its replicates, compliance shared, at the reference speed."""
+    value, boot, _ = _stats(il, route, what, shared)
     if beta == 0.0:
         return value, boot
     vb = il.boot_speed_mps[: len(boot)]
@@ -153,10 +188,10 @@ def _adjusted(il, route, what, beta, v_ref):
     )
 
 
-def _pooled(baselines: Sequence[InfluenceLine], route, what, beta=0.0, v_ref=0.0):
+def _pooled(baselines: Sequence[InfluenceLine], route, what, beta=0.0, v_ref=0.0, shared=None):
     """Run-weighted mean over the baselines of a statistic and of its replicates."""
     w = np.array([b.n_runs for b in baselines], float)
-    adj = [_adjusted(b, route, what, beta, v_ref) for b in baselines]
+    adj = [_adjusted(b, route, what, beta, v_ref, shared) for b in baselines]
     value = float(w @ np.array([a[0] for a in adj]) / w.sum())
     reps = [a[1] for a in adj]
     nb = min(len(r) for r in reps)
@@ -165,14 +200,19 @@ def _pooled(baselines: Sequence[InfluenceLine], route, what, beta=0.0, v_ref=0.0
 
 
 def _indicator(il, baselines, route, what, adjust=False):
-    """Eq 24 on one statistic with its bootstrap interval (and the slope used)."""
-    beta, v_ref = 0.0, 0.0
+    """Eq 24 on one statistic with its bootstrap interval (and the slope used).
+
+    With ``adjust`` the batch and its baselines share one track compliance (it is the
+    track's, not the deck's) and are compared at one reference speed.
+    """
+    beta, v_ref, shared = 0.0, 0.0, None
     if adjust:
         group = list({id(g): g for g in [il, *baselines]}.values())  # each batch once
-        beta = speed_slope(group, route, what)
+        shared = _shared_offset(group, route)
+        beta = speed_slope(group, route, what, shared)
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
-    h, hb = _pooled(baselines, route, what, beta, v_ref)
-    dvalue, db = _adjusted(il, route, what, beta, v_ref)
+    h, hb = _pooled(baselines, route, what, beta, v_ref, shared)
+    dvalue, db = _adjusted(il, route, what, beta, v_ref, shared)
     dval = float(eq24(h, dvalue))
     nb = min(len(db), len(hb))
     if nb >= 10:
@@ -200,8 +240,9 @@ def damage(
     route : str
         ``"auto"`` (:data:`BEST_ROUTE_RULE`), ``"cross"``, ``"bridge"`` or ``"profile"``.
     speed_adjust : bool
-        Compare the best estimates at one reference speed (module doc); the paper's
-        indicators never are.
+        Compare the best estimates at one reference speed and with one track compliance
+        shared by the batch and its baselines (module doc); the paper's indicators never
+        are.
 
     Raises
     ------

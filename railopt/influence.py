@@ -66,6 +66,10 @@ BRIDGE_SEGMENTS = 12
 #: Number of bootstrap replicates over runs.
 N_BOOT = 100
 ROUTES = ("raw", "cross", "profile")
+GLS_FLOOR = 1e-6
+#: Cut-off wavelength, as a fraction of the span, of the low-pass under the mid-span
+#: reading of the best-estimate lines.
+MID_LOWPASS_FRACTION = 0.5
 
 
 # --------------------------------------------------------------------------------------
@@ -429,6 +433,10 @@ class Line:
     boot_mid, boot_area : ndarray (B,)  bootstrap replicates over runs
     run_mid, run_area : ndarray (n_runs,)  the same statistics of each run's own fit
         (same penalty per unit of data as the joint fit; empty where not computed)
+    offset, boot_offset, run_offset : the track-compliance term removed from this line
+        (m/N; 0 for lines without one), with its replicates and per-run values. It is
+        a property of the track, so :func:`railopt.damage.damage` may share it between
+        the batches of a site.
     """
 
     x: np.ndarray
@@ -439,6 +447,9 @@ class Line:
     boot_area: np.ndarray
     run_mid: np.ndarray = field(default_factory=lambda: np.zeros(0))
     run_area: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    offset: float = 0.0
+    boot_offset: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    run_offset: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -589,9 +600,24 @@ def _build_raw(refs, L, wbar, unit, split=True, degree=NUISANCE_DEGREE):
 
 
 def _build_cross(
-    refs, L, wbar, unit, j0_known=None, kj=None, margin=CROSS_MARGIN_M, degree=NUISANCE_DEGREE
+    refs,
+    L,
+    wbar,
+    unit,
+    j0_known=None,
+    kj=None,
+    margin=CROSS_MARGIN_M,
+    degree=NUISANCE_DEGREE,
+    spectrum=None,
 ):
-    """Profile-free rows ``r_A(x) − r_B(x)``; θ = g on d − m .. L + m (ends zero)."""
+    """Profile-free rows ``r_A(x) − r_B(x)``; θ = g on d − m .. L + m (ends zero).
+
+    With ``spectrum`` (from :func:`offbridge_spectrum`) the rows of each run are
+    whitened by the covariance of the off-bridge difference at that run's speed
+    (generalised least squares, see :func:`offbridge_spectrum`).
+    """
+    from scipy.linalg import cholesky, solve_triangular
+
     h, c = _check(refs)
     d = refs[0].spacing_m
     kg = _knots(h, d - margin, L + margin)
@@ -611,9 +637,70 @@ def _build_cross(
         _rows(m & (r.k * h >= 0) & (r.k * h <= L), r.file, "cross")
         kr = r.k[m]
         X = (r.w_b / wbar) * _select(kr, kg) - (r.w_a / wbar) * _select(kr + c, kg)
-        runs.append(_RunData(X.tocsr(), _nuisance(kr * h, L, degree), y[m]))
+        N = _nuisance(kr * h, L, degree)
+        yr = y[m]
+        if spectrum is not None:
+            f, w = spectrum
+            lags = np.arange(kr[-1] - kr[0] + 1) * h / r.speed_mps  # s
+            C = (w[None, :] * np.cos(2 * np.pi * lags[:, None] * f[None, :])).sum(1) / unit**2
+            S = C[np.abs(kr[:, None] - kr[None, :])]
+            S[np.diag_indices_from(S)] += GLS_FLOOR * C[0] + 1e-30
+            Lc = cholesky(S, lower=True)
+            Xd = solve_triangular(Lc, X.toarray(), lower=True)
+            N = solve_triangular(Lc, N, lower=True)
+            yr = solve_triangular(Lc, yr, lower=True)
+            X = sp.csr_matrix(Xd)
+        runs.append(_RunData(X.tocsr(), N, yr))
     D = _second_difference(p)
     return _Problem(tuple(runs), (D.T @ D).toarray(), np.zeros((p, p)), zero), kg
+
+
+def offbridge_spectrum(
+    profiles: BatchProfiles, bogie: int = 1, dx: float = DX_TARGET_M, degree=NUISANCE_DEGREE
+) -> tuple[np.ndarray, np.ndarray]:
+    """Spectrum in time of the two axles' AP difference at the same position, off the bridge.
+
+    Off the bridge ``r_A(x) − r_B(x)`` holds no deflection and no profile: only what the
+    analysis gets wrong in time between the two passages (an unmodelled common-mode
+    force: with the half-car for a carriage, the carriage body's secondary-suspension
+    force; the integration drift; noise). Its covariance, a function of the time lag,
+    is assumed to hold on the bridge too; the cross route then weights its rows by its
+    inverse (generalised least squares), which predicts that error over the bridge from
+    the runs' own off-bridge records.
+
+    Returns
+    -------
+    f : ndarray  frequencies, Hz
+    w : ndarray  variance per frequency bin, m² (Welch PSD × Δf), pooled over runs
+    """
+    from scipy.signal import welch
+
+    a, b = 2 * (bogie - 1), 2 * (bogie - 1) + 1
+    d = axle_spacing(profiles.runs[0], bogie)
+    speeds = np.array([r.speed_mps for r in profiles.runs])
+    dt0 = dx / speeds.mean()
+    series = []
+    for r in profiles.runs:
+        x0 = max(r.x[a].min(), r.x[b].min())
+        x1 = -d - 1.0
+        if x1 - x0 < 10 * d:
+            continue
+        xs = np.arange(x0, x1, dx)
+        delta = np.interp(xs, r.x[a], r.ap_time[a]) - np.interp(xs, r.x[b], r.ap_time[b])
+        ts = xs / r.speed_mps
+        tu = np.arange(ts[0], ts[-1], dt0)
+        du = np.interp(tu, ts, delta)
+        du = du - np.polyval(np.polyfit(tu, du, degree), tu)
+        series.append(du)
+    if not series:
+        raise InputError("too little off-bridge track for the cross route's error model")
+    nseg = min(len(s) for s in series)
+    psd, wts = 0.0, 0.0
+    for s in series:
+        f, P = welch(s, fs=1 / dt0, nperseg=nseg, window="hann", detrend="linear")
+        psd, wts = psd + P * len(s), wts + len(s)
+    psd = psd / wts
+    return f, psd * (f[1] - f[0])
 
 
 def _profile_prior(refs, h, L):
@@ -716,17 +803,15 @@ def _boot_joint(red: _Reduced, prob: _Problem, lam, idx, post):
     """Bootstrap over runs of a joint fit: resampled normal equations, same λ."""
     free = prob.free
     P, Q = prob.P[np.ix_(free, free)], prob.Q[np.ix_(free, free)]
-    mids, areas = [], []
+    out = []
     for sel in idx:
         cnt = np.bincount(sel, minlength=red.A.shape[0]).astype(float)
         A = np.tensordot(cnt, red.A, 1)[np.ix_(free, free)]
         b = (cnt @ red.b)[free]
         th = np.zeros(prob.p)
         th[free] = _solve_normal(A, b, P, Q, lam)
-        mids_areas = post(th)
-        mids.append(mids_areas[0])
-        areas.append(mids_areas[1])
-    return np.array(mids), np.array(areas)
+        out.append(post(th))
+    return np.array(out).reshape(len(idx), 3).T
 
 
 def _per_run(red: _Reduced, prob: _Problem, lam, post):
@@ -740,7 +825,7 @@ def _per_run(red: _Reduced, prob: _Problem, lam, post):
         th = np.zeros(prob.p)
         th[free] = _solve_normal(red.A[i][np.ix_(free, free)], red.b[i][free], P, Q, lam / n)
         out.append(post(th))
-    return np.array(out).reshape(n, 2).T
+    return np.array(out).reshape(n, 3).T
 
 
 def _fit(prob: _Problem, lam=None, solver="clarabel", compress="normal", red=None):
@@ -868,6 +953,8 @@ def mr_il(
     site_id: str | None = None,
     solver: str = "clarabel",
     compress: str = "normal",
+    cross_gls: bool = False,
+    smooth_mid: bool = True,
 ) -> InfluenceLine:
     """Moving-reference influence lines of one batch (Section 5), by every route asked.
 
@@ -899,6 +986,13 @@ def mr_il(
         Joint solves in cvxpy/Clarabel (default) or by the normal equations.
     compress : {"normal", "qr", "none"}
         Form of the data term given to cvxpy (equal minimisers; see ``_solve_cvxpy``).
+    cross_gls : bool
+        Weight the cross route's rows by the off-bridge error covariance
+        (:func:`offbridge_spectrum`); False: ordinary least squares.
+    smooth_mid : bool
+        Read the mid-span value of the ``bridge``, ``cross`` and ``profile`` lines on the
+        line low-passed at ``MID_LOWPASS_FRACTION × L`` (the ``paper`` line follows
+        ``lowpass_wavelength_m`` only, as in the paper).
 
     Returns
     -------
@@ -922,22 +1016,32 @@ def mr_il(
     def filt(v):
         return lowpass(v, h, lowpass_wavelength_m) if lowpass_wavelength_m else v
 
+    # The best-estimate lines read their mid-span value on the low-passed line: a static
+    # deflection line of a span holds no wavelength shorter than about L/2, and what is
+    # shorter (the bridge's own vibration at v/f₁, noise) moves a single ordinate by
+    # several per cent from run to run and state to state.
+    mid_cut = MID_LOWPASS_FRACTION * L if smooth_mid else None
+
+    def stats(xk, values, x_mid):
+        mid = np.interp(x_mid, xk, lowpass(values, h, mid_cut) if mid_cut else values)
+        return float(mid), float(np.trapezoid(values, xk))
+
     # Raw route, joint fit: J⁰ = bridge part + compliance.
     prob, kj, B = _build_raw(refs, L, wbar, unit)
     xj = kj * h
     nb = B.shape[1]
 
     def post_raw(th):
-        return _line_stats(xj, filt(B @ th[:nb] * scale_j), L, L / 2)
+        return (*stats(xj, filt(B @ th[:nb] * scale_j), L / 2), th[nb] * scale_j)
 
     red, lams["raw"], th, secs["raw"] = _fit(prob, lam.get("raw"), solver, compress)
     j0_bridge = B @ th[:nb] * scale_j
     comp = float(th[nb] * scale_j)
     j0 = j0_bridge + comp
-    bm, ba = _boot_joint(red, prob, lams["raw"], idx, post_raw)
-    lines["bridge"] = Line(
-        xj, filt(j0_bridge), *post_raw(th), bm, ba, *_per_run(red, prob, lams["raw"], post_raw)
-    )
+    bm, ba, bc = _boot_joint(red, prob, lams["raw"], idx, post_raw)
+    rm, ra, rc = _per_run(red, prob, lams["raw"], post_raw)
+    mid, area, _ = post_raw(th)
+    lines["bridge"] = Line(xj, filt(j0_bridge), mid, area, bm, ba, rm, ra, comp, bc, rc)
 
     # Raw route per run (the paper's per-vehicle MR-ILs): J⁰ free on the bridge.
     probf, _, _ = _build_raw(refs, L, wbar, unit, split=False)
@@ -976,33 +1080,37 @@ def mr_il(
 
     cross_x = cross_v = None
     if "cross" in routes:
-        probc, kg = _build_cross(refs, L, wbar, unit, j0, kj)
+        spec = offbridge_spectrum(profiles, bogie, h) if cross_gls else None
+        probc, kg = _build_cross(refs, L, wbar, unit, j0, kj, spectrum=spec)
         xg = kg * h
         x_mid = 0.5 * (L + d)
 
         def post_cross(th):
-            return _line_stats(xg, filt(th * scale_j), L, x_mid)
+            return (*stats(xg, filt(th * scale_j), x_mid), 0.0)
 
         redc, lams["cross"], thc, secs["cross"] = _fit(probc, lam.get("cross"), solver, compress)
-        bm, ba = _boot_joint(redc, probc, lams["cross"], idx, post_cross)
+        bm, ba, _ = _boot_joint(redc, probc, lams["cross"], idx, post_cross)
         cross_x, cross_v = xg, thc * scale_j
-        rm, ra = _per_run(redc, probc, lams["cross"], post_cross)
-        lines["cross"] = Line(xg, filt(cross_v), *post_cross(thc), bm, ba, rm, ra)
+        rm, ra, _ = _per_run(redc, probc, lams["cross"], post_cross)
+        lines["cross"] = Line(xg, filt(cross_v), *post_cross(thc)[:2], bm, ba, rm, ra)
 
     if "profile" in routes:
         probp, _, Bj, (sj, sc, sg, spf) = _build_profile(refs, L, wbar, unit)
 
         def post_prof(th):
-            return _line_stats(xj, filt(Bj @ th[sj] * scale_j), L, L / 2)
+            return (*stats(xj, filt(Bj @ th[sj] * scale_j), L / 2), th[sc][0] * scale_j)
 
         redp, lams["profile"], thp, secs["profile"] = _fit(
             probp, lam.get("profile"), solver, compress
         )
         # Its normal matrix is large: per-run parts are not kept, so no bootstrap.
-        bm = ba = np.zeros(0)
+        bm = ba = bc = np.zeros(0)
         if redp.A.shape[0] == n_runs:
-            bm, ba = _boot_joint(redp, probp, lams["profile"], idx, post_prof)
-        lines["profile"] = Line(xj, filt(Bj @ thp[sj] * scale_j), *post_prof(thp), bm, ba)
+            bm, ba, bc = _boot_joint(redp, probp, lams["profile"], idx, post_prof)
+        mid, area, cp_ = post_prof(thp)
+        lines["profile"] = Line(
+            xj, filt(Bj @ thp[sj] * scale_j), mid, area, bm, ba, offset=cp_, boot_offset=bc
+        )
 
     speeds = np.array([r.speed_mps for r in refs])
     return InfluenceLine(
