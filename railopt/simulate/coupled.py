@@ -10,10 +10,16 @@ Subsystems (all vertical displacements positive downward, absolute, gravity incl
   Hermite shape vector of the rail at the contact point and ``r`` the unloaded profile.
   ``P_j`` is the wheel–rail contact force (positive pressing the rail down).
 
-Each Newmark step solves the constant, pre-factorised effective structure matrix
-``K̂_T = K_T + a0 M_T + a1 C_T`` once, and the contact forces from a small Schur
-complement ``(N K̂_T⁻¹ Nᵀ + E K̂_V⁻¹ Eᵀ) P = …`` (one row per axle): only the contact
-shape vectors change, and the columns of ``K̂_T⁻¹`` at the rail DOFs are computed once.
+The wheelsets are not integrated as DOFs of their own: their displacement, velocity
+and acceleration follow from the rail's Newmark state through the contact constraint
+(``ż = Nᵀq̇ + v N'ᵀq + v r'``, ``z̈ = Nᵀq̈ + 2v N'ᵀq̇ + v² N''ᵀq + v² r''``), which keeps
+the moving constraint stable (a wheel DOF with its own Newmark history, tied to a moving
+point, is not). Each step solves the constant, pre-factorised (banded Cholesky)
+effective matrix ``K̂ = K + a0 M + a1 C`` once, in trapezoidal form, and the contact
+forces from a small Schur complement, one row per axle: only the contact shape vectors
+change, and the rows of ``K̂⁻¹`` at the rail DOFs are computed once. Only a window of
+track around the vehicle (10 m beyond the end axles, the whole bridge while near it) is
+integrated; the rest is held, where the track's response has died out.
 
 A run starts in static equilibrium (vehicle and structure under the vehicle's weight)
 with the vehicle already at speed: sprung DOFs and structure at rest, wheel velocities
@@ -98,7 +104,7 @@ class StructureSolver:
         return self._windows[key]
 
     def _make_window(self, lo: int, hi: int) -> Window:
-        n, w = self.n, slice(lo, hi)
+        w = slice(lo, hi)
         nw = hi - lo
         factor = BandedSPD(self._Kh[w, w])
         K_out = -2 * self.structure.K[w, :].tolil()
@@ -111,7 +117,6 @@ class StructureSolver:
         ZT = np.zeros((len(cdofs) + 1, nw + 1))
         ZT[: len(cdofs), :nw] = factor.solve(E).T
         H = sp.hstack([_padded(self._A[w, w]), _padded(self._M2[w, w])]).tocsr()
-        del n
         return Window(lo, hi, factor.cb, H, sp.csr_matrix(K_out), ZT, colmap)
 
     def windows_for(self, x_rear, x_front):
