@@ -476,13 +476,19 @@ def _solver(spec: StructureSpec, dt: float) -> StructureSolver:
 
 
 def _run_task(task):
-    """Simulate one run (in a worker process). Returns the batch index, run index, output."""
-    b, i, spec, model, props, profile, speed, x1, n_out, dt_out, substeps = task
+    """Simulate one run and write its files (in a worker process)."""
+    b, i, spec, model, props, profile, speed, x1, n_out, dt_out, substeps, out = task
+    folder, file, channels, noise, seed = out
     solver = _solver(spec, dt_out / substeps)
     system = make_vehicle(model, props).system()
     rec = simulate_run(solver, system, profile, speed, x1, n_out, substeps)
     t = dt_out * np.arange(n_out)
-    return b, i, t, rec.signals, rec.wheel_m
+    sig = _noisy(rec.signals, noise, _rng(seed, _NOISE, b, i))
+    write_table(folder / file, {"time_s": t} | {c: sig[c] for c in channels})
+    wheel = rec.wheel_m
+    cols = {"time_s": t} | {f"axle{j + 1}_m": wheel[:, j] for j in range(wheel.shape[1])}
+    write_table(folder / "truth_ap" / f"{file[: -len('.csv.gz')]}.csv", cols)
+    return b, i
 
 
 def _noisy(signals: dict, noise: dict, rng) -> dict:
@@ -588,11 +594,16 @@ def simulate_scenario(
     """
     plan = plan_scenario(problem, runs, seed)
     out = Path(out)
+    channels = ("bogie1_acc", "bogie1_pitch_rate") + (
+        ("bogie2_acc", "bogie2_pitch_rate") if plan.model == CARRIAGE else ()
+    )
+    paths = [out / bp.name for bp in plan.batches]
     tasks = []
     for b, bp in enumerate(plan.batches):
         spec = plan.structures[(bp.profile_index, bp.state_index)]
         for i, r in enumerate(bp.runs):
             props = dict(plan.actual) | r.local
+            where = (paths[b], r.file, channels, plan.cfg["noise"], plan.seed)
             tasks.append(
                 (
                     b,
@@ -606,11 +617,11 @@ def simulate_scenario(
                     r.n_out,
                     plan.dt_out,
                     plan.substeps,
+                    where,
                 )
             )
     n_workers = min(workers or os.cpu_count() or 1, len(tasks))
-    pending = {b: {} for b in range(len(plan.batches))}
-    paths = [out / bp.name for bp in plan.batches]
+    pending = {b: set() for b in range(len(plan.batches))}
     mril_cache: dict = {}
     bar = None
     if progress:
@@ -619,13 +630,15 @@ def simulate_scenario(
         bar = tqdm(total=len(tasks), desc="simulate", unit="run", file=sys.stderr, leave=False)
 
     def collect(result):
-        b, i, t, signals, wheel = result
-        pending[b][i] = (t, signals, wheel)
+        b, i = result
+        pending[b].add(i)
         if bar is not None:
             bar.update(1)
         bp = plan.batches[b]
         if len(pending[b]) == len(bp.runs):
-            _write_batch(plan, b, pending.pop(b), paths[b], mril_cache)
+            # The run files are written; the batch's metadata and truth close it.
+            write_batch(paths[b], _batch_meta(plan, bp), {})
+            write_json(paths[b] / "truth.json", batch_truth(plan, bp, mril_cache))
 
     if n_workers <= 1:
         for task in tasks:
@@ -647,23 +660,6 @@ def simulate_scenario(
     if bar is not None:
         bar.close()
     return paths
-
-
-def _write_batch(plan: Plan, b: int, results: dict, folder: Path, mril_cache: dict) -> None:
-    bp = plan.batches[b]
-    channels = ("bogie1_acc", "bogie1_pitch_rate") + (
-        ("bogie2_acc", "bogie2_pitch_rate") if plan.model == CARRIAGE else ()
-    )
-    noise = plan.cfg["noise"]
-    run_files = {}
-    for i, r in enumerate(bp.runs):
-        t, signals, wheel = results[i]
-        sig = _noisy(signals, noise, _rng(plan.seed, _NOISE, b, i))
-        run_files[r.file] = {"time_s": t} | {c: sig[c] for c in channels}
-        cols = {"time_s": t} | {f"axle{j + 1}_m": wheel[:, j] for j in range(wheel.shape[1])}
-        write_table(folder / "truth_ap" / f"{r.file[: -len('.csv.gz')]}.csv", cols)
-    write_batch(folder, _batch_meta(plan, bp), run_files)
-    write_json(folder / "truth.json", batch_truth(plan, bp, mril_cache))
 
 
 __all__ = ["load_scenario", "plan_scenario", "simulate_scenario", "batch_truth"]
