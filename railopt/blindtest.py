@@ -48,8 +48,11 @@ class Score:
 
 
 def _fingerprint(problem: Path, runs, seed) -> str:
-    h = hashlib.sha256(problem.read_bytes())
-    h.update(json.dumps([runs, seed]).encode())
+    """Hash of the merged scenario (``extends`` followed) and the overrides."""
+    from .simulate.scenarios import load_scenario
+
+    cfg = load_scenario(problem)
+    h = hashlib.sha256(json.dumps([cfg, runs, seed], sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
 
 
