@@ -18,6 +18,11 @@ batch's statistic is moved to one reference speed, the mean over the runs of the
 and its baselines, along a relative slope fitted to the per-run statistics, pooled over
 the within-batch variation of all of them: ``s(v_ref) = s (1 + β (v_ref − v̄))``.
 
+Equal speed parameter (with the speed adjustment): a loss of EI also lowers the first
+frequency, so the baseline is compared at the speed where it had the same v/f₁
+(:func:`_equal_alpha`). On blind-test batches at 25–35 m/s this removed a systematic
++0.5 to +1.4 point overestimate of the profile-free route, which at 8–10 m/s was absent.
+
 Shared compliance (routes with a track-compliance term): the compliance belongs to the
 track, not to the deck, so a batch and its baselines are given one value, their
 run-weighted mean; each batch's own estimate of it also holds part of its dynamic
@@ -40,6 +45,8 @@ from .influence import InfluenceLine
 BEST_ROUTE_RULE = "cross if L - d >= L/2 else bridge"
 
 
+#: Correlation of the off-bridge mean APs above which two batches are on the same track.
+SAME_TRACK_CORRELATION = 0.8
 #: Below this pooled within-batch SD of speed (m/s) no speed adjustment is made.
 MIN_SPEED_SD_MPS = 0.5
 
@@ -75,6 +82,9 @@ class DamageIndicators:
     n_runs, n_baseline_runs : int
     speed_slope_per_mps : tuple of float
         Relative slopes β (1/(m/s)) of the speed adjustment of D1 and D2 (0: none).
+    same_track_baselines : bool
+        True when only the baselines on the batch's own track were used
+        (:func:`same_track`); False when none matched and all were pooled.
     """
 
     D1_percent: float
@@ -92,6 +102,7 @@ class DamageIndicators:
     n_runs: int = 0
     n_baseline_runs: int = 0
     speed_slope_per_mps: tuple[float, float] = (0.0, 0.0)
+    same_track_baselines: bool = False
 
     def to_json(self) -> dict:
         """The fields of ``assessment.json`` (issue 6) plus the per-route values."""
@@ -120,6 +131,28 @@ def best_route(il: InfluenceLine) -> str:
     if "cross" in il.lines and L - d >= 0.5 * L:
         return "cross"
     return "bridge"
+
+
+def same_track(a: InfluenceLine, b: InfluenceLine) -> bool | None:
+    """Whether two batches were taken on the same track (profile and its condition).
+
+    Compares their mean APs before the bridge (:func:`railopt.influence.track_signature`)
+    on the common positions: correlation ≥ :data:`SAME_TRACK_CORRELATION`. The
+    profile-free route cancels the profile itself but not the wheel loads' dynamic part,
+    which the profile excites and the track's compliance turns into deflection: on the
+    simulator's blind test two healthy batches on different track realisations differ by
+    1–2 points. None when either batch has no signature.
+    """
+    if len(a.track_x) < 10 or len(b.track_x) < 10:
+        return None
+    lo, hi = max(a.track_x[0], b.track_x[0]), min(a.track_x[-1], b.track_x[-1])
+    if hi - lo < 5.0:
+        return None
+    xs = np.arange(lo, hi, 0.25)
+    pa, pb = np.interp(xs, a.track_x, a.track_ap), np.interp(xs, b.track_x, b.track_ap)
+    if pa.std() == 0 or pb.std() == 0:
+        return None
+    return bool(np.corrcoef(pa, pb)[0, 1] >= SAME_TRACK_CORRELATION)
 
 
 def _shared_offset(group: Sequence[InfluenceLine], route: str):
@@ -199,6 +232,25 @@ def _pooled(baselines: Sequence[InfluenceLine], route, what, beta=0.0, v_ref=0.0
     return value, boot
 
 
+def _equal_alpha(h, d, beta, v_ref, iterations: int = 30):
+    """Eq 24 with the baseline taken at the same speed parameter α = v/(2 f₁ L).
+
+    A loss of EI lowers the first frequency, f₁ ∝ √(1 − D), so at one speed the damaged
+    bridge responds more dynamically than the healthy one did, which Eq 24 would read as
+    more damage. The baseline's statistic is moved (along the measured slope β) to the
+    speed ``v_ref / √(1 − D)`` at which it had the same α; D and that speed are solved
+    together by fixed-point iteration. β = 0 (no speed spread) gives Eq 24 itself.
+    """
+    h, d = np.asarray(h, float), np.asarray(d, float)
+    D = 1.0 - h / d
+    if beta == 0.0:
+        return 100.0 * D
+    for _ in range(iterations):
+        Dc = np.clip(D, -0.5, 0.9)
+        D = 1.0 - h * (1.0 + beta * v_ref * ((1.0 - Dc) ** -0.5 - 1.0)) / d
+    return 100.0 * D
+
+
 def _indicator(il, baselines, route, what, adjust=False):
     """Eq 24 on one statistic with its bootstrap interval (and the slope used).
 
@@ -213,10 +265,10 @@ def _indicator(il, baselines, route, what, adjust=False):
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
     h, hb = _pooled(baselines, route, what, beta, v_ref, shared)
     dvalue, db = _adjusted(il, route, what, beta, v_ref, shared)
-    dval = float(eq24(h, dvalue))
+    dval = float(_equal_alpha(h, dvalue, beta, v_ref))
     nb = min(len(db), len(hb))
     if nb >= 10:
-        reps = eq24(hb[:nb], db[:nb])
+        reps = _equal_alpha(hb[:nb], db[:nb], beta, v_ref)
         ci = (float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5)))
     else:
         ci = (float("nan"), float("nan"))
@@ -236,7 +288,8 @@ def damage(
     il : InfluenceLine
         The batch's MR-ILs (:func:`railopt.influence.mr_il`).
     baseline_ils : sequence of InfluenceLine
-        MR-ILs of the healthy baseline batches of the same site (pooled by run count).
+        MR-ILs of the healthy baseline batches of the same site; those on the batch's own
+        track (:func:`same_track`) are used if any, pooled by run count.
     route : str
         ``"auto"`` (:data:`BEST_ROUTE_RULE`), ``"cross"``, ``"bridge"`` or ``"profile"``.
     speed_adjust : bool
@@ -264,6 +317,13 @@ def damage(
                 f"site {site}: baseline span {b.bridge_length_m} m differs from "
                 f"{il.bridge_length_m} m"
             )
+    # Baselines on the same track as the batch, when there are any (else all of them).
+    matches = [same_track(il, b) for b in baseline_ils]
+    if any(m is True for m in matches):
+        baseline_ils = [b for b, m in zip(baseline_ils, matches, strict=True) if m is True]
+        track_matched = True
+    else:
+        track_matched = False
     route = best_route(il) if route == "auto" else route
     if route not in il.lines or any(route not in b.lines for b in baseline_ils):
         raise InputError(f"site {site}: the {route!r} MR-IL was not computed for every batch")
@@ -295,4 +355,5 @@ def damage(
         n_runs=il.n_runs,
         n_baseline_runs=int(sum(b.n_runs for b in baseline_ils)),
         speed_slope_per_mps=(b1, b2),
+        same_track_baselines=track_matched,
     )

@@ -63,10 +63,11 @@ CROSS_MARGIN_M = 1.0
 #: Segments of the cubic spline of the bridge part of J⁰ (resolution L/12: ample for a
 #: deflection line, too coarse to mimic the local compliance step at an abutment).
 BRIDGE_SEGMENTS = 12
+#: Length of track before the bridge whose mean AP identifies the track, m.
+TRACK_SIGNATURE_M = 60.0
 #: Number of bootstrap replicates over runs.
 N_BOOT = 100
 ROUTES = ("raw", "cross", "profile")
-GLS_FLOOR = 1e-6
 #: Cut-off wavelength, as a fraction of the span, of the low-pass under the mid-span
 #: reading of the best-estimate lines.
 MID_LOWPASS_FRACTION = 0.5
@@ -394,16 +395,6 @@ def _nuisance(x: np.ndarray, scale: float, degree: int = NUISANCE_DEGREE) -> np.
 # The blocks of the unknowns
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """Where each function lives in θ and on which scans."""
-
-    kj: np.ndarray  # scan indices of the bridge part of J⁰ (0 ≤ x ≤ L)
-    kg: np.ndarray  # scan indices of the cross MR-IL g (d − m ≤ x ≤ L + m)
-    kp: np.ndarray  # scan indices of the profile (route "profile")
-    sl: dict = field(default_factory=dict)  # name → slice of θ
-
-
 def _knots(h, lo, hi):
     return np.arange(int(np.ceil(lo / h - 1e-9)), int(np.floor(hi / h + 1e-9)) + 1)
 
@@ -487,6 +478,10 @@ class InfluenceLine:
         Run speeds (for the speed adjustment of :func:`railopt.damage.damage`).
     boot_speed_mps : ndarray (B,)
         Mean speed of the runs of each bootstrap replicate.
+    track_x, track_ap : ndarray
+        The batch-mean AP of the bogie's axles on the track before the bridge (m, m):
+        the track's signature, to tell whether a baseline was taken on the same track
+        (:func:`railopt.damage.same_track`).
     """
 
     x: np.ndarray
@@ -505,6 +500,8 @@ class InfluenceLine:
     cross: np.ndarray | None = None
     speeds_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
     boot_speed_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    track_x: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    track_ap: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def j0_mean(self) -> np.ndarray:
@@ -612,12 +609,10 @@ def _build_cross(
 ):
     """Profile-free rows ``r_A(x) − r_B(x)``; θ = g on d − m .. L + m (ends zero).
 
-    With ``spectrum`` (from :func:`offbridge_spectrum`) the rows of each run are
-    whitened by the covariance of the off-bridge difference at that run's speed
-    (generalised least squares, see :func:`offbridge_spectrum`).
+    With ``spectrum`` (from :func:`offbridge_spectrum`) it also returns, per run, the
+    eigen-decomposition of the covariance of the off-bridge difference at that run's
+    speed and rows (for :func:`_gls_cross`).
     """
-    from scipy.linalg import cholesky, solve_triangular
-
     h, c = _check(refs)
     d = refs[0].spacing_m
     kg = _knots(h, d - margin, L + margin)
@@ -626,7 +621,7 @@ def _build_cross(
     p = len(kg)
     zero = np.zeros(p, bool)
     zero[[0, p - 1]] = True
-    runs = []
+    runs, eig = [], []
     for r in refs:
         y = (r.r_a - r.r_b) / unit
         if j0_known is not None and r.w_a != r.w_b:
@@ -643,16 +638,50 @@ def _build_cross(
             f, w = spectrum
             lags = np.arange(kr[-1] - kr[0] + 1) * h / r.speed_mps  # s
             C = (w[None, :] * np.cos(2 * np.pi * lags[:, None] * f[None, :])).sum(1) / unit**2
-            S = C[np.abs(kr[:, None] - kr[None, :])]
-            S[np.diag_indices_from(S)] += GLS_FLOOR * C[0] + 1e-30
-            Lc = cholesky(S, lower=True)
-            Xd = solve_triangular(Lc, X.toarray(), lower=True)
-            N = solve_triangular(Lc, N, lower=True)
-            yr = solve_triangular(Lc, yr, lower=True)
-            X = sp.csr_matrix(Xd)
+            ev, V = np.linalg.eigh(C[np.abs(kr[:, None] - kr[None, :])])
+            eig.append((np.clip(ev, 0.0, None), V))
         runs.append(_RunData(X.tocsr(), N, yr))
     D = _second_difference(p)
-    return _Problem(tuple(runs), (D.T @ D).toarray(), np.zeros((p, p)), zero), kg
+    prob = _Problem(tuple(runs), (D.T @ D).toarray(), np.zeros((p, p)), zero)
+    return (prob, kg, eig) if spectrum is not None else (prob, kg)
+
+
+def _whiten(prob: _Problem, eig, sigma2: float) -> tuple[_Problem, float]:
+    """Rows of each run whitened by ``Σ = C_e + σ² I`` (``C_e = V diag(ev) Vᵀ``), and
+    the part of the restricted log-likelihood that depends on Σ: ``−½ Σ_r log|Σ_r|``."""
+    runs, logdet = [], 0.0
+    for rd, (ev, V) in zip(prob.runs, eig, strict=True):
+        s = 1.0 / np.sqrt(ev + sigma2)
+        X = s[:, None] * (V.T @ rd.X.toarray())
+        runs.append(_RunData(sp.csr_matrix(X), s[:, None] * (V.T @ rd.N), s * (V.T @ rd.y)))
+        logdet += float(np.sum(np.log(ev + sigma2)))
+    return _Problem(tuple(runs), prob.P, prob.Q, prob.zero), -0.5 * logdet
+
+
+def _gls_cross(prob: _Problem, eig, lam=None):
+    """The cross route by generalised least squares with ``Σ = C_e + σ² I``.
+
+    ``C_e`` is the off-bridge error covariance (known, absolute); ``σ²`` the white part
+    that only the bridge rows show (vibration, model error), chosen by maximising the
+    restricted likelihood over a grid (λ by GCV at each σ²).
+    """
+    c0 = max(float(np.mean([ev.mean() for ev, _ in eig])), 1e-30)  # C_e(0)
+    best = None
+    for f in np.logspace(-4, 2, 13):
+        wp, half_logdet = _whiten(prob, eig, f * c0)
+        red = _reduce(wp)
+        free = wp.free
+        P, Q = wp.P[np.ix_(free, free)], wp.Q[np.ix_(free, free)]
+        lam_f = lam if lam is not None else _gcv(red, free, P, Q, _lam_grid(red, free, P))[0]
+        A, b = red.A.sum(0)[np.ix_(free, free)], red.b.sum(0)[free]
+        th = _solve_normal(A, b, P, Q, lam_f)
+        rss = red.yy.sum() - 2 * th @ b + th @ A @ th
+        # REML: the nuisance's own determinant, −½ Σ log|N_wᵀ N_w|.
+        nn = sum(np.linalg.slogdet(rd.N.T @ rd.N)[1] for rd in wp.runs if rd.N.shape[1])
+        ll = half_logdet - 0.5 * rss - 0.5 * nn
+        if best is None or ll > best[0]:
+            best = (ll, f * c0, wp, red, lam_f)
+    return best[1:]
 
 
 def offbridge_spectrum(
@@ -789,11 +818,6 @@ def _noise_rms(refs, unit) -> float:
 # Statistics and bootstrap
 
 
-def _line_stats(xk, values, L, x_mid):
-    """Mid value (interpolated at x_mid) and area (trapezoid over the line's support)."""
-    return float(np.interp(x_mid, xk, values)), float(np.trapezoid(values, xk))
-
-
 def _boot_indices(n_runs, n_boot, seed):
     rng = np.random.default_rng(seed)
     return rng.integers(0, n_runs, size=(n_boot, n_runs))
@@ -866,6 +890,28 @@ def lowpass(values, dx, cutoff_wavelength_m, order=4):
     pad = len(values)
     z = np.concatenate([np.zeros(pad), values, np.zeros(pad)])
     return sosfiltfilt(sos, z)[pad:-pad]
+
+
+def track_signature(
+    profiles: BatchProfiles, bogie: int = 1, length_m: float = TRACK_SIGNATURE_M, dx: float = 0.25
+) -> tuple[np.ndarray, np.ndarray]:
+    """Batch-mean AP (both axles of the bogie, all runs) before the bridge, m.
+
+    Positions ``x`` from ``−length_m`` to ``−d − 1`` m (or what the records hold), high-
+    passed at 25 m wavelength.
+    """
+    a, b = 2 * (bogie - 1), 2 * (bogie - 1) + 1
+    d = axle_spacing(profiles.runs[0], bogie)
+    x0 = max(-length_m, max(max(r.x[a].min(), r.x[b].min()) for r in profiles.runs))
+    xs = np.arange(np.ceil(x0 / dx) * dx, -d - 1.0, dx)
+    if len(xs) < 10:
+        return np.zeros(0), np.zeros(0)
+    aps = [np.interp(xs, r.x[h], r.ap_time[h]) for r in profiles.runs for h in (a, b)]
+    mean = np.mean(aps, axis=0)
+    mean = mean - np.polyval(np.polyfit(xs, mean, 2), xs)
+    # Wavelengths up to 25 m (the longitudinal-level band D1 of EN 13848): many independent
+    # wavelengths over the stretch, so two different tracks do not correlate by chance.
+    return xs, mean - lowpass(mean, dx, 25.0)
 
 
 # --------------------------------------------------------------------------------------
@@ -1080,8 +1126,14 @@ def mr_il(
 
     cross_x = cross_v = None
     if "cross" in routes:
-        spec = offbridge_spectrum(profiles, bogie, h) if cross_gls else None
-        probc, kg = _build_cross(refs, L, wbar, unit, j0, kj, spectrum=spec)
+        if cross_gls:
+            spec = offbridge_spectrum(profiles, bogie, h)
+            probc, kg, eig = _build_cross(refs, L, wbar, unit, j0, kj, spectrum=spec)
+            sigma2, probc, redc0, lam_c = _gls_cross(probc, eig, lam.get("cross"))
+            lam = lam | {"cross": lam_c}
+            lams["cross_sigma2"] = sigma2 * unit**2
+        else:
+            probc, kg = _build_cross(refs, L, wbar, unit, j0, kj)
         xg = kg * h
         x_mid = 0.5 * (L + d)
 
@@ -1113,7 +1165,10 @@ def mr_il(
         )
 
     speeds = np.array([r.speed_mps for r in refs])
+    tx, tap = track_signature(profiles, bogie)
     return InfluenceLine(
+        track_x=tx,
+        track_ap=tap,
         speeds_mps=speeds,
         boot_speed_mps=np.array([speeds[s].mean() for s in idx]),
         x=xj,

@@ -1,11 +1,11 @@
 """Profile bias and track-compliance bias of the MR-IL, before and after their removal.
 
-    python scripts/mril_bias.py HEALTHY DAMAGED... --out DIR [--model carriage|halfcar]
-                                [--properties truth|default]
+    python scripts/mril_bias.py HEALTHY[,HEALTHY...] OTHER... --out DIR
+                                [--model carriage|halfcar] [--properties truth|default]
 
-For a site's healthy batch and its other batches: the paper's raw J⁰ (Eq 16–17 on the
-raw APs: profile and compliance in it), its bridge part (compliance removed), the
-profile-free cross MR-IL, and the damage indicators of every route against
+For a site's healthy batch(es) (comma-separated: pooled) and its other batches: the
+paper's raw J⁰ (Eq 16–17 on the raw APs: profile and compliance in it), its bridge part
+(compliance removed), the profile-free cross MR-IL, and the damage indicators of every route against
 ``d1_true`` / ``d2_true`` of truth.json. Writes PNG figures (matplotlib Agg) and
 ``mril_bias.json`` into DIR and prints a table. ``--properties truth`` uses each run's
 true masses and speed and the true global properties (tests this stage alone).
@@ -68,8 +68,11 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     routes = ("raw", "cross", "profile") if args.profile_route else ("raw", "cross")
 
-    hb, ht, hil = analyse(args.healthy, args.model, args.properties, routes)
-    res = [(Path(args.healthy).name, ht, hil)]
+    healthy = args.healthy.split(",")
+    base = [analyse(h, args.model, args.properties, routes) for h in healthy]
+    hils = [b[2] for b in base]
+    hil = hils[0]
+    res = [(Path(h).name, b[1], b[2]) for h, b in zip(healthy, base, strict=True)]
     for p in args.others:
         _, t, il = analyse(p, args.model, args.properties, routes)
         res.append((Path(p).name, t, il))
@@ -77,7 +80,7 @@ def main(argv=None) -> int:
     rows = []
     print(f"{'batch':>16} {'d1_true':>8} {'d2_true':>8} | {'route':>7} {'D1':>7} {'D2':>7}")
     for name, t, il in res:
-        dm = damage(il, [hil])
+        dm = damage(il, hils)
         row = {
             "batch": name,
             "d1_true": t.get("d1_true"),
@@ -147,6 +150,11 @@ def main(argv=None) -> int:
     fig.savefig(out / "indicators_by_route.png", dpi=90)
     plt.close(fig)
     (out / "mril_bias.json").write_text(json.dumps(rows, indent=1, default=float))
+    for key in ("D1", "D2", "D1_paper", "D2_paper"):
+        truth_key = "d1_true" if key.startswith("D1") else "d2_true"
+        errs = [abs(r[key] - r[truth_key]) for r in rows if r[truth_key] is not None]
+        if errs:
+            print(f"max |{key} - {truth_key}| = {max(errs):.2f} points over {len(errs)} batches")
     print(f"wrote {out}/mril_before_after.png, indicators_by_route.png, mril_bias.json")
     return 0
 

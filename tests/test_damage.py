@@ -96,3 +96,36 @@ def test_best_route_rule_uses_bridge_part_when_axles_span_most_of_the_bridge():
     il = mr_il(synthetic_batch(n_runs=2, L=20.0, d=17.0, pre=40), 20.0, n_boot=0, routes=("raw",))
     assert best_route(il) == "bridge"
     assert np.isfinite(damage(il, [il]).D1_percent)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.0, 0.3), st.floats(0.0, 0.02), st.floats(5.0, 40.0))
+def test_equal_speed_parameter_recovers_the_static_loss(loss, beta, v):
+    """If the statistic grows with the speed parameter α = v / (2 f₁ L) along a line,
+    s(α) = s₀ (1 + b α), and f₁ ∝ √EI, a damaged bridge at speed v reads like the healthy
+    one at v / √(1 − D), scaled by 1/(1 − D): the comparison at equal α undoes it."""
+    from railopt.damage import _equal_alpha
+
+    s0 = 1e-8
+    h = s0 * (1 + beta * v)
+    d = s0 / (1 - loss) * (1 + beta * v / np.sqrt(1 - loss))
+    rel_slope = beta / (1 + beta * v)  # per m/s, relative to the statistic at v
+    assert float(_equal_alpha(h, d, rel_slope, v)) == pytest.approx(100 * loss, abs=1e-6)
+    assert float(_equal_alpha(h, d, 0.0, v)) == pytest.approx(float(eq24(h, d)))
+
+
+def test_baselines_on_another_track_are_set_aside():
+    """Two healthy baselines, one on the batch's own track: only that one is used."""
+    from railopt.damage import same_track
+
+    own = synthetic_batch(n_runs=3, L=L, EI=EI, seed=1, profile_rms=1e-3, profile_seed=7)
+    other = synthetic_batch(n_runs=3, L=L, EI=EI, seed=3, profile_rms=1e-3, profile_seed=8)
+    dam = synthetic_batch(
+        n_runs=3, L=L, EI=EI * 0.9, seed=2, profile_rms=1e-3, profile_seed=7, compliance=0.0
+    )
+    i_own, i_other, i_dam = (mr_il(b, L, site_id="s", n_boot=20) for b in (own, other, dam))
+    assert same_track(i_own, i_dam) is True
+    assert same_track(i_other, i_dam) is False
+    res = damage(i_dam, [i_other, i_own])
+    assert res.same_track_baselines is True
+    assert res.n_baseline_runs == i_own.n_runs
