@@ -40,9 +40,13 @@ from .errors import InputError, RailoptError
 from .influence import InfluenceLine
 
 #: How ``route="auto"`` picks the best estimate: the profile-free cross MR-IL when the
-#: bogie's axle spacing leaves it at least half the span (L − d ≥ L/2), else the bridge
-#: part of the joint J⁰ (compliance removed; the profile is then not removed).
-BEST_ROUTE_RULE = "cross if L - d >= L/2 else bridge"
+#: bogie's axle spacing leaves it at least half the span (L − d ≥ L/2) and its error
+#: (off-bridge RMS of the two axles' difference over its on-bridge RMS) is at most
+#: MAX_CROSS_ERROR; else the weights route (profile as a shared unknown, separated by the
+#: runs' load spread; blind to errors common to both axles) when the loads vary; else
+#: the bridge part of the joint J⁰ (compliance removed; the profile then is not).
+BEST_ROUTE_RULE = "cross if L - d >= L/2 and error <= 0.1, else weights, else bridge"
+MAX_CROSS_ERROR = 0.1
 
 
 #: Correlation of the off-bridge mean APs above which two batches are on the same track.
@@ -126,10 +130,12 @@ def eq24(healthy: float | np.ndarray, damaged: float | np.ndarray):
 
 
 def best_route(il: InfluenceLine) -> str:
-    """The route of :data:`BEST_ROUTE_RULE` for this line's span and axle spacing."""
+    """The route of :data:`BEST_ROUTE_RULE` for this line's span, axle spacing and data."""
     L, d = il.bridge_length_m, il.spacing_m
-    if "cross" in il.lines and L - d >= 0.5 * L:
+    if "cross" in il.lines and L - d >= 0.5 * L and il.cross_error_ratio <= MAX_CROSS_ERROR:
         return "cross"
+    if "weights" in il.lines:
+        return "weights"
     return "bridge"
 
 

@@ -65,9 +65,11 @@ CROSS_MARGIN_M = 1.0
 BRIDGE_SEGMENTS = 12
 #: Length of track before the bridge whose mean AP identifies the track, m.
 TRACK_SIGNATURE_M = 60.0
+#: Least relative spread (SD) of the runs' axle loads for the weights route.
+MIN_LOAD_SPREAD = 0.01
 #: Number of bootstrap replicates over runs.
 N_BOOT = 100
-ROUTES = ("raw", "cross", "profile")
+ROUTES = ("raw", "cross", "weights", "profile")
 #: Cut-off wavelength, as a fraction of the span, of the low-pass under the mid-span
 #: reading of the best-estimate lines.
 MID_LOWPASS_FRACTION = 0.5
@@ -482,6 +484,9 @@ class InfluenceLine:
         The batch-mean AP of the bogie's axles on the track before the bridge (m, m):
         the track's signature, to tell whether a baseline was taken on the same track
         (:func:`railopt.damage.same_track`).
+    cross_error_ratio : float
+        RMS of ``r_A(x) − r_B(x)`` off the bridge over its RMS on it
+        (:func:`cross_error_ratio`).
     """
 
     x: np.ndarray
@@ -502,6 +507,7 @@ class InfluenceLine:
     boot_speed_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
     track_x: np.ndarray = field(default_factory=lambda: np.zeros(0))
     track_ap: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cross_error_ratio: float = 0.0
 
     @property
     def j0_mean(self) -> np.ndarray:
@@ -593,6 +599,53 @@ def _build_raw(refs, L, wbar, unit, split=True, degree=NUISANCE_DEGREE):
         X = sp.hstack([sp.csr_matrix(XJ @ B), sp.csr_matrix(chi[:, None])]).tocsr()
         N = _nuisance(kr * h, L, degree)
         runs.append(_RunData(X, N, y[m]))
+    return _Problem(tuple(runs), P, np.zeros_like(P), zero), kj, B
+
+
+def _build_weights(refs, L, wbar, unit, degree=NUISANCE_DEGREE):
+    """Eq 16 rows with the profile as one unknown shared by the runs, told apart from the
+    deflection by the spread of the runs' axle loads.
+
+    ``(W_A r_A(x) − W_B r_B(x − d)) / W_A = [p(x) − ρ p(x − d)] + W_A J⁰(x) − (W_B²/W_A)
+    J⁰(x − d)`` with ρ = W_B/W_A fixed by the vehicle's geometry: the bracket is the same
+    for every run, so subtracting the batch mean at each scan removes it exactly and
+    leaves J⁰ scaled by each run's load less the mean load. Being a same-time difference
+    of two axles of one bogie, it is blind to any error common to both (the unmodelled
+    body of a half-car analysis). θ and B as :func:`_build_raw` with ``split=True``.
+    """
+    h, c = _check(refs)
+    kj = _knots(h, 0.0, L)
+    B = _bridge_basis(kj * h, L)
+    nb = B.shape[1]
+    zero = np.zeros(nb + 1, bool)
+    zero[[0, 1, nb - 2, nb - 1]] = True
+    P = np.zeros((nb + 1, nb + 1))
+    P[:nb, :nb] = _smoothness(nb, pad=False)
+    a = np.array([r.w_a / wbar for r in refs])
+    bw = np.array([r.w_b**2 / (r.w_a * wbar) for r in refs])
+    if len(refs) < 3 or np.std(a) < MIN_LOAD_SPREAD * np.mean(a):
+        raise InputError(
+            f"the runs' axle loads vary by less than {100 * MIN_LOAD_SPREAD:g} %: "
+            "the weights route cannot tell the profile from the deflection"
+        )
+    ys = []
+    for r in refs:
+        ib = np.arange(len(r.k)) - c
+        rb_shift = np.full(len(r.k), np.nan)
+        rb_shift[ib >= 0] = r.r_b[ib[ib >= 0]]
+        ys.append((r.w_a * r.r_a - r.w_b * rb_shift) / (r.w_a * unit))
+    ys = np.array(ys)
+    m = np.all(np.isfinite(ys), axis=0)
+    _rows(m & (refs[0].k * h >= 0) & (refs[0].k * h <= L + refs[0].spacing_m), "batch", "weights")
+    kr = refs[0].k[m]
+    yc = ys[:, m] - ys[:, m].mean(0)
+    SA, SB = _select(kr, kj), _select(kr - c, kj)
+    runs = []
+    for i in range(len(refs)):
+        XJ = (a[i] - a.mean()) * SA - (bw[i] - bw.mean()) * SB
+        chi = np.asarray(XJ.sum(axis=1)).ravel()
+        X = sp.hstack([sp.csr_matrix(XJ @ B), sp.csr_matrix(chi[:, None])]).tocsr()
+        runs.append(_RunData(X, _nuisance(kr * h, L, degree), yc[i]))
     return _Problem(tuple(runs), P, np.zeros_like(P), zero), kj, B
 
 
@@ -892,6 +945,36 @@ def lowpass(values, dx, cutoff_wavelength_m, order=4):
     return sosfiltfilt(sos, z)[pad:-pad]
 
 
+def cross_error_ratio(refs: tuple[MovingReference, ...], bridge_length_m: float) -> float:
+    """How much of the profile-free difference is error: RMS off the bridge / RMS on it.
+
+    Off the bridge ``r_A(x) − r_B(x)`` should vanish (no deflection difference, the
+    profile cancels); what is left is what the analysis gets wrong between the two
+    passages (a force common to both axles that the model lacks, integration drift), and
+    it is there on the bridge too. Each run's quadratic trend (fitted off the bridge) is
+    removed first.
+    """
+    L = float(bridge_length_m)
+    off, on = [], []
+    for r in refs:
+        x = r.x
+        dl = r.r_a - r.r_b
+        ok = np.isfinite(dl)
+        if ok.sum() < 10:
+            continue
+        m_off = ok & ((x < -r.spacing_m - 1.0) | (x > L + 1.0))
+        m_on = ok & (x > 0) & (x < L)
+        if m_off.sum() < 10:
+            continue
+        dl = dl - np.polyval(np.polyfit(x[m_off], dl[m_off], NUISANCE_DEGREE), x)
+        off.append(dl[m_off])
+        on.append(dl[m_on])
+    if not off or not on:
+        return float("nan")
+    a, b = np.concatenate(off), np.concatenate(on)
+    return float(np.sqrt(np.mean(a**2)) / max(np.sqrt(np.mean(b**2)), 1e-30))
+
+
 def track_signature(
     profiles: BatchProfiles, bogie: int = 1, length_m: float = TRACK_SIGNATURE_M, dx: float = 0.25
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -990,7 +1073,7 @@ def mr_il(
     bridge_length_m: float,
     *,
     bogie: int = 1,
-    routes: tuple[str, ...] = ("raw", "cross"),
+    routes: tuple[str, ...] = ("raw", "cross", "weights"),
     lam: dict | None = None,
     lowpass_wavelength_m: float | None = None,
     margin_m: float | None = None,
@@ -1013,7 +1096,8 @@ def mr_il(
     bogie : int
         Which bogie's two axles (1 = leading; the half-car has only bogie 1).
     routes : tuple of str
-        Any of ``"raw"`` (always computed: the paper's J⁰), ``"cross"``, ``"profile"``.
+        Any of ``"raw"`` (always computed: the paper's J⁰), ``"cross"``, ``"weights"``
+        (skipped when the runs' loads do not vary), ``"profile"``.
     lam : dict, optional
         Fixed regularisation weights per route (``"raw"``, ``"cross"``, ``"profile"``,
         ``"raw_runs"``); the default chooses each by GCV.
@@ -1146,6 +1230,27 @@ def mr_il(
         rm, ra, _ = _per_run(redc, probc, lams["cross"], post_cross)
         lines["cross"] = Line(xg, filt(cross_v), *post_cross(thc)[:2], bm, ba, rm, ra)
 
+    if "weights" in routes:
+        try:
+            probw, _, Bw = _build_weights(refs, L, wbar, unit)
+        except InputError:
+            probw = None  # no spread of loads (e.g. site means): route unavailable
+        if probw is not None:
+            nbw = Bw.shape[1]
+
+            def post_w(th):
+                return (*stats(xj, filt(Bw @ th[:nbw] * scale_j), L / 2), th[nbw] * scale_j)
+
+            redw, lams["weights"], thw, secs["weights"] = _fit(
+                probw, lam.get("weights"), solver, compress
+            )
+            bm, ba, bc = _boot_joint(redw, probw, lams["weights"], idx, post_w)
+            # One run's centred data hold no J⁰ of their own: no per-run statistics.
+            mid, area, cw = post_w(thw)
+            lines["weights"] = Line(
+                xj, filt(Bw @ thw[:nbw] * scale_j), mid, area, bm, ba, offset=cw, boot_offset=bc
+            )
+
     if "profile" in routes:
         probp, _, Bj, (sj, sc, sg, spf) = _build_profile(refs, L, wbar, unit)
 
@@ -1166,9 +1271,11 @@ def mr_il(
 
     speeds = np.array([r.speed_mps for r in refs])
     tx, tap = track_signature(profiles, bogie)
+    ratio = cross_error_ratio(refs, L)
     return InfluenceLine(
         track_x=tx,
         track_ap=tap,
+        cross_error_ratio=ratio,
         speeds_mps=speeds,
         boot_speed_mps=np.array([speeds[s].mean() for s in idx]),
         x=xj,

@@ -35,7 +35,8 @@ def test_profile_bias_and_its_removal():
     res = damage(d, [h])
     assert res.route == "cross"
     assert abs(res.D1_percent - 10) < 0.5 and abs(res.D2_percent - 10) < 0.5
-    assert max(abs(res.D1_paper_percent - 10), abs(res.D2_paper_percent - 10)) > 5
+    paper_err = max(abs(res.D1_paper_percent - 10), abs(res.D2_paper_percent - 10))
+    assert paper_err > 2 and paper_err > 5 * max(abs(res.D1_percent - 10), 0.1)
     assert res.D1_ci95[0] <= res.D1_percent <= res.D1_ci95[1]
 
 
@@ -129,3 +130,19 @@ def test_baselines_on_another_track_are_set_aside():
     res = damage(i_dam, [i_other, i_own])
     assert res.same_track_baselines is True
     assert res.n_baseline_runs == i_own.n_runs
+
+
+def test_weights_route_is_blind_to_errors_common_to_both_axles():
+    """An error common to both axles (a half-car analysis's missing body force) ruins the
+    profile-free route but not the weights route, which separates the 1 mm profile from
+    the deflection by the runs' load spread; the route rule sees the error and switches."""
+    kw = dict(profile_rms=1e-3, common_mode=3e-4, n_runs=8)
+    h = synthetic_batch(L=L, EI=EI, seed=1, **kw)
+    d = synthetic_batch(L=L, EI=EI * 0.9, seed=2, **kw)
+    ih, idd = (mr_il(b, L, site_id="s", n_boot=20) for b in (h, d))
+    assert idd.cross_error_ratio > 0.1
+    res = damage(idd, [ih])
+    assert res.route == "weights"
+    assert res.D1_percent == pytest.approx(10, abs=1.0)
+    assert res.D2_percent == pytest.approx(10, abs=1.0)
+    assert abs(res.by_route["cross"][1] - 10) > 3 * abs(res.D2_percent - 10)

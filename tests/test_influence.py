@@ -53,6 +53,7 @@ def synthetic_batch(
     post=30.0,
     fs=500.0,
     profile_seed=7,
+    common_mode=0.0,
 ):
     """Quasi-static APs of a 2-axle bogie over a simply supported beam.
 
@@ -87,6 +88,7 @@ def synthetic_batch(
         ts = t / t[-1]
         ap = ap + drift * rng.standard_normal((2, 3)) @ np.array([np.ones_like(ts), ts, ts**2])
         ap = ap + noise * rng.standard_normal(ap.shape)
+        ap = ap + common_mode * np.sin(2 * np.pi * 1.2 * t + rng.uniform(0, 2 * np.pi))
         x = np.array([xa, xb])
         ap_d, dr = off_bridge_detrend(ap, t, x)
         runs.append(
