@@ -81,6 +81,7 @@ def calibrate(
     analysis: str = "carriage",
     progress: bool = False,
     problem_options: ProblemOptions | None = None,
+    mass_level: str = "site-mean",
     **options,
 ) -> CalibrationResult:
     """Calibrate every run's local properties from the off-bridge data of a batch.
@@ -94,6 +95,11 @@ def calibrate(
         Show a progress bar (CE generations) on stderr.
     problem_options : ProblemOptions, optional
         Discretisation and priors (see :class:`ProblemOptions`).
+    mass_level : {"site-mean", "data"}
+        Batch level of the reported m_v and I_v: ``"site-mean"`` (default) scales the
+        fitted values by one factor per unknown so that their batch mean is the site
+        mean (the data fix the ratios between runs, not the level, which a common error
+        of the reference k_s moves; see :mod:`.problem`); ``"data"`` reports the fit.
     **options
         Passed to the solver (e.g. ``population``, ``seed`` for CE; ``max_iter`` for IPOPT).
 
@@ -145,12 +151,17 @@ def calibrate(
         rep = rep2
     _check_prior(problem, theta, batch)
     fisher = problem.fisher(theta)
+    theta_fit = theta
+    if mass_level == "site-mean":
+        theta = problem.anchor(theta_fit)
+    elif mass_level != "data":
+        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
     props = _properties(batch, problem, theta)
     return CalibrationResult(
         properties=props,
         method=method,
         seconds=rep["seconds"],
-        objective=float(problem.objective(theta)),
+        objective=float(problem.objective(theta_fit)),
         converged=bool(rep["converged"]),
         history=list(rep["history"]),
         evaluations=int(rep["evaluations"]),
@@ -163,7 +174,7 @@ def calibrate(
         delay_speed_mps=problem.delay_speed.copy(),
         gps_speed_mps=problem.gps.copy(),
         build_seconds=build_s,
-        extra={k: v for k, v in rep.items() if k not in ("history",)},
+        extra={k: v for k, v in rep.items() if k not in ("history",)} | {"theta_fit": theta_fit},
     )
 
 

@@ -15,8 +15,11 @@ carriage: m_v, I_v, v of every run), in the scaled variables z = θ / θ_ref:
    stops when a restart improves the best objective by less than ``restart_rtol``
    (relative), or after ``max_restarts``.
 
-The result is the best sample seen; ``converged`` means the last restart ended by the σ
-rule and did not improve the best value (so more restarts would not help).
+With ``anchor_masses`` every sample is anchored (each mass scaled so that its batch
+mean is the site mean, see :mod:`.problem`) before it is evaluated, so CE searches the
+same set as the gradient solvers. The result is the best sample seen; ``converged``
+means the last restart ended by the σ rule and did not improve the best value (so
+more restarts would not help).
 """
 
 from __future__ import annotations
@@ -82,17 +85,24 @@ def cross_entropy(
     ref = problem.theta_ref
     lo = (problem.lower / ref)[:, free]
     hi = (problem.upper / ref)[:, free]
-    mu = (np.asarray(start if start is not None else problem.start()) / ref)[:, free]
+    mu0 = problem.anchored_if_asked(
+        np.asarray(start if start is not None else problem.start(), float)
+    )
+    mu = (mu0 / ref)[:, free]
     sd0 = opt.init_sd * (problem.prior_sd / ref)[:, free]
     n, nf = mu.shape
     P = opt.population or max(200, 4 * 30 * nf)
     n_elite = max(int(round(opt.elite * P)), 2)
     full = np.array(ref[None], copy=True)
 
-    def evaluate(z):
+    def anchored(z):
         th = np.repeat(full, len(z), axis=0)
         th[:, :, free] = z * ref[None][:, :, free]
-        return problem.objective(th)
+        th = problem.anchored_if_asked(th)
+        return th, (th / ref[None])[:, :, free]
+
+    def evaluate(z):
+        return problem.objective(anchored(z)[0])
 
     t0 = time.perf_counter()
     best_z = mu.copy()
@@ -108,7 +118,7 @@ def cross_entropy(
         ended_by_rule = False
         for _ in range(opt.max_generations):
             z = mu[None] + sd[None] * rng.standard_normal((P, n, nf))
-            z = np.clip(z, lo[None], hi[None])
+            z = anchored(np.clip(z, lo[None], hi[None]))[1]
             f = evaluate(z)
             evals += P
             gens += 1
@@ -137,6 +147,7 @@ def cross_entropy(
             break
     theta = ref.copy()
     theta[:, free] = best_z * ref[:, free]
+    theta = problem.anchored_if_asked(theta)
     return CEResult(
         theta=theta,
         objective=best_f,

@@ -29,13 +29,26 @@ maps time to position: R_ih(x_k) = r_h(t_e + (x_k + offset_h) / v).
 for ``base`` (so the AP is the foundation's), then ``base`` and the body forcing are low-
 passed (zero phase) and decimated: ``base`` to ``fs_base`` and interpolated by a cubic
 B-spline (exact interpolation), the body DOFs integrated by Newmark at ``fs_body`` and
-interpolated linearly (their response is below a few Hz).
+interpolated by a cubic B-spline with the samples as coefficients (their response is
+below a few Hz). Both interpolants are C² in the speed.
 
 *Priors.* Site means with relative sd ``mass_prior_sd`` (default 10 %: a passenger
 load varies by about that); speed centred on the delay-based speed of :mod:`.speed`
 (an independent measurement: GPS can be badly off) with its standard error, floored.
 The data term's σ is the RMS misfit per independent grid sample at the reference start
 point; so the data weigh as many independent observations as the band holds.
+
+*What Eq 11 cannot see: the batch level.* Eq 11 compares runs with each other. Scaling
+every run's speed by one factor stretches every AP alike and leaves Eq 11 unchanged
+exactly (the AP in time does not depend on v), so the batch level of the speeds comes
+from the delay-based speeds (the geometry L_v). For the masses the data determine the
+body modes, i.e. k_s/m_v and k_s L_v²/I_v: a common error of the reference k_s (a few
+per cent, as the batch format allows) moves every calibrated m_v and I_v by the same
+factor while the ratios between runs stay right (on the project's blind-test batches:
+correlation of calibrated with true m_v 0.99, a common bias of +5 to +7 % for k_s 7 % off).
+So, by default (``anchor_masses``), the batch mean of m_v and of I_v is held at the
+site mean and the data decide how the runs differ from it: a linear equality
+constraint for the gradient solvers, a normalisation of every sample for CE.
 """
 
 from __future__ import annotations
@@ -89,6 +102,8 @@ class ProblemOptions:
         Floor of the relative sd of the speed prior.
     speed_bound : float
         Relative bound of the speed around its prior centre (the solvers' box).
+    anchor_masses : bool
+        Hold the batch mean of each mass unknown at its site mean (see module doc).
     """
 
     min_wavelength_m: float = 2.0
@@ -100,7 +115,8 @@ class ProblemOptions:
     margin_m: float = 3.0
     mass_prior_sd: float = 0.10
     speed_prior_sd_min: float = 0.002
-    speed_bound: float = 0.03
+    speed_bound: float = 0.01
+    anchor_masses: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,24 +276,26 @@ class CalibrationProblem:
             masses = theta[..., :J]
             u, v = self.body_states(masses)
             b = np.einsum("hj,pnjk->pnhk", self.Pc, v) + np.einsum("hj,pnjk->pnhk", self.Pk, u)
+            # body part: cubic B-spline with the samples as coefficients (a quasi-
+            # interpolant: smooth in the speed; its mild smoothing is in time, the same
+            # for every run, and < 0.3 % below 1.5 Hz at 50 Hz)
             sb = tau / self.dt_body
             k0 = np.floor(sb).astype(int)
-            g = sb - k0
+            wb, dwb = _cubic_weights(sb - k0)
             pidx = np.arange(P)[:, None, None, None]
-            b0 = b[pidx, idx_run, idx_ax, k0]
-            b1 = b[pidx, idx_run, idx_ax, k0 + 1]
-            R += (1 - g) * b0 + g * b1
+            taps = [b[pidx, idx_run, idx_ax, k0 + t - 1] for t in range(4)]
+            R += sum(wb[t] * taps[t] for t in range(4))
             if derivatives:
-                dR_dtau += (b1 - b0) / self.dt_body
+                dR_dtau += sum(dwb[t] * taps[t] for t in range(4)) / self.dt_body
                 # d/dm of the Newmark response: -(∂den/∂m)/den applied to the response.
                 for jj in range(J):
                     du, dv = self._mass_derivative(masses, u, v, jj)
                     db = self.Pc[None, None, :, jj, None] * dv[:, :, None, :] + (
                         self.Pk[None, None, :, jj, None] * du[:, :, None, :]
                     )
-                    dR[:, :, jj] = (1 - g) * db[pidx, idx_run, idx_ax, k0] + g * db[
-                        pidx, idx_run, idx_ax, k0 + 1
-                    ]
+                    dR[:, :, jj] = sum(
+                        wb[t] * db[pidx, idx_run, idx_ax, k0 + t - 1] for t in range(4)
+                    )
         if derivatives:
             dtau_dv = -(tau - self.t_entry[None, :, None, None]) / theta[..., 2][..., None, None]
             dR[:, :, 2] = dR_dtau * dtau_dv
@@ -373,13 +391,17 @@ class CalibrationProblem:
         theta = np.asarray(theta, float)
         free = self.free
         _, J = self.residuals(theta, jacobian=True)
-        H = J.T @ J
         n, nf = self.n_runs, int(free.sum())
         m = len(J) - n * nf
         Jd = J[:m]
         data_diag = np.einsum("ij,ij->j", Jd, Jd).reshape(n, nf)
-        cov = np.linalg.pinv(H)
-        post_sd = np.sqrt(np.clip(np.diag(cov), 0, None)).reshape(n, nf)
+        # covariance in the anchored subspace (scaled: columns × θ_ref)
+        sc = self.theta_ref[:, free].ravel()
+        Jz = J * sc[None, :]
+        T = self.reduction()
+        Hr = T.T @ (Jz.T @ Jz) @ T
+        cov_z = T @ np.linalg.pinv(Hr) @ T.T
+        post_sd = (np.sqrt(np.clip(np.diag(cov_z), 0, None)) * sc).reshape(n, nf)
         out_info = np.full((n, 3), np.nan)
         out_sd = np.full((n, 3), np.nan)
         out_info[:, free] = data_diag
@@ -392,10 +414,44 @@ class CalibrationProblem:
             "data_share": share,
         }
 
+    # ------------------------------------------------------------------ anchoring
+    @property
+    def n_anchor(self) -> int:
+        return self.n_mass if self.options.anchor_masses else 0
+
+    def reduction(self):
+        """Null-space basis T (n·nf, n·nf − n_anchor) of the anchoring constraints.
+
+        Flattened scaled free unknowns (run-major) are ``z = 1 + T η`` for any η: the
+        mean over runs of each scaled mass is 1 (the site mean).
+        """
+        from scipy.linalg import null_space
+
+        n, nf = self.n_runs, int(self.free.sum())
+        if not self.n_anchor:
+            return np.eye(n * nf)
+        Cn = np.zeros((self.n_anchor, n * nf))
+        for j in range(self.n_anchor):
+            Cn[j, j::nf] = 1.0 / n
+        return null_space(Cn)
+
+    def anchor(self, theta):
+        """Scale each mass unknown so its batch mean is the site mean; (..., n, 3)."""
+        theta = np.array(theta, float, copy=True)
+        for j in range(self.n_mass):
+            ref = self.theta_ref[:, j]
+            ratio = (theta[..., j] / ref).mean(axis=-1, keepdims=True)
+            theta[..., j] = theta[..., j] / ratio
+        return theta
+
     # ------------------------------------------------------------------ helpers
     def start(self) -> np.ndarray:
         """The prior centre (site means, delay-based speeds): (n, 3)."""
         return self.prior_mean.copy()
+
+    def anchored_if_asked(self, theta):
+        """:meth:`anchor` when ``options.anchor_masses``, else ``theta`` unchanged."""
+        return self.anchor(theta) if self.n_anchor else np.asarray(theta, float)
 
     def to_z(self, theta):
         return np.asarray(theta) / self.theta_ref
@@ -478,7 +534,7 @@ def build_problem(
     v_lo, v_hi = v_prior * (1 - bound), v_prior * (1 + bound)
 
     # --- band and rates
-    f_cut = float(v_lo.min() / opt.min_wavelength_m)
+    f_cut = float(v_prior.min() / opt.min_wavelength_m)
     fs_base_target = min(opt.base_oversampling * f_cut, fs)
     dx = opt.dx_m or opt.min_wavelength_m / 4
 
@@ -486,11 +542,11 @@ def build_problem(
     sys0 = props.vehicle(0, analysis).system()
     offsets = np.asarray(sys0.axle_offsets_m, float)
     t_entry = np.array([r.bridge_entry_time_s for r in batch.runs])
-    x_lo = float(np.max(v_hi * (opt.t_skip_s - t_entry)))  # axle 1 at t_skip, fastest
+    x_lo = float(np.max(v_lo * (opt.t_skip_s - t_entry)))  # axle 1 at t_skip, slowest
     x_hi = -opt.margin_m
     length = x_hi - x_lo
     if length < MIN_CALIBRATION_M:
-        worst = batch.runs[int(np.argmax(v_hi * (opt.t_skip_s - t_entry)))].file
+        worst = batch.runs[int(np.argmax(v_lo * (opt.t_skip_s - t_entry)))].file
         raise CalibrationError(
             f"{batch.path}: only {max(length, 0):.1f} m of off-bridge track common to all runs "
             f"(run {worst} is the shortest); calibration needs at least "

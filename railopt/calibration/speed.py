@@ -8,7 +8,8 @@ per mille; the short one (2·L_b ≈ 2.6 m) is an independent, coarser check. Th
 computed with the reference properties: a few per cent error there changes their shape
 slightly but not where the features of the track are, so the delay is insensitive to it.
 
-The band-pass keeps 1-8 m wavelengths (see :data:`ALIGN_BAND_M`). The search covers 0.5–2× the GPS speed (a GPS reading can be badly off); the delay is
+The band-pass keeps 1-8 m wavelengths (see :data:`ALIGN_BAND_M`). The search covers
+0.5–2× the GPS speed (a GPS reading can be badly off); the delay is
 first found on a coarse grid by normalised correlation, then refined by least squares on
 a cubic spline of the delayed signal.
 """
