@@ -12,8 +12,9 @@ Hessian), ``"ipopt-gn"`` (the same with a Gauss-Newton Hessian), ``"ipopt-lbfgs"
 residuals, analytic Jacobian) and ``"ce"`` (Cross-Entropy, as the paper). All minimise
 the same objective (:mod:`.problem`). ``analysis="halfcar"``: the half-car standing for
 bogie 1 (Section 6.2) keeps the site means for the body (its axle loads) and has no
-local mass unknowns: only the speeds are calibrated, by the same objective on its two
-axles.
+local mass unknowns: on a carriage batch the speeds are those of the carriage
+calibration (the speed belongs to the run, and the half-car's two APs would bias it);
+on a 2-axle batch, the speeds are calibrated by the same objective on its two axles.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..batch import Batch, write_json
+from ..batch import CARRIAGE, Batch, write_json
 from ..properties import Properties, RunProperties, default_properties
 from .problem import CalibrationError, CalibrationProblem, ProblemOptions, build_problem
 from .result import CalibrationResult
@@ -118,7 +119,13 @@ def calibrate(
             f"unknown calibration method {method!r} (one of {', '.join(METHODS)})"
         )
     t0 = time.perf_counter()
-    problem = build_problem(batch, analysis, problem_options)
+    # The speed is the run's, whatever the analysis model. The half-car standing for
+    # bogie 1 is only an approximation of the carriage's bogie (no body coupling), and
+    # fitting the speeds through its two APs biases them (0.3-0.7 % on a synthetic batch
+    # against 0.04 % with the carriage); so on a carriage batch the speeds come from the
+    # carriage problem (its masses as nuisances) and the half-car keeps the site means.
+    fit_model = "carriage" if batch.vehicle.model == CARRIAGE else analysis
+    problem = build_problem(batch, fit_model, problem_options)
     build_s = time.perf_counter() - t0
     cb = None
     bar = None
@@ -144,7 +151,7 @@ def calibrate(
         if not edge.any():
             break
         opt = replace(problem.options, speed_bound=3 * problem.options.speed_bound)
-        problem = build_problem(batch, analysis, opt)
+        problem = build_problem(batch, fit_model, opt)
         theta, rep2 = solve(problem, method, progress=cb, **options)
         rep2["seconds"] += rep["seconds"]
         rep2["evaluations"] += rep["evaluations"]
@@ -156,7 +163,11 @@ def calibrate(
         theta = problem.anchor(theta_fit)
     elif mass_level != "data":
         raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
-    props = _properties(batch, problem, theta)
+    keys = problem.local_keys if analysis == "carriage" else ()
+    if not keys:  # the half-car reports the site means
+        theta = theta.copy()
+        theta[:, :2] = problem.theta_ref[:, :2]
+    props = _properties(batch, keys, theta)
     return CalibrationResult(
         properties=props,
         method=method,
@@ -198,12 +209,12 @@ def _check_prior(problem: CalibrationProblem, theta, batch: Batch) -> None:
             )
 
 
-def _properties(batch: Batch, problem: CalibrationProblem, theta) -> Properties:
+def _properties(batch: Batch, keys, theta) -> Properties:
     base = default_properties(batch)
     runs = []
     for i, r in enumerate(base.runs):
         local = dict(r.local)
-        for j, key in enumerate(problem.local_keys):
+        for j, key in enumerate(keys):
             local[key] = float(theta[i, j])
         runs.append(RunProperties(r.file, local, float(theta[i, 2])))
     return Properties(base.model, base.global_, tuple(runs))

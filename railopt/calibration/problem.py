@@ -523,7 +523,10 @@ def build_problem(
     dsd = np.empty(n)
     corr = np.empty(n)
     for i in range(n):
-        est = run_speeds(batch, props, i, analysis)
+        # speed is the run's, whatever the analysis model: use every bogie the batch has
+        est = run_speeds(
+            batch, props, i, "carriage" if batch.vehicle.model == CARRIAGE else analysis
+        )
         best = est.get("bogies", est["axles"])
         dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
     # A delay estimate with a poor alignment is not trusted: fall back to GPS, wide sd.
@@ -593,7 +596,8 @@ def build_problem(
         Pk = np.zeros((len(offsets), 0))
     # the grid must stay inside every run's samples at every allowed speed
     tmax = np.max(t_entry + (grid[-1] + offsets[-1]) / v_lo)
-    if tmax / dt_base + 3 > N or tmax / dt_body + 2 > body_force.shape[-1]:
+    body_short = len(body_c) and tmax / dt_body + 3 > body_force.shape[-1]
+    if tmax / dt_base + 3 > N or body_short:
         raise CalibrationError(f"{batch.path}: a run record ends before its last off-bridge axle")
 
     # --- scaling, priors, box

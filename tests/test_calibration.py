@@ -1,0 +1,248 @@
+"""Fleet self-calibration: recovery of known local properties, consistency, errors.
+
+Synthetic batches: a random profile on rigid track (so the AP is the profile exactly),
+bogie signals from the forward Newmark model with known per-run m_v, I_v and speed;
+the reference globals are exact, so the solvers must recover the truth closely.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from railopt.batch import read_batch, write_batch
+from railopt.calibration import (
+    CalibrationError,
+    ProblemOptions,
+    build_problem,
+    calibrate,
+    write_calibration,
+)
+from railopt.calibration.speed import delay_speed
+from railopt.newmark import forward_signals
+from railopt.vehicles import parameter_sets
+
+SAMPLES = "/work/shared/samples/sample-bridge"
+
+
+def random_profile(rng, length_m, lam=(1.0, 40.0), rms=1e-3, n=120):
+    """Smooth random profile r(x) (sum of sinusoids, amplitude ∝ wavelength^1.5),
+    tapered to zero slope and value at its start."""
+    lam_k = np.exp(rng.uniform(np.log(lam[0]), np.log(lam[1]), n))
+    amp = lam_k**1.5
+    ph = rng.uniform(0, 2 * np.pi, n)
+
+    def r(x):
+        x = np.asarray(x, float)
+        y = np.sum(amp * np.sin(2 * np.pi * x[..., None] / lam_k + ph), axis=-1)
+        return y
+
+    xs = np.linspace(0, length_m, 4000)
+    scale = rms / np.std(r(xs))
+
+    def prof(x):
+        x = np.asarray(x, float)
+        taper = np.clip(x / 15.0, 0, 1) ** 3 * (
+            6 * np.clip(x / 15.0, 0, 1) ** 2 - 15 * np.clip(x / 15.0, 0, 1) + 10
+        )
+        return scale * taper * r(x)
+
+    return prof
+
+
+def make_batch(tmp_path, n_runs=5, seed=1, approach_m=80.0, fs=1000.0, site_mean_factor=1.0):
+    """A batch over a rigid track with known local properties; returns (path, truth)."""
+    rng = np.random.default_rng(seed)
+    car = parameter_sets()["table4"]
+    prof = random_profile(rng, approach_m + 200)
+    dt = 1 / fs
+    runs, meta_runs, truth = {}, [], []
+    for i in range(n_runs):
+        m_v = car.m_v * (1 + 0.08 * rng.standard_normal())
+        I_v = car.I_v * (m_v / car.m_v) * (1 + 0.03 * rng.standard_normal())
+        v = rng.uniform(22, 32)
+        x0 = 30.0  # profile coordinate of axle 4 at t = 0 (the taper lies behind it)
+        offs = np.array([0.0, 2 * car.L_b, 2 * car.L_v, 2 * car.L_v + 2 * car.L_b])
+        x1_0 = x0 + offs[-1]  # axle 1 at t = 0
+        te = approach_m / v  # axle 1 reaches the "bridge" at x1_0 + approach_m
+        t = np.arange(int((te + (offs[-1] + 10) / v) * fs)) * dt
+        xa = x1_0 + v * t[:, None] - offs[None, :]
+        r = prof(xa)
+        h = 1e-4
+        r_dot = (prof(xa + h) - prof(xa - h)) / (2 * h) * v
+        r = r - r[0]
+        veh = car.__class__(**{**car.__dict__, "m_v": m_v, "I_v": I_v})
+        sig = forward_signals(veh.system(), r, r_dot, dt)
+        fname = f"run_{i:03d}.csv"
+        runs[fname] = {"time_s": t} | {
+            k: sig[k]
+            for k in ("bogie1_acc", "bogie1_pitch_rate", "bogie2_acc", "bogie2_pitch_rate")
+        }
+        gps = v * (1 + (0.08 if i == 1 else 0.01 * rng.standard_normal()))
+        meta_runs.append({"file": fname, "speed_gps_mps": round(gps, 3), "bridge_entry_time_s": te})
+        truth.append({"m_v": m_v, "I_v": I_v, "speed_mps": v})
+    glob = {
+        k: getattr(car, k) for k in ("m_b", "I_b", "m_w", "k_p", "c_p", "k_s", "c_s", "L_b", "L_v")
+    }
+    meta = {
+        "sample_rate_hz": fs,
+        "vehicle": {
+            "model": "carriage-4axle",
+            "global": glob,
+            "local_mean": {"m_v": car.m_v * site_mean_factor, "I_v": car.I_v * site_mean_factor},
+        },
+        "site": {"id": "synthetic", "bridge_length_m": 10.0, "healthy": True},
+        "runs": meta_runs,
+    }
+    path = write_batch(tmp_path / f"batch{seed}", meta, runs)
+    (path / "truth.json").write_text(json.dumps({"runs": truth}))
+    return path, truth
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    path, truth = make_batch(tmp_path_factory.mktemp("cal"))
+    return read_batch(path), np.array([[t["m_v"], t["I_v"], t["speed_mps"]] for t in truth])
+
+
+def rel_err(theta, truth):
+    return np.abs(np.asarray(theta) / truth - 1)
+
+
+def test_delay_speed_recovers_known_delay():
+    """A signal and its copy delayed by baseline / v give back v (sub-sample delay)."""
+    rng = np.random.default_rng(3)
+    dt, v, base = 1e-3, 27.3, 19.0
+    prof = random_profile(rng, 300)
+    t = np.arange(6000) * dt
+    lead = prof(50 + v * t)
+    trail = prof(50 + v * t - base)
+    est = delay_speed(lead, trail, dt, base, t_end=5.5, v_guess=v * 1.07)
+    assert abs(est.speed_mps / v - 1) < 2e-4
+    assert est.correlation > 0.99
+
+
+def test_problem_jacobian_matches_finite_differences(synth):
+    batch, truth = synth
+    pb = build_problem(batch)
+    th = truth * np.array([1.03, 0.97, 1.0005])
+    r, J = pb.residuals(th, jacobian=True)
+    for col in (0, 1, 2, 7):
+        i, j = divmod(col, 3)
+        t2 = th.copy()
+        step = 1e-6 * t2[i, j]
+        t2[i, j] += step
+        fd = (pb.residuals(t2) - r) / step
+        assert np.linalg.norm(fd - J[:, col]) < 1e-3 * np.linalg.norm(fd)
+
+
+def test_objective_is_minimal_near_truth(synth):
+    """The data term at the truth is far below its value at the site means."""
+    batch, truth = synth
+    pb = build_problem(batch)
+    at_truth = pb.data_misfit(pb.grid_aps(truth))
+    at_start = pb.data_misfit(pb.grid_aps(pb.start()))
+    assert at_truth < 0.05 * at_start
+
+
+@pytest.mark.parametrize("method", ["lsq", "ipopt"])
+def test_gradient_solvers_recover_known_properties(synth, method):
+    batch, truth = synth
+    res = calibrate(batch, method=method, mass_level="data")
+    e = rel_err(res.theta, truth)
+    assert res.converged
+    assert np.max(e[:, 2]) < 1e-3  # speeds (0.1 %; the target is 0.3 % median)
+    assert np.median(e[:, 0]) < 0.01 and np.median(e[:, 1]) < 0.02
+    # the GPS speed of run 1 was 8 % off: the calibrated speed is not
+    assert e[1, 2] < 1e-3
+
+
+@pytest.mark.slow
+def test_cross_entropy_recovers_known_properties(synth):
+    batch, truth = synth
+    res = calibrate(batch, method="ce", mass_level="data", population=200, seed=2)
+    e = rel_err(res.theta, truth)
+    assert np.max(e[:, 2]) < 1e-3
+    assert np.median(e[:, 0]) < 0.015 and np.median(e[:, 1]) < 0.03
+    lsq = calibrate(batch, method="lsq", mass_level="data")
+    assert res.objective <= lsq.objective * 1.02 + 1e-9
+
+
+def test_ipopt_and_numpy_objectives_agree(synth):
+    """The CasADi NLP evaluates the same objective as the numpy problem (CE's)."""
+    from railopt.calibration.nlp import ipopt_full
+
+    batch, truth = synth
+    pb = build_problem(batch)
+    th, rep = ipopt_full(pb)
+    assert rep["converged"]
+    assert abs(rep["objective"] - pb.objective(th)) < 1e-4 * pb.objective(th)
+
+
+def test_mass_level_is_the_site_mean(synth):
+    batch, truth = synth
+    res = calibrate(batch, method="lsq")
+    m = res.theta[:, 0].mean()
+    assert abs(m / batch.vehicle.local_mean["m_v"] - 1) < 1e-9
+    fit = res.extra["theta_fit"]
+    # ratios between runs are the fit's
+    np.testing.assert_allclose(res.theta[:, 0] / res.theta[0, 0], fit[:, 0] / fit[0, 0])
+
+
+def test_too_short_off_bridge_segment_is_an_error(tmp_path):
+    path, _ = make_batch(tmp_path, n_runs=3, approach_m=35.0, seed=4)
+    batch = read_batch(path)
+    with pytest.raises(CalibrationError, match="off-bridge track"):
+        build_problem(batch)
+
+
+def test_wrong_site_mean_is_an_error(tmp_path):
+    path, _ = make_batch(tmp_path, n_runs=4, seed=5, site_mean_factor=1.6)
+    batch = read_batch(path)
+    with pytest.raises(CalibrationError, match="disagrees with the data"):
+        calibrate(batch, method="lsq")
+
+
+def test_unknown_method_is_an_error(synth):
+    with pytest.raises(CalibrationError, match="unknown calibration method"):
+        calibrate(synth[0], method="newton")
+
+
+def test_write_calibration_is_readable_by_profile(tmp_path, synth):
+    from railopt.properties import read_properties
+
+    batch, truth = synth
+    res = calibrate(batch, method="lsq")
+    write_calibration(tmp_path, batch, res)
+    data = json.loads((tmp_path / "calibration.json").read_text())
+    assert {"global", "runs", "method", "seconds", "objective", "converged"} <= set(data)
+    props = read_properties(tmp_path / "calibration.json", batch)
+    np.testing.assert_allclose([r.speed_mps for r in props.runs], res.theta[:, 2])
+    assert len(list((tmp_path / "profiles").glob("*.csv"))) == len(batch.runs)
+    assert (tmp_path / "profile_mean.csv").exists()
+
+
+def test_halfcar_calibrates_speed_only(synth):
+    batch, truth = synth
+    res = calibrate(batch, method="lsq", analysis="halfcar")
+    e = rel_err(res.theta[:, 2], truth[:, 2])
+    assert np.max(e) < 1e-3
+    assert all(r.local["m_v"] == batch.vehicle.local_mean["m_v"] for r in res.properties.runs)
+
+
+def test_sample_batch_speeds_and_masses():
+    """On the independent simulator's sample batch (globals 5 % off)."""
+    from railopt.batch import read_truth
+
+    batch = read_batch(f"{SAMPLES}/healthy")
+    tr = read_truth(f"{SAMPLES}/healthy")
+    truth = np.array([[r["m_v"], r["I_v"], r["speed_mps"]] for r in tr["runs"]])
+    res = calibrate(batch, method="lsq", problem_options=ProblemOptions())
+    e = rel_err(res.theta, truth)
+    assert np.median(e[:, 2]) < 0.003
+    site = np.array([batch.vehicle.local_mean["m_v"], batch.vehicle.local_mean["I_v"]])
+    e_site = np.abs(site / truth[:, :2] - 1)
+    assert e[:, 0].mean() <= e_site[:, 0].mean()
+    assert e[:, 1].mean() <= e_site[:, 1].mean()
