@@ -487,6 +487,10 @@ class InfluenceLine:
     cross_error_ratio : float
         RMS of ``r_A(x) − r_B(x)`` off the bridge over its RMS on it
         (:func:`cross_error_ratio`).
+    analysis : str
+        Model of the analysis that gave the APs (``"carriage"`` or ``"halfcar"``).
+    common_mode : CommonMode or None
+        The common-mode error removed before the fits (half-car analyses), or None.
     """
 
     x: np.ndarray
@@ -508,6 +512,8 @@ class InfluenceLine:
     track_x: np.ndarray = field(default_factory=lambda: np.zeros(0))
     track_ap: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cross_error_ratio: float = 0.0
+    analysis: str = "carriage"
+    common_mode: CommonMode | None = None
 
     @property
     def j0_mean(self) -> np.ndarray:
@@ -998,6 +1004,117 @@ def track_signature(
 
 
 # --------------------------------------------------------------------------------------
+# Common-mode error of an analysis model without the carriage body (the half-car)
+
+
+@dataclass(frozen=True)
+class CommonMode:
+    """Identified common-mode error of a bogie's APs, ``ε(t) ≈ a s(t) + b τ ṡ(t)``.
+
+    Attributes
+    ----------
+    a, b : float
+        Coefficients (dimensionless) of the bogie's mean AP ``s(t) = (r_A(t) + r_B(t))/2``
+        and of its rate scaled by ``τ = d / v̄`` (s).
+    tau_s : float
+        The time scale τ, s.
+    explained : float
+        Fraction of the off-bridge variance of ``r_A(x) − r_B(x)`` (nuisance removed)
+        that ε explains.
+    n_samples : int
+        Off-bridge samples used.
+    """
+
+    a: float
+    b: float
+    tau_s: float
+    explained: float
+    n_samples: int
+
+
+def _offbridge_cross(run: RunProfile, a: int, b: int, d: float, dx: float, L: float):
+    """Positions off the bridge, both sides, where both axles have data, and the times
+    at which axle A and axle B pass them."""
+    x0 = max(run.x[a].min(), run.x[b].min())
+    x1 = min(run.x[a].max(), run.x[b].max())
+    xs = np.arange(np.ceil(x0 / dx) * dx, x1, dx)
+    xs = xs[(xs < -d - 1.0) | (xs > L + 1.0)]
+    return xs, np.interp(xs, run.x[a], run.t), np.interp(xs, run.x[b], run.t)
+
+
+def common_mode(
+    profiles: BatchProfiles,
+    bridge_length_m: float,
+    bogie: int = 1,
+    dx: float = DX_TARGET_M,
+    degree: int = NUISANCE_DEGREE,
+) -> CommonMode:
+    """Identify the error common to both axles of a bogie in time, off the bridge.
+
+    A half-car analysis of a bogie of a carriage leaves out the force of the carriage
+    body through the secondary suspension. That force acts at the bogie centre with no
+    moment, so it only enters the bounce equation: both axles' APs carry the same error
+    ``ε(t) = H_p[F_s(t)/2]`` in time (the pitch-derived difference is exact). With the
+    secondary suspension ``F_s = k_s (z_b − z_v) + c_s (ż_b − ż_v)`` and the bogie
+    following the track (``z_b ≈ s``, the bogie's mean AP), ε holds ``−(k_s s + c_s ṡ)
+    / (2 k_p)``: a part of the track's own signal, profile included, which the two
+    axles see at different times, so it no longer cancels in the profile-free
+    difference ``r_A(x) − r_B(x)``. Off the bridge that difference is ε(t_A) − ε(t_B)
+    alone (the profile cancels, no deflection), which identifies ``a`` and ``b`` of
+    ``ε ≈ a s + b τ ṡ`` by least squares over all runs (each run's quadratic in x, the
+    drift left by the detrending, as nuisance), without the body's properties. The
+    body's own slow motion (``z_v``, ≈ 1 Hz) is left as noise.
+    """
+    L = float(bridge_length_m)
+    a_ix, b_ix = 2 * (bogie - 1), 2 * (bogie - 1) + 1
+    d = axle_spacing(profiles.runs[0], bogie)
+    tau = d / float(np.mean([r.speed_mps for r in profiles.runs]))
+    rows_u, rows_y = [], []
+    for run in profiles.runs:
+        xs, ta, tb = _offbridge_cross(run, a_ix, b_ix, d, dx, L)
+        if len(xs) < 50:
+            continue
+        s = 0.5 * (run.ap_time[a_ix] + run.ap_time[b_ix])
+        sd = np.gradient(s, run.t) * tau
+        y = np.interp(xs, run.x[a_ix], run.ap_time[a_ix]) - np.interp(
+            xs, run.x[b_ix], run.ap_time[b_ix]
+        )
+        U = np.column_stack([np.interp(ta, run.t, f) - np.interp(tb, run.t, f) for f in (s, sd)])
+        # Each side of the bridge its own nuisance (the drift differs after the bridge).
+        for side in (xs < 0, xs > L):
+            if side.sum() < 50:
+                continue
+            N = _nuisance(xs[side], L, degree)
+            Qn, _ = np.linalg.qr(N)
+            rows_u.append(U[side] - Qn @ (Qn.T @ U[side]))
+            rows_y.append(y[side] - Qn @ (Qn.T @ y[side]))
+    if not rows_u:
+        raise InputError("too little off-bridge track to identify the half-car's common mode")
+    U, y = np.vstack(rows_u), np.concatenate(rows_y)
+    coef, *_ = np.linalg.lstsq(U, y, rcond=None)
+    res = y - U @ coef
+    explained = 1.0 - float(res @ res) / max(float(y @ y), 1e-300)
+    return CommonMode(float(coef[0]), float(coef[1]), tau, explained, len(y))
+
+
+def remove_common_mode(profiles: BatchProfiles, cm: CommonMode, bogie: int = 1) -> BatchProfiles:
+    """The APs with ``ε = a s + b τ ṡ`` (:func:`common_mode`) removed from both axles of
+    the bogie, in time; the other axles and the grid APs are left as they are."""
+    from dataclasses import replace
+
+    a_ix, b_ix = 2 * (bogie - 1), 2 * (bogie - 1) + 1
+    runs = []
+    for run in profiles.runs:
+        s = 0.5 * (run.ap_time[a_ix] + run.ap_time[b_ix])
+        eps = cm.a * s + cm.b * cm.tau_s * np.gradient(s, run.t)
+        ap = run.ap_time.copy()
+        ap[a_ix] -= eps
+        ap[b_ix] -= eps
+        runs.append(replace(run, ap_time=ap))
+    return BatchProfiles(profiles.grid, tuple(runs), profiles.analysis)
+
+
+# --------------------------------------------------------------------------------------
 # Eq 18 (derived) and the paper's Matrix Method on its own
 
 
@@ -1084,6 +1201,7 @@ def mr_il(
     compress: str = "normal",
     cross_gls: bool = False,
     smooth_mid: bool = True,
+    body_correction: bool = False,
 ) -> InfluenceLine:
     """Moving-reference influence lines of one batch (Section 5), by every route asked.
 
@@ -1123,6 +1241,14 @@ def mr_il(
         Read the mid-span value of the ``bridge``, ``cross`` and ``profile`` lines on the
         line low-passed at ``MID_LOWPASS_FRACTION × L`` (the ``paper`` line follows
         ``lowpass_wavelength_m`` only, as in the paper).
+    body_correction : bool, optional
+        Remove the common-mode error of an analysis model without the carriage body
+        (:func:`common_mode`, :func:`remove_common_mode`) before the routes are fitted.
+        Off by default: on the blind test (half-car, site-mean masses) its quasi-static
+        part explains only 4–22 % of the off-bridge error (the rest is the body's own
+        ≈ 1.5 Hz motion) and it did not bring the cross route near the truth. Same-time
+        differences of the two axles (raw and weights routes, the paper's J⁰) are
+        unchanged by it.
 
     Returns
     -------
@@ -1133,6 +1259,11 @@ def mr_il(
     if unknown:
         raise InputError(f"unknown MR-IL route {sorted(unknown)[0]!r} (use {ROUTES})")
     lam = dict(lam or {})
+    analysis = getattr(profiles, "analysis", "carriage")
+    cm = None
+    if body_correction:
+        cm = common_mode(profiles, L, bogie)
+        profiles = remove_common_mode(profiles, cm, bogie)
     refs = moving_reference(profiles, L, bogie, margin_m)
     h = refs[0].h
     d = refs[0].spacing_m
@@ -1292,4 +1423,6 @@ def mr_il(
         solve_seconds=secs,
         cross_x=cross_x,
         cross=cross_v,
+        analysis=analysis,
+        common_mode=cm,
     )
