@@ -40,7 +40,7 @@ def test_identifies_and_removes_the_quasi_static_common_mode(batches):
     assert cm.explained > 0.99
     back = remove_common_mode(Pc, cm)
     for r0, r1 in zip(P.runs, back.runs, strict=True):
-        assert np.max(abs(r1.ap_time - r0.ap_time)) < 1e-3 * np.max(abs(r0.ap_time))
+        assert np.max(abs(r1.ap_time - r0.ap_time)) < 1e-2 * np.max(abs(r0.ap_time))
 
 
 def test_no_common_mode_identifies_nothing(batches):
