@@ -1114,6 +1114,33 @@ def remove_common_mode(profiles: BatchProfiles, cm: CommonMode, bogie: int = 1) 
     return BatchProfiles(profiles.grid, tuple(runs), profiles.analysis)
 
 
+def remove_run_common_mode(profiles: BatchProfiles, bogie: int = 1) -> BatchProfiles:
+    """Each run's common-mode misfit to the batch-mean AP removed from both axles, in time.
+
+    ``m(t) = ½ Σ_h [r_h(t) − r̄_h(x_h(t))]`` (r̄_h: batch mean of axle h in position) holds
+    the run's own common-mode error ε(t) less its batch mean, on the bridge too when the
+    analysis gives every run the same axle loads (site-mean masses: the deflections then
+    differ between runs only by the actual loads' spread, which this also removes). What is
+    left is the batch mean of ε in position, which the runs' spread of speeds only partly
+    averages out. The pitch-derived difference of the two axles is unchanged.
+    """
+    from dataclasses import replace
+
+    a_ix, b_ix = 2 * (bogie - 1), 2 * (bogie - 1) + 1
+    mean = profiles.mean
+    runs = []
+    for run in profiles.runs:
+        m = 0.5 * sum(
+            run.ap_time[h] - np.interp(run.x[h], profiles.grid, mean[h]) for h in (a_ix, b_ix)
+        )
+        m = np.where(np.isfinite(m), m, 0.0)
+        ap = run.ap_time.copy()
+        ap[a_ix] -= m
+        ap[b_ix] -= m
+        runs.append(replace(run, ap_time=ap))
+    return BatchProfiles(profiles.grid, tuple(runs), profiles.analysis)
+
+
 # --------------------------------------------------------------------------------------
 # Eq 18 (derived) and the paper's Matrix Method on its own
 
@@ -1201,7 +1228,7 @@ def mr_il(
     compress: str = "normal",
     cross_gls: bool = False,
     smooth_mid: bool = True,
-    body_correction: bool = False,
+    body_correction: bool | str = False,
 ) -> InfluenceLine:
     """Moving-reference influence lines of one batch (Section 5), by every route asked.
 
@@ -1241,14 +1268,17 @@ def mr_il(
         Read the mid-span value of the ``bridge``, ``cross`` and ``profile`` lines on the
         line low-passed at ``MID_LOWPASS_FRACTION × L`` (the ``paper`` line follows
         ``lowpass_wavelength_m`` only, as in the paper).
-    body_correction : bool, optional
+    body_correction : bool or str
         Remove the common-mode error of an analysis model without the carriage body
-        (:func:`common_mode`, :func:`remove_common_mode`) before the routes are fitted.
-        Off by default: on the blind test (half-car, site-mean masses) its quasi-static
-        part explains only 4–22 % of the off-bridge error (the rest is the body's own
-        ≈ 1.5 Hz motion) and it did not bring the cross route near the truth. Same-time
-        differences of the two axles (raw and weights routes, the paper's J⁰) are
-        unchanged by it.
+        before the routes are fitted: ``True`` or ``"quasi_static"`` its part that follows
+        the bogie's mean AP (:func:`common_mode`, :func:`remove_common_mode`);
+        ``"run_misfit"`` each run's common-mode misfit to the batch mean
+        (:func:`remove_run_common_mode`). Off by default: on the blind test (half-car,
+        site-mean masses, 10 runs) neither brings the cross route within 2 points (the
+        quasi-static part explains 4–22 % of the off-bridge error, the rest is the
+        body's own ≈ 1.5 Hz motion; the run misfit leaves errors up to 15–20 points).
+        Same-time differences of the two axles (raw and weights routes, the paper's J⁰)
+        are unchanged by either.
 
     Returns
     -------
@@ -1261,9 +1291,13 @@ def mr_il(
     lam = dict(lam or {})
     analysis = getattr(profiles, "analysis", "carriage")
     cm = None
-    if body_correction:
+    if body_correction == "run_misfit":
+        profiles = remove_run_common_mode(profiles, bogie)
+    elif body_correction in (True, "quasi_static"):
         cm = common_mode(profiles, L, bogie)
         profiles = remove_common_mode(profiles, cm, bogie)
+    elif body_correction is not False:
+        raise InputError(f"unknown body correction {body_correction!r}")
     refs = moving_reference(profiles, L, bogie, margin_m)
     h = refs[0].h
     d = refs[0].spacing_m

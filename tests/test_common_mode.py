@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from test_influence import beam_G, synthetic_batch
 
+from railopt.errors import InputError
 from railopt.influence import common_mode, mr_il, remove_common_mode
 from railopt.profiles import BatchProfiles
 
@@ -67,3 +68,18 @@ def test_correction_restores_the_cross_mril_and_leaves_the_raw_route(batches):
     assert np.allclose(fixed.j0, bad.j0, rtol=0, atol=1e-6 * np.max(abs(ref.j0)))
     assert fixed.common_mode is not None and bad.common_mode is None
     assert fixed.analysis == "halfcar"
+
+
+def test_run_misfit_removes_a_per_run_body_oscillation():
+    """A per-run 1.2 Hz common-mode oscillation (random phase) with equal loads: the run
+    misfit leaves only its batch mean, so the off-bridge cross error drops."""
+    P = synthetic_batch(n_runs=8, L=L, EI=EI, d=D, profile_rms=1e-3, common_mode=3e-4, seed=5)
+    runs = [replace(r, axle_loads_N=np.full(2, 110e3)) for r in P.runs]
+    P = BatchProfiles(P.grid, tuple(runs), P.analysis)
+    kw = dict(routes=("raw", "cross"), n_boot=0, solver="numpy")
+    bad = mr_il(P, L, **kw)
+    fixed = mr_il(P, L, body_correction="run_misfit", **kw)
+    assert fixed.cross_error_ratio < 0.5 * bad.cross_error_ratio
+    assert np.allclose(fixed.j0, bad.j0, rtol=0, atol=1e-6 * np.max(abs(bad.j0)))
+    with pytest.raises(InputError):
+        mr_il(P, L, body_correction="nonsense", **kw)
