@@ -48,7 +48,15 @@ def main(argv=None) -> int:
     ap.add_argument("--masses", choices=("mean", "truth"), default="mean")
     ap.add_argument("--cache", default=None, help="folder for pickled APs")
     ap.add_argument("--routes", default="auto", help="comma-separated routes to print")
+    ap.add_argument(
+        "--body-correction",
+        choices=("off", "quasi_static", "run_misfit"),
+        default="off",
+        help="mr_il's body_correction (opt-in common-mode corrections of the half-car)",
+    )
+    ap.add_argument("--margin", type=float, default=None, help="mr_il's margin_m, m")
     args = ap.parse_args(argv)
+    bc = False if args.body_correction == "off" else args.body_correction
     dirs = sorted(p for p in Path(args.bt).iterdir() if (p / "batch.json").exists())
     ils, truths, healthy = {}, {}, {}
     for p in dirs:
@@ -67,7 +75,13 @@ def main(argv=None) -> int:
             if cache is not None:
                 cache.parent.mkdir(parents=True, exist_ok=True)
                 cache.write_bytes(pickle.dumps(prof))
-        ils[p.name] = mr_il(prof, batch.site.bridge_length_m, site_id=batch.site.id)
+        ils[p.name] = mr_il(
+            prof,
+            batch.site.bridge_length_m,
+            site_id=batch.site.id,
+            body_correction=bc,
+            margin_m=args.margin,
+        )
         truths[p.name] = truth
         healthy[p.name] = bool(batch.site.healthy)
     routes = args.routes.split(",")
