@@ -70,7 +70,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("calibrate", help="fleet self-calibration of a batch (Section 4)")
     q.add_argument("batch", help="batch folder (railopt-batch/1)")
-    q.add_argument("--method", choices=("ipopt", "ce"), default="ipopt")
+    q.add_argument(
+        "--method",
+        choices=("ipopt", "ce", "lsq"),
+        default="ipopt",
+        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
+    )
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
     q.add_argument("--force", action="store_true", help="write into a non-empty folder")
@@ -79,7 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("assess", help="bridge damage of batches against their healthy baselines")
     q.add_argument("batches", nargs="+", metavar="BATCH", help="batch folders")
     q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
-    q.add_argument("--method", choices=("ipopt", "ce"), default="ipopt")
+    q.add_argument(
+        "--method",
+        choices=("ipopt", "ce", "lsq"),
+        default="ipopt",
+        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
+    )
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--force", action="store_true", help="write into a non-empty folder")
     q.set_defaults(func=cmd_assess)
@@ -88,7 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--runs", type=int, help="runs per batch (default: the scenario's)")
     q.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
     q.add_argument("--problem", default=None, help="scenario (default problems/blind-test.toml)")
-    q.add_argument("--method", choices=("ipopt", "ce"), default="ipopt")
+    q.add_argument(
+        "--method",
+        choices=("ipopt", "ce", "lsq"),
+        default="ipopt",
+        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
+    )
     q.add_argument("--out", default="out/blind-test", help="output folder (simulation cached)")
     q.set_defaults(func=cmd_blind_test)
     return p
