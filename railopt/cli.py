@@ -105,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
     )
     q.add_argument("--out", default="out/blind-test", help="output folder (simulation cached)")
+    q.add_argument("--models", default="carriage,halfcar", help="analysis models, comma-separated")
     q.set_defaults(func=cmd_blind_test)
     return p
 
