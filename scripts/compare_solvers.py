@@ -25,7 +25,7 @@ from railopt.calibration import calibrate
 from railopt.profiles import profile_batch
 from railopt.properties import default_properties
 
-DEFAULT_METHODS = ("ce", "ipopt", "ipopt-gn", "ipopt-lbfgs", "lsq")
+DEFAULT_METHODS = ("ce", "ipopt", "ipopt-full", "ipopt-full-gn", "lsq")
 
 
 def truth_matrix(truth) -> np.ndarray:

@@ -147,7 +147,7 @@ def test_objective_is_minimal_near_truth(synth):
     assert at_truth < 0.05 * at_start
 
 
-@pytest.mark.parametrize("method", ["lsq", "ipopt"])
+@pytest.mark.parametrize("method", ["lsq", "ipopt", "ipopt-full"])
 def test_gradient_solvers_recover_known_properties(synth, method):
     batch, truth = synth
     res = calibrate(batch, method=method, mass_level="data")

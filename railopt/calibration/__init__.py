@@ -6,10 +6,13 @@ Public API::
         -> CalibrationResult
     write_calibration(out, batch, result, analysis="carriage")
 
-Methods: ``"ipopt"`` (CasADi + IPOPT, Newmark discretisation as constraints, exact
-Hessian), ``"ipopt-gn"`` (the same with a Gauss-Newton Hessian), ``"ipopt-lbfgs"``
-(limited-memory Hessian), ``"lsq"`` (``scipy.optimize.least_squares`` on the condensed
-residuals, analytic Jacobian) and ``"ce"`` (Cross-Entropy, as the paper). All minimise
+Methods: ``"ipopt"`` (IPOPT through CasADi on the condensed problem: states, mean
+profile and nuisances eliminated, exact gradient, Gauss-Newton Hessian; the fastest),
+``"ipopt-full"`` (CasADi + IPOPT with the Newmark discretisation as constraints, body
+states, mean profile and nuisances as variables, exact Hessian), ``"ipopt-full-gn"``
+(the same with a Gauss-Newton Hessian), ``"ipopt-full-lbfgs"`` (limited-memory
+Hessian), ``"lsq"`` (``scipy.optimize.least_squares`` on the condensed residuals,
+analytic Jacobian) and ``"ce"`` (Cross-Entropy, as the paper). All minimise
 the same objective (:mod:`.problem`). ``analysis="halfcar"``: the half-car standing for
 bogie 1 (Section 6.2) keeps the site means for the body (its axle loads) and has no
 local mass unknowns: on a carriage batch the speeds are those of the carriage
@@ -42,7 +45,7 @@ __all__ = [
     "write_calibration",
 ]
 
-METHODS = ("ipopt", "ipopt-gn", "ipopt-lbfgs", "lsq", "ce")
+METHODS = ("ipopt", "ipopt-full", "ipopt-full-gn", "ipopt-full-lbfgs", "lsq", "ce")
 
 #: A batch whose calibrated masses sit on average this many prior sds from the site
 #: mean says the site mean (the prior) is wrong; the run-to-run spread of a real fleet
@@ -70,8 +73,14 @@ def solve(problem: CalibrationProblem, method: str = "ipopt", progress=None, **o
 
     if method == "lsq":
         return nlp.least_squares_condensed(problem, **options)
-    if method in ("ipopt", "ipopt-gn", "ipopt-lbfgs"):
-        hessian = {"ipopt": "exact", "ipopt-gn": "gauss-newton", "ipopt-lbfgs": "limited-memory"}
+    if method == "ipopt":
+        return nlp.ipopt_condensed(problem, **options)
+    if method in ("ipopt-full", "ipopt-full-gn", "ipopt-full-lbfgs"):
+        hessian = {
+            "ipopt-full": "exact",
+            "ipopt-full-gn": "gauss-newton",
+            "ipopt-full-lbfgs": "limited-memory",
+        }
         return nlp.ipopt_full(problem, hessian=hessian[method], **options)
     raise CalibrationError(f"unknown calibration method {method!r} (one of {', '.join(METHODS)})")
 
@@ -90,7 +99,7 @@ def calibrate(
     Parameters
     ----------
     batch : Batch
-    method : {"ipopt", "ipopt-gn", "ipopt-lbfgs", "lsq", "ce"}
+    method : {"ipopt", "ipopt-full", "ipopt-full-gn", "ipopt-full-lbfgs", "lsq", "ce"}
     analysis : {"carriage", "halfcar"}
     progress : bool
         Show a progress bar (CE generations) on stderr.

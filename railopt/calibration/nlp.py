@@ -193,6 +193,7 @@ def ipopt_full(
     extra_ipopt: dict | None = None,
     symbolic: str = "MX",
     lifted: bool = True,
+    lift_body: bool = True,
     _debug: bool = False,
 ):
     """Full-discretisation NLP in CasADi, solved by IPOPT (see module doc).
@@ -323,6 +324,34 @@ def ipopt_full(
                     pb.Pc[h, j] * sv[j] * states[j][1] + pb.Pk[h, j] * su[j] * states[j][0]
                     for j in range(Jb)
                 )  # (Nb,) body part of axle h at the body samples
+                if lift_body:
+                    # the body part as variables: each residual then touches T of them
+                    # instead of 4 T states (a sparser KKT system)
+                    sb = (
+                        float(
+                            np.sqrt(
+                                np.mean(
+                                    np.asarray(
+                                        sum(
+                                            pb.Pc[h, j] * v0[i][j, :Nb]
+                                            + pb.Pk[h, j] * u0[i][j, :Nb]
+                                            for j in range(Jb)
+                                        )
+                                    )
+                                    ** 2
+                                )
+                            )
+                        )
+                        or 1.0
+                    )
+                    b0 = sum(
+                        pb.Pc[h, j] * v0[i][j, :Nb] + pb.Pk[h, j] * u0[i][j, :Nb] for j in range(Jb)
+                    )
+                    Bv = var(f"b{i}_{h}", Nb, b0 / sb)
+                    g.append((bh - sb * Bv) / sb)
+                    lbg.append(np.zeros(Nb))
+                    ubg.append(np.zeros(Nb))
+                    bh = sb * Bv
                 # sparse (K (D+1)) × Nb operator: row d*K + k holds W[d, h, k, :] at taps[h, k]
                 rows = (
                     np.arange(cheb_degree + 1)[:, None, None] * K + np.arange(K)[None, :, None]
@@ -372,7 +401,7 @@ def ipopt_full(
         "ipopt.tol": tol,
         "ipopt.linear_solver": linear_solver,
         "ipopt.sb": "yes",
-        "ipopt.mumps_pivot_order": 0,
+        "ipopt.mumps_pivot_order": 7,
         **(extra_ipopt or {}),
     }
     if hessian == "limited-memory":
@@ -469,4 +498,208 @@ def ipopt_full(
         "n_constraints": int(gg.shape[0]),
         "speed_expansion_error": max_err,
         "timings": {k: round(v, 3) for k, v in stats.items() if k.startswith("t_wall")},
+    }
+
+
+def ipopt_condensed(
+    problem: CalibrationProblem,
+    start=None,
+    max_iter: int = 100,
+    tol: float = 1e-8,
+    print_level: int = 0,
+):
+    """IPOPT on the condensed problem: the states, mean profile and nuisances eliminated.
+
+    The unknowns are the scaled local properties only; the objective, its exact gradient
+    and a Gauss-Newton Hessian JᵀJ come from the condensed residuals of
+    :meth:`CalibrationProblem.residuals` (analytic Jacobian) through CasADi callbacks.
+
+    Returns
+    -------
+    theta : ndarray (n, 3)
+    report : dict
+    """
+    import casadi as ca
+
+    pb = problem
+    free = pb.free
+    n, nf = pb.n_runs, int(free.sum())
+    ref = pb.theta_ref
+    theta0 = pb.anchored_if_asked(np.asarray(start if start is not None else pb.start(), float))
+    cache = {}
+    history = []
+    t0 = time.perf_counter()
+
+    def theta_of(z):
+        th = theta0.copy()
+        th[:, free] = np.asarray(z).reshape(n, nf) * ref[:, free]
+        return th
+
+    def evaluate(z, need_jac):
+        key = (np.asarray(z).tobytes(), need_jac)
+        if key not in cache:
+            if len(cache) > 8:
+                cache.clear()
+            if need_jac:
+                r, J = pb.residuals(theta_of(z), jacobian=True)
+                cache[key] = (r, J * ref[:, free].ravel()[None, :])
+            else:
+                cache[key] = (pb.residuals(theta_of(z)), None)
+        return cache[key]
+
+    N = n * nf
+
+    class Hess(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.construct("gn_hess", {})
+
+        def get_n_in(self):
+            return 4
+
+        def get_n_out(self):
+            return 1
+
+        def get_name_in(self, i):
+            return ("x", "p", "lam_f", "lam_g")[i]
+
+        def get_name_out(self, i):
+            return "triu_hess_gamma_x_x"
+
+        def get_sparsity_in(self, i):
+            return [
+                ca.Sparsity.dense(N),
+                ca.Sparsity(0, 0),
+                ca.Sparsity.scalar(),
+                ca.Sparsity.dense(pb.n_anchor),
+            ][i]
+
+        def get_sparsity_out(self, i):
+            return ca.Sparsity.upper(N)
+
+        def eval(self, arg):
+            z = np.asarray(arg[0]).ravel()
+            _, J = evaluate(z, True)
+            H = float(arg[2]) * (J.T @ J)
+            return [ca.triu(ca.DM(H))]
+
+    class Grad(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.construct("grad_f", {})
+
+        def get_n_in(self):
+            return 2
+
+        def get_n_out(self):
+            return 2
+
+        def get_name_in(self, i):
+            return ("x", "p")[i]
+
+        def get_name_out(self, i):
+            return ("f", "grad_f_x")[i]
+
+        def get_sparsity_in(self, i):
+            return [ca.Sparsity.dense(N), ca.Sparsity(0, 0)][i]
+
+        def get_sparsity_out(self, i):
+            return [ca.Sparsity.scalar(), ca.Sparsity.dense(N)][i]
+
+        def eval(self, arg):
+            z = np.asarray(arg[0]).ravel()
+            r, J = evaluate(z, True)
+            return [0.5 * float(r @ r), J.T @ r]
+
+    class Obj(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.construct("f", {})
+
+        def get_n_in(self):
+            return 1
+
+        def get_n_out(self):
+            return 1
+
+        def get_sparsity_in(self, i):
+            return ca.Sparsity.dense(N)
+
+        def get_sparsity_out(self, i):
+            return ca.Sparsity.scalar()
+
+        def eval(self, arg):
+            r, _ = evaluate(np.asarray(arg[0]).ravel(), False)
+            f = 0.5 * float(r @ r)
+            history.append((time.perf_counter() - t0, f))
+            return [f]
+
+        def has_jacobian(self):
+            return True
+
+        def get_jacobian(self, name, inames, onames, opts):
+            self._jac = Jac(name, opts)
+            return self._jac
+
+    class Jac(ca.Callback):
+        def __init__(self, name, opts):
+            ca.Callback.__init__(self)
+            self.construct(name, opts)
+
+        def get_n_in(self):
+            return 2
+
+        def get_n_out(self):
+            return 1
+
+        def get_sparsity_in(self, i):
+            return [ca.Sparsity.dense(N), ca.Sparsity.scalar()][i]
+
+        def get_sparsity_out(self, i):
+            return ca.Sparsity.dense(1, N)
+
+        def eval(self, arg):
+            r, J = evaluate(np.asarray(arg[0]).ravel(), True)
+            return [ca.DM(J.T @ r).T]
+
+    obj, grad, hess = Obj(), Grad(), Hess()
+    x = ca.MX.sym("z", N)
+    g = []
+    for j in range(pb.n_anchor):
+        g.append(ca.sum1(x[j::nf]) / n - 1)
+    gg = ca.vertcat(*g) if g else ca.MX(0, 1)
+    solver = ca.nlpsol(
+        "calib_condensed",
+        "ipopt",
+        {"x": x, "f": obj(x), "g": gg},
+        {
+            "grad_f": grad,
+            "hess_lag": hess,
+            "ipopt.print_level": print_level,
+            "print_time": 0,
+            "ipopt.max_iter": max_iter,
+            "ipopt.tol": tol,
+            "ipopt.sb": "yes",
+        },
+    )
+    z0 = (theta0 / ref)[:, free].ravel()
+    sol = solver(
+        x0=z0,
+        lbx=(pb.lower / ref)[:, free].ravel(),
+        ubx=(pb.upper / ref)[:, free].ravel(),
+        lbg=np.zeros(pb.n_anchor),
+        ubg=np.zeros(pb.n_anchor),
+    )
+    stats = solver.stats()
+    best = []
+    for s_, f_ in history:
+        best.append((s_, min(f_, best[-1][1]) if best else f_))
+    return theta_of(np.asarray(sol["x"]).ravel()), {
+        "objective": float(sol["f"]),
+        "converged": bool(stats.get("success", False)),
+        "history": best,
+        "evaluations": int(stats.get("n_call_nlp_f", 0)),
+        "iterations": int(stats.get("iter_count", 0)),
+        "status": stats.get("return_status", ""),
+        "seconds": time.perf_counter() - t0,
     }

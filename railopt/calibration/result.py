@@ -18,7 +18,7 @@ class CalibrationResult:
     properties : Properties
         Calibrated per-run m_v, I_v, speed_mps; globals are the batch's reference values.
     method : str
-        Solver name (``"ipopt"``, ``"ce"``, ``"ipopt-gn"``, ``"ipopt-lbfgs"``, ``"lsq"``).
+        Solver name (one of :data:`railopt.calibration.METHODS`).
     seconds : float
         Wall time of the solve (problem building excluded; see ``build_seconds``).
     objective : float
