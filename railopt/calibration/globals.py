@@ -1,0 +1,243 @@
+"""Batch-level calibration of the global vehicle properties (k_p, c_p, k_s, c_s, m_b, I_b).
+
+Every run of a batch shares the same global properties. With wrong globals the off-bridge
+APs of runs at different speeds disagree in a speed-dependent way (the vehicle's transfer
+function is in time, the profile in position), so the objective of the local calibration
+(paper Eqs 11-12, :mod:`.problem`) also sees the globals. Here they are fitted jointly with
+the runs' locals (m_v, I_v, v) by ``scipy.optimize.least_squares``::
+
+    F(g, θ) = F_local(θ; g) + ½ Σ_k [ln(g_k / g_ref,k) / prior_sd]²
+
+with a Gaussian prior on the log-ratio of each global to its batch.json reference (sd
+``prior_sd``, default 5 %: the reference of a real analysis is that close to the truth).
+The problem (grid, σ, local priors) is built once with the reference globals; a trial g
+only rebuilds the parts of :class:`~.problem.CalibrationProblem` that depend on it (the
+base AP, the body forcing and its coupling; a few ms per run), so the objective compared
+across trials is one and the same. The geometry (L_b, L_v) and m_w are never changed.
+The Jacobian is analytic in θ (the problem's) and by forward differences in ln g.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+from scipy.ndimage import spline_filter1d
+from scipy.optimize import least_squares
+
+from ..batch import CARRIAGE, Batch
+from ..properties import Properties, RunProperties, default_properties
+from .problem import (
+    CalibrationError,
+    CalibrationProblem,
+    ProblemOptions,
+    _lowpass_decimate,
+    _operator_parts,
+    build_problem,
+)
+
+#: Globals the data can inform; geometry (L_b, L_v) is known and never calibrated.
+GLOBAL_KEYS = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b", "m_w")
+
+#: Relative step of the forward differences in ln g (the AP is smooth in g).
+_FD_STEP = 1e-4
+
+
+def rebuild(problem: CalibrationProblem, batch: Batch, global_: dict) -> CalibrationProblem:
+    """The same problem (grid, σ, priors) with the parts that depend on the globals redone.
+
+    Parameters
+    ----------
+    problem : CalibrationProblem  built by :func:`~.problem.build_problem` on ``batch``
+    batch : Batch
+    global_ : dict  trial global properties (SI units)
+    """
+    opt = problem.options
+    fs = batch.sample_rate_hz
+    f_cut = float(problem.info["f_cut_hz"])
+    fs_base_target = min(opt.base_oversampling * f_cut, fs)
+    v_lo = problem.lower[:, 2]
+    props = default_properties(batch)
+    props = replace(props, global_=dict(props.global_) | dict(global_))
+    offsets = problem.offsets
+    base_coef = np.zeros_like(problem.base_coef)
+    body_force = np.zeros_like(problem.body_force)
+    Pc, Pk, body_c, body_k = problem.Pc, problem.Pk, problem.body_c, problem.body_k
+    for i, run in enumerate(batch.runs):
+        sysm = props.vehicle(i, problem.analysis).system()
+        base, q, pc, pk, bc, bk = _operator_parts(sysm, run.signals, batch.dt)
+        # the same truncation and decimation as build_problem (so the arrays align)
+        t_stop = problem.t_entry[i] + (offsets[-1] - opt.margin_m + 5.0) / v_lo[i] + 2.0 / f_cut
+        n_keep = min(int(np.ceil(t_stop * fs)) + 1, base.shape[-1])
+        bdec, _ = _lowpass_decimate(base[:, :n_keep], fs, f_cut, fs_base_target)
+        b = spline_filter1d(bdec, order=3, axis=-1, mode="mirror")
+        base_coef[i, :, : b.shape[-1]] = b
+        base_coef[i, :, b.shape[-1] :] = b[:, -1:]
+        if q.shape[0]:
+            qdec, _ = _lowpass_decimate(
+                q[:, :n_keep], fs, min(f_cut, opt.body_rate_hz / 4), opt.body_rate_hz
+            )
+            qdec = qdec - qdec[:, :1]
+            body_force[i, :, : qdec.shape[-1]] = qdec
+            body_force[i, :, qdec.shape[-1] :] = qdec[:, -1:]
+            Pc, Pk, body_c, body_k = pc, pk, bc, bk
+    return replace(
+        problem,
+        base_coef=base_coef,
+        body_force=body_force,
+        Pc=Pc,
+        Pk=Pk,
+        body_c=body_c,
+        body_k=body_k,
+    )
+
+
+def calibrate_globals(
+    batch: Batch,
+    properties: Properties | None = None,
+    *,
+    keys: tuple[str, ...] = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b"),
+    prior_sd: float = 0.05,
+    bound: float = 0.25,
+    analysis: str = "carriage",
+    problem_options: ProblemOptions | None = None,
+    max_nfev: int = 30,
+    mass_level: str = "data",
+    **lsq_options,
+) -> tuple[Properties, dict]:
+    """Fit the batch's global properties jointly with the runs' locals.
+
+    Parameters
+    ----------
+    batch : Batch  (a carriage batch)
+    properties : Properties, optional
+        Start point: its locals and speeds (e.g. from ``calibrate(batch, "lsq")``); its
+        globals are the start of g. Default: the batch's reference properties.
+    keys : tuple of str
+        Globals to calibrate (of :data:`GLOBAL_KEYS`).
+    prior_sd : float
+        Sd of the Gaussian prior on ln(g / g_ref), g_ref the batch.json reference.
+    bound : float
+        Box on |ln(g / g_ref)| (a safeguard; far outside the prior).
+    analysis : {"carriage"}
+    problem_options : ProblemOptions, optional
+    max_nfev : int
+        Function evaluations of the least-squares solver.
+    mass_level : {"data", "site-mean"}
+        Report the fitted m_v, I_v (``"data"``) or scale them to the site mean.
+    **lsq_options
+        Passed to ``scipy.optimize.least_squares`` (e.g. ``ftol``).
+
+    Returns
+    -------
+    properties : Properties  calibrated globals (others unchanged), locals and speeds
+    info : dict  ``ratio`` (g / g_ref per key), ``objective_start``, ``objective``,
+        ``nfev``, ``seconds``, ``status``, ``posterior_sd_log`` (per key, Gauss-Newton)
+    """
+    if batch.vehicle.model != CARRIAGE or analysis != "carriage":
+        raise CalibrationError(
+            f"{batch.path}: global calibration needs a carriage batch and analysis"
+        )
+    bad = [k for k in keys if k not in GLOBAL_KEYS]
+    if bad:
+        raise CalibrationError(f"cannot calibrate global(s) {bad}: one of {GLOBAL_KEYS}")
+    t0 = time.perf_counter()
+    g_ref = {k: float(batch.vehicle.global_[k]) for k in keys}
+    props0 = properties or default_properties(batch)
+    base_global = dict(batch.vehicle.global_)
+    problem = build_problem(batch, analysis, problem_options)
+    n = problem.n_runs
+    free = problem.free
+    nf = int(free.sum())
+    ref = problem.theta_ref
+    theta0 = problem.start()
+    by_file = {r.file: r for r in props0.runs}
+    for i, f in enumerate(problem.files):
+        r = by_file.get(f)
+        if r is not None:
+            theta0[i] = [r.local["m_v"], r.local["I_v"], r.speed_mps]
+    theta0 = np.clip(theta0, problem.lower, problem.upper)
+    y_g0 = np.array([np.log(float(props0.global_.get(k, g_ref[k])) / g_ref[k]) for k in keys])
+    ng = len(keys)
+    cache: dict = {}
+
+    def glob(yg):
+        return base_global | {k: g_ref[k] * float(np.exp(v)) for k, v in zip(keys, yg, strict=True)}
+
+    def prob_at(yg):
+        key = tuple(np.round(yg, 12))
+        if key not in cache:
+            if len(cache) > 16:
+                cache.clear()
+            cache[key] = rebuild(problem, batch, glob(yg))
+        return cache[key]
+
+    def unpack(p):
+        th = theta0.copy()
+        th[:, free] = p[ng:].reshape(n, nf) * ref[:, free]
+        return th
+
+    def fun(p):
+        r = prob_at(p[:ng]).residuals(unpack(p))
+        return np.concatenate([r, p[:ng] / prior_sd])
+
+    def jac(p):
+        pr = prob_at(p[:ng])
+        th = unpack(p)
+        r0, Jt = pr.residuals(th, jacobian=True)
+        Jg = np.zeros((len(r0), ng))
+        for j in range(ng):
+            yg = p[:ng].copy()
+            yg[j] += _FD_STEP
+            Jg[:, j] = (rebuild(problem, batch, glob(yg)).residuals(th) - r0) / _FD_STEP
+        top = np.hstack([Jg, Jt * ref[:, free].ravel()[None, :]])
+        bottom = np.hstack([np.eye(ng) / prior_sd, np.zeros((ng, n * nf))])
+        return np.vstack([top, bottom])
+
+    p0 = np.concatenate([y_g0, (theta0 / ref)[:, free].ravel()])
+    lo = np.concatenate([np.full(ng, -bound), (problem.lower / ref)[:, free].ravel()])
+    hi = np.concatenate([np.full(ng, bound), (problem.upper / ref)[:, free].ravel()])
+    p0 = np.clip(p0, lo + 1e-9, hi - 1e-9)
+    f0 = 0.5 * float(np.sum(fun(p0) ** 2))
+    res = least_squares(
+        fun,
+        p0,
+        jac=jac,
+        bounds=(lo, hi),
+        x_scale="jac",
+        method="trf",
+        max_nfev=max_nfev,
+        **lsq_options,
+    )
+    theta = unpack(res.x)
+    if mass_level == "site-mean":
+        theta = problem.anchor(theta)
+    elif mass_level != "data":
+        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
+    try:
+        H = res.jac.T @ res.jac
+        cov = np.linalg.pinv(H)
+        post = np.sqrt(np.clip(np.diag(cov)[:ng], 0, None))
+    except np.linalg.LinAlgError:
+        post = np.full(ng, np.nan)
+    g = glob(res.x[:ng])
+    runs = tuple(
+        RunProperties(f, {"m_v": float(th[0]), "I_v": float(th[1])}, float(th[2]))
+        for f, th in zip(problem.files, theta, strict=True)
+    )
+    out = Properties(batch.vehicle.model, g, runs, dict(props0.extra))
+    info = {
+        "ratio": {k: g[k] / g_ref[k] for k in keys},
+        "objective_start": f0,
+        "objective": float(res.cost),
+        "nfev": int(res.nfev),
+        "status": int(res.status),
+        "seconds": time.perf_counter() - t0,
+        "posterior_sd_log": dict(zip(keys, post.tolist(), strict=True)),
+        "prior_sd": prior_sd,
+    }
+    return out, info
+
+
+__all__ = ["GLOBAL_KEYS", "calibrate_globals", "rebuild"]
