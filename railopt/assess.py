@@ -73,7 +73,12 @@ class Assessment:
 
 
 def analyse_batch(
-    path: str, batch: Batch, model: str = "carriage", method: str = "ipopt", progress=None
+    path: str,
+    batch: Batch,
+    model: str = "carriage",
+    method: str = "ipopt",
+    progress=None,
+    calibrate_globals: bool = False,
 ) -> BatchAnalysis:
     """Calibrate (carriage model), profile, MR-IL and track condition of one batch.
 
@@ -88,6 +93,7 @@ def analyse_batch(
         Calibration solver for the carriage model.
     """
     from .calibration import calibrate
+    from .calibration import globals as _globals
     from .influence import mr_il
 
     t0 = time.perf_counter()
@@ -97,6 +103,8 @@ def analyse_batch(
     # assessed with it and marked (the CLI then exits with status 3).
     calib = calibrate(batch, method=method, analysis=model, progress=progress is not None)
     props = calib.properties
+    if calibrate_globals and model == "carriage":  # opt-in: batch-level k_p, k_s, ... fit
+        props = _globals.calibrate_globals(batch, props)[0]
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     tc = track_condition(profiles)
