@@ -14,6 +14,7 @@ against truth.json ``global_actual`` and the damage errors of every route of
 truth.json is read only to score. Usage::
 
     python scripts/global_calibration_study.py ROOT [PROFILE ...]
+    python scripts/global_calibration_study.py --pair HEALTHY LATER   # e.g. the samples
 """
 
 import os
@@ -93,5 +94,40 @@ def main(root, profiles):
             print(f"  {k:9s} {r:12s} {v[0]:6.2f} {v[1]:6.2f}")
 
 
+def pair(healthy, later):
+    """Damage of ``later`` against ``healthy`` for the property sets (+ true globals)."""
+    ils = {}
+    for name in (healthy, later):
+        b, tr = read_batch(name), read_truth(name)
+        lsq = calibrate(b, method="lsq").properties
+        cal, info = calibrate_globals(b, lsq)
+        ga, gr = tr["global_actual"], b.vehicle.global_
+        print(
+            name,
+            " ".join(
+                f"{k} {gr[k] / ga[k]:.3f}->{cal.global_[k] / ga[k]:.3f}" for k in info["ratio"]
+            ),
+        )
+        sets = {
+            "ref+true": true_locals(b, tr, gr),
+            "cal+true": true_locals(b, tr, cal.global_),
+            "ref+lsq": lsq,
+            "cal+cal": cal,
+            "true+true": true_locals(b, tr, ga),
+        }
+        ils[name] = {
+            k: mr_il(profile_batch(b, v), b.site.bridge_length_m, site_id=b.site.id)
+            for k, v in sets.items()
+        }
+    tr = read_truth(later)
+    print("truth D1, D2:", tr.get("d1_true"), tr.get("d2_true"))
+    for k in ils[later]:
+        d = damage(ils[later][k], [ils[healthy][k]])
+        print(f"{k:9s}", " ".join(f"{r}:{v[0]:6.2f},{v[1]:6.2f}" for r, v in d.by_route.items()))
+
+
 if __name__ == "__main__":
-    main(sys.argv[1], [int(a) for a in sys.argv[2:]] or [1, 2])
+    if sys.argv[1] == "--pair":
+        pair(sys.argv[2], sys.argv[3])
+    else:
+        main(sys.argv[1], [int(a) for a in sys.argv[2:]] or [1, 2])
