@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from .batch import Batch
 from .errors import RailoptError
@@ -111,11 +111,49 @@ def analyse_batch(
     return BatchAnalysis(path, batch, props, calib, profiles, il, tc, time.perf_counter() - t0)
 
 
+def fleet_globals(batches: Sequence[tuple[str, Batch]], method: str = "ipopt") -> dict:
+    """Global properties of each vehicle, calibrated once on one of its baseline batches.
+
+    The global properties (suspension, bogie) are those of the vehicle, the same in every
+    batch it recorded; their reference values in ``batch.json`` are a few percent off.
+    They are calibrated jointly with the local ones on the vehicle's first healthy batch
+    (or its first batch) by :func:`railopt.calibration.globals.calibrate_globals`, and
+    then used as the reference of all its batches. Returns a map from the vehicle's
+    reference key to the calibrated globals.
+    """
+    from .calibration import calibrate
+    from .calibration.globals import calibrate_globals
+
+    out = {}
+    groups: dict = {}
+    for _, b in batches:
+        if b.vehicle.model == "carriage-4axle":
+            groups.setdefault(_vehicle_key(b), []).append(b)
+    for key, group in groups.items():
+        base = next((b for b in group if b.site.healthy is True), group[0])
+        local = calibrate(base, method=method).properties
+        out[key] = calibrate_globals(base, local)[0].global_
+    return out
+
+
+def _vehicle_key(batch: Batch) -> str:
+    return repr(sorted(batch.vehicle.global_.items()))
+
+
+def with_globals(batch: Batch, global_: dict) -> Batch:
+    """The batch with other reference global properties (geometry kept)."""
+    glob = dict(batch.vehicle.global_) | {
+        k: v for k, v in global_.items() if k not in ("L_b", "L_v")
+    }
+    return replace(batch, vehicle=replace(batch.vehicle, global_=glob))
+
+
 def assess(
     batches: Sequence[tuple[str, Batch]],
     model: str = "carriage",
     method: str = "ipopt",
     progress: Callable | None = None,
+    calibrate_globals: bool = True,
 ) -> Assessment:
     """Assess every batch against the healthy baselines of its site.
 
@@ -125,6 +163,10 @@ def assess(
     model, method : see :func:`analyse_batch`
     progress : callable, optional
         Wraps the iterable of batches (a progress bar).
+    calibrate_globals : bool
+        Carriage model: calibrate the vehicle's global properties once per vehicle
+        (:func:`fleet_globals`) before the per-batch calibration. Measured on the blind
+        test, this is what brings the indicators near the truth (README, Status).
 
     Returns
     -------
@@ -132,6 +174,15 @@ def assess(
         A batch whose site has no healthy baseline, or whose solver failed, carries an
         ``error`` and no indicators; the other batches are still assessed.
     """
+    if calibrate_globals and model == "carriage":
+        try:
+            fleet = fleet_globals(batches, method)
+        except RailoptError:
+            fleet = {}
+        batches = [
+            (p, with_globals(b, fleet[_vehicle_key(b)]) if _vehicle_key(b) in fleet else b)
+            for p, b in batches
+        ]
     from .damage import damage
 
     analyses: list[BatchAnalysis | BatchAssessment] = []
