@@ -48,6 +48,15 @@ def cmd_profile(args) -> int:
     return 0
 
 
+def _method_option(q) -> None:
+    q.add_argument(
+        "--method",
+        choices=("ipopt", "ce", "lsq"),
+        default="ipopt",
+        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="railopt", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -70,12 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("calibrate", help="fleet self-calibration of a batch (Section 4)")
     q.add_argument("batch", help="batch folder (railopt-batch/1)")
-    q.add_argument(
-        "--method",
-        choices=("ipopt", "ce", "lsq"),
-        default="ipopt",
-        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
-    )
+    _method_option(q)
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
     q.add_argument("--force", action="store_true", help="write into a non-empty folder")
@@ -84,12 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("assess", help="bridge damage of batches against their healthy baselines")
     q.add_argument("batches", nargs="+", metavar="BATCH", help="batch folders")
     q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
-    q.add_argument(
-        "--method",
-        choices=("ipopt", "ce", "lsq"),
-        default="ipopt",
-        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
-    )
+    _method_option(q)
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--force", action="store_true", help="write into a non-empty folder")
     q.set_defaults(func=cmd_assess)
@@ -98,12 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--runs", type=int, help="runs per batch (default: the scenario's)")
     q.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
     q.add_argument("--problem", default=None, help="scenario (default problems/blind-test.toml)")
-    q.add_argument(
-        "--method",
-        choices=("ipopt", "ce", "lsq"),
-        default="ipopt",
-        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
-    )
+    _method_option(q)
     q.add_argument("--out", default="out/blind-test", help="output folder (simulation cached)")
     q.add_argument("--models", default="carriage,halfcar", help="analysis models, comma-separated")
     q.set_defaults(func=cmd_blind_test)
