@@ -246,3 +246,23 @@ def test_sample_batch_speeds_and_masses():
     e_site = np.abs(site / truth[:, :2] - 1)
     assert e[:, 0].mean() <= e_site[:, 0].mean()
     assert e[:, 1].mean() <= e_site[:, 1].mean()
+
+
+def test_not_converged_is_marked_and_cli_exits_3(tmp_path, synth, monkeypatch):
+    """A solver stopped early: converged False, the estimate written and marked, exit 3."""
+    import railopt.calibration as cal
+    from railopt.cli import main
+
+    batch, _ = synth
+    real = cal.calibrate
+
+    def stopped_early(b, method="ipopt", analysis="carriage", progress=False, **kw):
+        return real(b, method="lsq", analysis=analysis, max_nfev=1)
+
+    monkeypatch.setattr(cal, "calibrate", stopped_early)
+    out = tmp_path / "cal"
+    status = main(["calibrate", str(batch.path), "--out", str(out)])
+    assert status == 3
+    data = json.loads((out / "calibration.json").read_text())
+    assert data["converged"] is False and "warning" in data
+    assert len(data["runs"]) == len(batch.runs)

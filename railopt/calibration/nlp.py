@@ -19,10 +19,22 @@ CasADi (``hessian="exact"``), a Gauss-Newton Hessian of the objective with the
 constraints' curvature dropped (``"gauss-newton"``, through ``hess_lag``), or L-BFGS
 (``"limited-memory"``).
 
-*Condensed* (:func:`least_squares_condensed`): the states eliminated (the body filters
-of :class:`~.problem.CalibrationProblem`), the mean profile and nuisances projected
-out; ``scipy.optimize.least_squares`` (trust-region reflective) with the analytic
-Jacobian of the condensed residuals.
+To keep the KKT system and the derivative generation sparse: the residuals are lifted
+(variables tied by equality constraints, so no clique through the mean profile), run 0's
+nuisances are fixed at zero (the gauge), and what depends on the speed numerically — the
+base AP on the grid and the B-spline weights of the body samples — is expanded in
+Chebyshev polynomials of the speed over its box (degree 16: < 1e-3 σ for the base,
+~2e-3 for the weights), so each is one sparse matrix product in the CasADi graph.
+
+*Condensed* (the states eliminated by the body filters of
+:class:`~.problem.CalibrationProblem`, the mean profile and nuisances projected out,
+analytic Jacobian of the condensed residuals): :func:`ipopt_condensed` (IPOPT through
+CasADi callbacks: exact gradient, Gauss-Newton Hessian JᵀJ) and
+:func:`least_squares_condensed` (``scipy.optimize.least_squares``, trust-region
+reflective). On a 50-run blind-test batch both reach the full NLP's optimum (to 1e-7
+in the properties) in 10-20 s where the full NLP needs ~300 s, almost all of it in the
+sparse factorisation of its KKT system (~110k unknowns; every run's elimination
+updates the shared mean profile densely); so ``method="ipopt"`` is the condensed form.
 """
 
 from __future__ import annotations
