@@ -23,7 +23,7 @@ from scipy.signal import butter, sosfiltfilt
 from railopt.batch import read_batch, read_truth, read_truth_ap
 from railopt.calibration import calibrate
 from railopt.profiles import profile_batch
-from railopt.properties import default_properties
+from railopt.properties import Properties, RunProperties, default_properties
 
 DEFAULT_METHODS = ("ce", "ipopt", "ipopt-full", "ipopt-full-gn", "lsq")
 
@@ -76,10 +76,22 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
         "truth": tr.tolist(),
         "site_mean_abs_err": np.abs(site[None] / tr[:, :2] - 1).mean(axis=0).tolist(),
         "gps_median_abs_err": float(np.median(np.abs(gps / tr[:, 2] - 1))),
+        "site_mean": site.tolist(),
+        "gps": gps.tolist(),
         "methods": {},
     }
     if ap:
-        out["ap_band_err_reference"] = ap_band_error(batch, default_properties(batch))
+        # site means + GPS, and the floor: the true local properties with the batch's
+        # (reference) globals, which the calibration does not touch
+        base = default_properties(batch)
+        out["ap_band_err_reference"] = ap_band_error(batch, base)
+        true_local = tuple(
+            RunProperties(r.file, {"m_v": t[0], "I_v": t[1]}, t[2])
+            for r, t in zip(base.runs, tr, strict=True)
+        )
+        out["ap_band_err_true_locals"] = ap_band_error(
+            batch, Properties(base.model, base.global_, true_local)
+        )
     for m in methods:
         opts = dict(ce_options or {}) if m == "ce" else {}
         res = calibrate(batch, method=m, **opts)
@@ -120,7 +132,8 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
 def table(results) -> str:
     head = (
         "| batch | method | runs | wall s | evals | F | conv | m_v med | I_v med | v med | "
-        "m_v mean (site) | AP 1-25 m |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "m_v mean (site) | AP 1-25 m (site/true locals) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in results:
@@ -131,7 +144,9 @@ def table(results) -> str:
                 f"{d['objective']:.5g} | {'yes' if d['converged'] else 'NO'} | "
                 f"{d['median_abs_err'][0]:.2%} | {d['median_abs_err'][1]:.2%} | "
                 f"{d['median_abs_err'][2]:.3%} | {d['mean_abs_err'][0]:.2%} "
-                f"({r['site_mean_abs_err'][0]:.2%}) | {d.get('ap_band_err', float('nan')):.2%} |"
+                f"({r['site_mean_abs_err'][0]:.2%}) | {d.get('ap_band_err', float('nan')):.2%} "
+                f"({r.get('ap_band_err_reference', float('nan')):.2%}/"
+                f"{r.get('ap_band_err_true_locals', float('nan')):.2%}) |"
             )
     return head + "\n".join(rows) + "\n"
 
@@ -150,6 +165,10 @@ def figures(results, out: Path) -> None:
         idx = np.arange(len(tr))
         for j, ax in enumerate(axes):
             ax.plot(idx, tr[:, j], "ko", mfc="none", label="true")
+            if j < 2:
+                ax.axhline(r["site_mean"][j], color="0.6", ls="--", lw=1, label="site mean")
+            else:
+                ax.plot(idx, r["gps"], "x", color="0.5", label="GPS")
             for m, d in r["methods"].items():
                 ax.plot(idx, np.array(d["estimate"])[:, j], ".", label=m)
             ax.set_ylabel(labels[j])
