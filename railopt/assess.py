@@ -153,7 +153,7 @@ def assess(
     model: str = "carriage",
     method: str = "ipopt",
     progress: Callable | None = None,
-    calibrate_globals: bool = True,
+    globals_mode: str = "fleet",
 ) -> Assessment:
     """Assess every batch against the healthy baselines of its site.
 
@@ -163,10 +163,11 @@ def assess(
     model, method : see :func:`analyse_batch`
     progress : callable, optional
         Wraps the iterable of batches (a progress bar).
-    calibrate_globals : bool
+    globals_mode : {"fleet", "batch", "off"}
         Carriage model: calibrate the vehicle's global properties once per vehicle
-        (:func:`fleet_globals`) before the per-batch calibration. Measured on the blind
-        test, this is what brings the indicators near the truth (README, Status).
+        (``"fleet"``, :func:`fleet_globals`), jointly with the locals in every batch
+        (``"batch"``: the most accurate on the blind test, about 30 s more per batch), or
+        keep the reference values (``"off"``). See README, Status, for the measurements.
 
     Returns
     -------
@@ -174,7 +175,9 @@ def assess(
         A batch whose site has no healthy baseline, or whose solver failed, carries an
         ``error`` and no indicators; the other batches are still assessed.
     """
-    if calibrate_globals and model == "carriage":
+    if globals_mode not in ("fleet", "batch", "off"):
+        raise ValueError(f"globals_mode must be fleet, batch or off, not {globals_mode!r}")
+    if globals_mode == "fleet" and model == "carriage":
         try:
             fleet = fleet_globals(batches, method)
         except RailoptError:
@@ -189,7 +192,11 @@ def assess(
     it = progress(batches) if progress else batches
     for path, batch in it:
         try:
-            analyses.append(analyse_batch(path, batch, model, method, progress))
+            analyses.append(
+                analyse_batch(
+                    path, batch, model, method, progress, calibrate_globals=globals_mode == "batch"
+                )
+            )
         except RailoptError as exc:
             analyses.append(BatchAssessment(None, path, error=str(exc)))
     ok = [a for a in analyses if isinstance(a, BatchAnalysis)]

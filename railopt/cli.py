@@ -91,6 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
     _method_option(q)
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    q.add_argument(
+        "--globals",
+        choices=("fleet", "batch", "off"),
+        default="fleet",
+        help="calibrate the global vehicle properties once per vehicle (default), "
+        "in every batch (slower, more accurate), or not at all",
+    )
     q.set_defaults(func=cmd_assess)
 
     q = sub.add_parser("blind-test", help="the paper's blind test: simulate, assess, Table 5")
