@@ -72,6 +72,13 @@ def run(batch_dir: Path | None = None, methods=("ipopt", "ce"), **ce_options) ->
             "iterations": res.iterations,
             "median_abs_err": dict(zip(("m_v", "I_v", "v"), np.median(e, 0).tolist(), strict=True)),
             "mean_abs_err": dict(zip(("m_v", "I_v", "v"), e.mean(0).tolist(), strict=True)),
+            "site_level_median_abs_err": dict(
+                zip(
+                    ("m_v", "I_v", "v"),
+                    np.median(np.abs(res.extra["theta_site_level"] / tr - 1), 0).tolist(),
+                    strict=True,
+                )
+            ),
         }
     ms = out["methods"]
     if "ipopt" in ms and "ce" in ms:

@@ -96,7 +96,7 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
         opts = dict(ce_options or {}) if m == "ce" else {}
         res = calibrate(batch, method=m, **opts)
         e = res.theta / tr - 1
-        fit = res.extra["theta_fit"] / tr - 1
+        site_level = res.extra["theta_site_level"] / tr - 1
         rec = {
             "seconds": res.seconds,
             "build_seconds": res.build_seconds,
@@ -108,7 +108,8 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
             "estimate": res.theta.tolist(),
             "median_abs_err": np.median(np.abs(e), axis=0).tolist(),
             "mean_abs_err": np.abs(e).mean(axis=0).tolist(),
-            "fit_median_abs_err": np.median(np.abs(fit), axis=0).tolist(),
+            "site_level_median_abs_err": np.median(np.abs(site_level), axis=0).tolist(),
+            "site_level_mean_abs_err": np.abs(site_level).mean(axis=0).tolist(),
             "delay_speed_median_abs_err": float(
                 np.median(np.abs(res.delay_speed_mps / tr[:, 2] - 1))
             ),
@@ -132,8 +133,9 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
 def table(results) -> str:
     head = (
         "| batch | method | runs | wall s | evals | F | conv | m_v med | I_v med | v med | "
-        "m_v mean (site) | AP 1-25 m (site/true locals) |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "m_v, I_v med at site level | m_v mean at site level (site mean) | "
+        "AP 1-25 m (site/true locals) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in results:
@@ -143,7 +145,8 @@ def table(results) -> str:
                 f"| {name} | {m} | {r['runs']} | {d['seconds']:.1f} | {d['evaluations']} | "
                 f"{d['objective']:.5g} | {'yes' if d['converged'] else 'NO'} | "
                 f"{d['median_abs_err'][0]:.2%} | {d['median_abs_err'][1]:.2%} | "
-                f"{d['median_abs_err'][2]:.3%} | {d['mean_abs_err'][0]:.2%} "
+                f"{d['median_abs_err'][2]:.3%} | {d['site_level_median_abs_err'][0]:.2%}, "
+                f"{d['site_level_median_abs_err'][1]:.2%} | {d['site_level_mean_abs_err'][0]:.2%} "
                 f"({r['site_mean_abs_err'][0]:.2%}) | {d.get('ap_band_err', float('nan')):.2%} "
                 f"({r.get('ap_band_err_reference', float('nan')):.2%}/"
                 f"{r.get('ap_band_err_true_locals', float('nan')):.2%}) |"

@@ -183,7 +183,7 @@ def test_ipopt_and_numpy_objectives_agree(synth):
 
 def test_mass_level_is_the_site_mean(synth):
     batch, truth = synth
-    res = calibrate(batch, method="lsq")
+    res = calibrate(batch, method="lsq", mass_level="site-mean")
     m = res.theta[:, 0].mean()
     assert abs(m / batch.vehicle.local_mean["m_v"] - 1) < 1e-9
     fit = res.extra["theta_fit"]

@@ -91,7 +91,7 @@ def calibrate(
     analysis: str = "carriage",
     progress: bool = False,
     problem_options: ProblemOptions | None = None,
-    mass_level: str = "site-mean",
+    mass_level: str = "data",
     **options,
 ) -> CalibrationResult:
     """Calibrate every run's local properties from the off-bridge data of a batch.
@@ -105,11 +105,17 @@ def calibrate(
         Show a progress bar (CE generations) on stderr.
     problem_options : ProblemOptions, optional
         Discretisation and priors (see :class:`ProblemOptions`).
-    mass_level : {"site-mean", "data"}
-        Batch level of the reported m_v and I_v: ``"site-mean"`` (default) scales the
-        fitted values by one factor per unknown so that their batch mean is the site
-        mean (the data fix the ratios between runs, not the level, which a common error
-        of the reference k_s moves; see :mod:`.problem`); ``"data"`` reports the fit.
+    mass_level : {"data", "site-mean"}
+        Batch level of m_v and I_v in ``properties``. The data fix the ratios between
+        runs but not the level, which a common error of the reference k_s moves (see
+        :mod:`.problem`). ``"data"`` (default) keeps the fit: with the reference globals
+        these *effective* masses reproduce the body's dynamics, so the APs are right
+        (blind test: 4.6-5.0 % band error against 9-11 % at the site-mean level), and a
+        common bias of the axle loads cancels in damage ratios against a baseline of the
+        same vehicle. ``"site-mean"`` scales them by one factor per unknown so that their
+        batch mean is the site mean: the best estimate of the *physical* masses. Both are
+        in the result (``theta`` and ``extra["theta_site_level"]`` / ``theta_fit``) and in
+        ``calibration.json`` (``m_v``, ``I_v`` and ``m_v_site_level``, ``I_v_site_level``).
     **options
         Passed to the solver (e.g. ``population``, ``seed`` for CE; ``max_iter`` for IPOPT).
 
@@ -194,7 +200,8 @@ def calibrate(
         delay_speed_mps=problem.delay_speed.copy(),
         gps_speed_mps=problem.gps.copy(),
         build_seconds=build_s,
-        extra={k: v for k, v in rep.items() if k not in ("history",)} | {"theta_fit": theta_fit},
+        extra={k: v for k, v in rep.items() if k not in ("history",)}
+        | {"theta_fit": theta_fit, "theta_site_level": problem.anchor(theta_fit)},
     )
 
 

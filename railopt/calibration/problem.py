@@ -46,9 +46,13 @@ body modes, i.e. k_s/m_v and k_s L_v²/I_v: a common error of the reference k_s 
 per cent, as the batch format allows) moves every calibrated m_v and I_v by the same
 factor while the ratios between runs stay right (on the project's blind-test batches:
 correlation of calibrated with true m_v 0.99, a common bias of +5 to +7 % for k_s 7 % off).
-So, by default (``anchor_masses``), the batch mean of m_v and of I_v is held at the
-site mean and the data decide how the runs differ from it: a linear equality
-constraint for the gradient solvers, a normalisation of every sample for CE.
+The fit itself leaves the level free (the effective masses that, with the reference
+globals, reproduce the body's dynamics: the right ones for the APs);
+:func:`railopt.calibration.calibrate` also reports them scaled to the site-mean level
+(the best estimate of the physical masses). ``anchor_masses`` instead holds the batch
+mean at the site mean inside the fit (a linear equality constraint for the gradient
+solvers, a normalisation of every sample for CE); it fits the data worse and is off by
+default.
 """
 
 from __future__ import annotations

@@ -85,6 +85,9 @@ class CalibrationResult:
         for i, r in enumerate(d["runs"]):
             r["sd"] = {k: _num(self.posterior_sd[i, j]) for j, k in enumerate(names)}
             r["data_share"] = {k: _num(self.data_share[i, j]) for j, k in enumerate(names)}
+            if "theta_site_level" in self.extra and "m_v" in r:
+                r["m_v_site_level"] = _num(self.extra["theta_site_level"][i, 0])
+                r["I_v_site_level"] = _num(self.extra["theta_site_level"][i, 1])
             r["speed_delay_mps"] = _num(self.delay_speed_mps[i])
             r["speed_gps_mps"] = _num(self.gps_speed_mps[i])
         return d
