@@ -116,14 +116,10 @@ def test_assess_bad_input_one_line_exit_2(tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="Issue 6 accuracy target not met: with the reference "
-    "global properties of batch.json (5 % off) every route misreads the loss "
-    "of stiffness by several points (see README, Status)",
-)
 def test_assess_samples_within_three_points(sample_assessment):
-    """The damaged independent sample batch, calibrated and assessed: D1, D2 vs truth."""
+    """The damaged independent sample batch, calibrated (globals once on the healthy batch,
+    then locals per batch) and assessed: D1, D2 within 3 points of the truth (6 runs;
+    measured 7.75 / 7.73 against 9.27 / 9.05)."""
     status, out = sample_assessment
     assert status == 0
     rows = {
