@@ -47,6 +47,22 @@ def wheel_inputs(system, profile_fn, t, speed, x0):
     return r - r[0], rd
 
 
+def carriage_meta(veh, fs, meta_runs, site_id="test-site", healthy=True) -> dict:
+    """``batch.json`` of a carriage batch with ``veh``'s properties as the reference."""
+    keys = ("m_b", "I_b", "m_w", "k_p", "c_p", "k_s", "c_s", "L_b", "L_v")
+    return {
+        "format": "railopt-batch/1",
+        "sample_rate_hz": fs,
+        "vehicle": {
+            "model": "carriage-4axle",
+            "global": {k: getattr(veh, k) for k in keys},
+            "local_mean": {"m_v": veh.m_v, "I_v": veh.I_v},
+        },
+        "site": {"id": site_id, "bridge_length_m": 10.0, "healthy": healthy},
+        "runs": meta_runs,
+    }
+
+
 def make_batch(folder: Path, n_runs=2, seconds=2.0, fs=500.0, seed=0):
     """A carriage batch on rigid track with a random profile (reference properties)."""
     veh = parameter_sets()["table4"]
@@ -61,20 +77,7 @@ def make_batch(folder: Path, n_runs=2, seconds=2.0, fs=500.0, seed=0):
         fname = f"run_{i:03d}.csv.gz" if i % 2 == 0 else f"run_{i:03d}.csv"
         runs[fname] = cols
         meta_runs.append({"file": fname, "speed_gps_mps": v, "bridge_entry_time_s": 1.5})
-    meta = {
-        "format": "railopt-batch/1",
-        "sample_rate_hz": fs,
-        "vehicle": {
-            "model": "carriage-4axle",
-            "global": {
-                k: getattr(veh, k)
-                for k in ("m_b", "I_b", "m_w", "k_p", "c_p", "k_s", "c_s", "L_b", "L_v")
-            },
-            "local_mean": {"m_v": veh.m_v, "I_v": veh.I_v},
-        },
-        "site": {"id": "test-site", "bridge_length_m": 10.0, "healthy": True},
-        "runs": meta_runs,
-    }
+    meta = carriage_meta(veh, fs, meta_runs)
     write_batch(folder, meta, runs)
     return folder
 

@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import random_profile, wheel_inputs
+from conftest import carriage_meta, random_profile, wheel_inputs
 
 from railopt.batch import read_batch, write_batch
 from railopt.calibration.globals import calibrate_globals, rebuild
@@ -46,20 +46,7 @@ def _batch(folder, fs=200.0, start=-120.0, after_s=1.5):
         runs[fname] = {"time_s": t} | {c: sig[c] for c in sysm.channels}
         meta_runs.append({"file": fname, "speed_gps_mps": v, "bridge_entry_time_s": entry})
         loc.append((veh.m_v, veh.I_v, v))
-    meta = {
-        "format": "railopt-batch/1",
-        "sample_rate_hz": fs,
-        "vehicle": {
-            "model": "carriage-4axle",
-            "global": {
-                k: getattr(ref, k)
-                for k in ("m_b", "I_b", "m_w", "k_p", "c_p", "k_s", "c_s", "L_b", "L_v")
-            },
-            "local_mean": {"m_v": ref.m_v, "I_v": ref.I_v},
-        },
-        "site": {"id": "test-site", "bridge_length_m": 10.0, "healthy": True},
-        "runs": meta_runs,
-    }
+    meta = carriage_meta(ref, fs, meta_runs)
     write_batch(folder, meta, runs)
     return read_batch(folder), true, np.array(loc)
 
