@@ -39,14 +39,25 @@ import numpy as np
 from .errors import InputError, RailoptError
 from .influence import InfluenceLine
 
-#: How ``route="auto"`` picks the best estimate: the profile-free cross MR-IL when the
-#: bogie's axle spacing leaves it at least half the span (L − d ≥ L/2) and its error
-#: (off-bridge RMS of the two axles' difference over its on-bridge RMS) is at most
-#: MAX_CROSS_ERROR; else the weights route (profile as a shared unknown, separated by the
-#: runs' load spread; blind to errors common to both axles) when the loads vary; else
-#: the bridge part of the joint J⁰ (compliance removed; the profile then is not).
-BEST_ROUTE_RULE = "cross if L - d >= L/2 and error <= 0.1, else weights, else bridge"
-MAX_CROSS_ERROR = 0.1
+#: How ``route="auto"`` picks the best estimate. The profile-free cross MR-IL when the
+#: bogie's axle spacing leaves it at least half the span (L − d ≥ L/2), the analysis
+#: model is the recording vehicle's (a half-car standing for a carriage's bogie lacks
+#: the body force, which the cross difference keeps) and its error (off-bridge RMS of
+#: the two axles' difference over its on-bridge RMS) is at most MAX_CROSS_ERROR; by
+#: generalised least squares (``cross-gls``) when that error exceeds GLS_ABOVE in the
+#: batch or a baseline, else by ordinary least squares. Otherwise the weights route
+#: (profile as a shared unknown, separated by the runs' load spread) when the loads
+#: vary; else the bridge part of the joint J⁰ (compliance removed; the profile then is
+#: not). Measured on the simulator's blind test (carriage, calibrated properties, both
+#: bogies): the error is 0.04-0.05 without sensor noise, where OLS is better (largest
+#: error 1.5 against 1.2-1.4 points), and 0.13-0.17 with 3 % noise, where GLS is
+#: (2.0 against 4.5 points); a half-car for the carriage's bogie has 0.22-0.75.
+BEST_ROUTE_RULE = (
+    "cross if L - d >= L/2, complete model and error <= 0.5 "
+    "(cross-gls if error > 0.1 in the batch or a baseline), else weights, else bridge"
+)
+MAX_CROSS_ERROR = 0.5
+GLS_ABOVE = 0.1
 
 
 #: Correlation of the off-bridge mean APs above which two batches are on the same track.
@@ -129,10 +140,20 @@ def eq24(healthy: float | np.ndarray, damaged: float | np.ndarray):
     return 100.0 * (1.0 - np.asarray(healthy) / np.asarray(damaged))
 
 
-def best_route(il: InfluenceLine) -> str:
-    """The route of :data:`BEST_ROUTE_RULE` for this line's span, axle spacing and data."""
+def best_route(il: InfluenceLine, baselines: Sequence[InfluenceLine] = ()) -> str:
+    """The route of :data:`BEST_ROUTE_RULE` for this line (and its baselines)."""
     L, d = il.bridge_length_m, il.spacing_m
-    if "cross" in il.lines and L - d >= 0.5 * L and il.cross_error_ratio <= MAX_CROSS_ERROR:
+    group = [il, *baselines]
+    errors = [g.cross_error_ratio for g in group]
+    if (
+        "cross" in il.lines
+        and L - d >= 0.5 * L
+        and all(g.complete_model for g in group)
+        and all(np.isfinite(e) and e <= MAX_CROSS_ERROR for e in errors)
+    ):
+        gls = max(errors) > GLS_ABOVE
+        if gls and all("cross-gls" in g.lines for g in group):
+            return "cross-gls"
         return "cross"
     if "weights" in il.lines:
         return "weights"
@@ -330,7 +351,7 @@ def damage(
         track_matched = True
     else:
         track_matched = False
-    route = best_route(il) if route == "auto" else route
+    route = best_route(il, baseline_ils) if route == "auto" else route
     if route not in il.lines or any(route not in b.lines for b in baseline_ils):
         raise InputError(f"site {site}: the {route!r} MR-IL was not computed for every batch")
     d1, c1, b1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)

@@ -69,7 +69,7 @@ TRACK_SIGNATURE_M = 60.0
 MIN_LOAD_SPREAD = 0.01
 #: Number of bootstrap replicates over runs.
 N_BOOT = 100
-ROUTES = ("raw", "cross", "weights", "profile")
+ROUTES = ("raw", "cross", "cross-gls", "weights", "profile")
 #: Cut-off wavelength, as a fraction of the span, of the low-pass under the mid-span
 #: reading of the best-estimate lines.
 MID_LOWPASS_FRACTION = 0.5
@@ -489,6 +489,9 @@ class InfluenceLine:
         (:func:`cross_error_ratio`).
     analysis : str
         Model of the analysis that gave the APs (``"carriage"`` or ``"halfcar"``).
+    complete_model : bool
+        False when that model lacks part of the recording vehicle (a half-car for a
+        carriage's bogie): the cross routes then carry its missing body force.
     common_mode : CommonMode or None
         The common-mode error removed before the fits (half-car analyses), or None.
     """
@@ -514,6 +517,7 @@ class InfluenceLine:
     cross_error_ratio: float = 0.0
     analysis: str = "carriage"
     common_mode: CommonMode | None = None
+    complete_model: bool = True
 
     @property
     def j0_mean(self) -> np.ndarray:
@@ -705,6 +709,48 @@ def _build_cross(
     return (prob, kg, eig) if spectrum is not None else (prob, kg)
 
 
+def _other_bogies(profiles, L, bogie, margin_m, which) -> list:
+    """``(bogie, moving references)`` of the analysis model's other bogies (for the cross
+    route), the runs in the same order; none when ``which == "one"`` or when a bogie's records
+    do not cover the bridge in every run, or its axle spacing differs."""
+    if which == "one":
+        return []
+    if which != "all":
+        raise InputError(f"cross_bogies must be 'all' or 'one', not {which!r}")
+    n_axles = profiles.runs[0].x.shape[0]
+    out: list[tuple[int, tuple[MovingReference, ...]]] = []
+    d = axle_spacing(profiles.runs[0], bogie)
+    for other in range(1, n_axles // 2 + 1):
+        if other == bogie:
+            continue
+        try:
+            refs = moving_reference(profiles, L, other, margin_m)
+        except InputError:
+            continue
+        covered = all(
+            np.isfinite(r.r_a[(r.x >= 0) & (r.x <= L)]).all()
+            and np.isfinite(r.r_b[(r.x >= 0) & (r.x <= L)]).all()
+            for r in refs
+        )
+        if covered and abs(refs[0].spacing_m - d) <= 1e-6 * max(d, 1.0):
+            out.append((other, refs))
+    return out
+
+
+def _merge_runs(red: _Reduced, n_runs: int) -> _Reduced:
+    """Sum the entries ``i, i + n_runs, i + 2 n_runs, …`` (one run's bogies) of a
+    per-passage reduction into one entry per run."""
+    k = red.A.shape[0]
+    if k == n_runs or k % n_runs:
+        return red
+    g = k // n_runs
+
+    def s(a):
+        return a.reshape((g, n_runs) + a.shape[1:]).sum(0)
+
+    return _Reduced(s(red.A), s(red.b), s(red.yy), s(red.n), s(red.q))
+
+
 def _whiten(prob: _Problem, eig, sigma2: float) -> tuple[_Problem, float]:
     """Rows of each run whitened by ``Σ = C_e + σ² I`` (``C_e = V diag(ev) Vᵀ``), and
     the part of the restricted log-likelihood that depends on Σ: ``−½ Σ_r log|Σ_r|``."""
@@ -740,7 +786,15 @@ def _gls_cross(prob: _Problem, eig, lam=None):
         ll = half_logdet - 0.5 * rss - 0.5 * nn
         if best is None or ll > best[0]:
             best = (ll, f * c0, wp, red, lam_f)
-    return best[1:]
+    # Rows rescaled by σ (λ by σ²): the same minimiser, with the data in the units of
+    # the unweighted problem, which the conic solver needs when C_e is tiny.
+    _, sigma2, wp, red, lam_f = best
+    sc = float(np.sqrt(sigma2))
+    wp = _Problem(
+        tuple(_RunData(sc * rd.X, sc * rd.N, sc * rd.y) for rd in wp.runs), wp.P, wp.Q, wp.zero
+    )
+    red = _Reduced(red.A * sigma2, red.b * sigma2, red.yy * sigma2, red.n, red.q)
+    return sigma2, wp, red, lam_f * sigma2
 
 
 def offbridge_spectrum(
@@ -1217,7 +1271,7 @@ def mr_il(
     bridge_length_m: float,
     *,
     bogie: int = 1,
-    routes: tuple[str, ...] = ("raw", "cross", "weights"),
+    routes: tuple[str, ...] = ("raw", "cross", "cross-gls", "weights"),
     lam: dict | None = None,
     lowpass_wavelength_m: float | None = None,
     margin_m: float | None = None,
@@ -1226,9 +1280,9 @@ def mr_il(
     site_id: str | None = None,
     solver: str = "clarabel",
     compress: str = "normal",
-    cross_gls: bool = False,
     smooth_mid: bool = True,
     body_correction: bool | str = False,
+    cross_bogies: str = "all",
 ) -> InfluenceLine:
     """Moving-reference influence lines of one batch (Section 5), by every route asked.
 
@@ -1241,8 +1295,10 @@ def mr_il(
     bogie : int
         Which bogie's two axles (1 = leading; the half-car has only bogie 1).
     routes : tuple of str
-        Any of ``"raw"`` (always computed: the paper's J⁰), ``"cross"``, ``"weights"``
-        (skipped when the runs' loads do not vary), ``"profile"``.
+        Any of ``"raw"`` (always computed: the paper's J⁰), ``"cross"`` (ordinary least
+        squares), ``"cross-gls"`` (the same rows weighted by the inverse of the
+        off-bridge error covariance, :func:`offbridge_spectrum`), ``"weights"`` (skipped
+        when the runs' loads do not vary), ``"profile"``.
     lam : dict, optional
         Fixed regularisation weights per route (``"raw"``, ``"cross"``, ``"profile"``,
         ``"raw_runs"``); the default chooses each by GCV.
@@ -1261,9 +1317,6 @@ def mr_il(
         Joint solves in cvxpy/Clarabel (default) or by the normal equations.
     compress : {"normal", "qr", "none"}
         Form of the data term given to cvxpy (equal minimisers; see ``_solve_cvxpy``).
-    cross_gls : bool
-        Weight the cross route's rows by the off-bridge error covariance
-        (:func:`offbridge_spectrum`); False: ordinary least squares.
     smooth_mid : bool
         Read the mid-span value of the ``bridge``, ``cross`` and ``profile`` lines on the
         line low-passed at ``MID_LOWPASS_FRACTION × L`` (the ``paper`` line follows
@@ -1279,6 +1332,11 @@ def mr_il(
         body's own ≈ 1.5 Hz motion; the run misfit leaves errors up to 15–20 points).
         Same-time differences of the two axles (raw and weights routes, the paper's J⁰)
         are unchanged by either.
+
+    cross_bogies : {"all", "one"}
+        ``"all"``: the cross MR-IL is fitted jointly to the passages of every bogie of
+        the analysis model whose records cover the bridge (a carriage: both), one shared
+        g (the bridge's, whichever bogie loads it); ``"one"``: only ``bogie``'s.
 
     Returns
     -------
@@ -1374,26 +1432,39 @@ def mr_il(
     )
 
     cross_x = cross_v = None
-    if "cross" in routes:
-        if cross_gls:
-            spec = offbridge_spectrum(profiles, bogie, h)
-            probc, kg, eig = _build_cross(refs, L, wbar, unit, j0, kj, spectrum=spec)
-            sigma2, probc, redc0, lam_c = _gls_cross(probc, eig, lam.get("cross"))
-            lam = lam | {"cross": lam_c}
+    groups = [(bogie, refs)] + _other_bogies(profiles, L, bogie, margin_m, cross_bogies)
+    for route in ("cross", "cross-gls"):
+        if route not in routes:
+            continue
+        if route == "cross-gls":
+            # Each bogie's rows whitened by its own off-bridge error spectrum.
+            runs_c, eig = [], []
+            for bg, group in groups:
+                spec = offbridge_spectrum(profiles, bg, h)
+                pg, kg, eg = _build_cross(group, L, wbar, unit, j0, kj, spectrum=spec)
+                runs_c += list(pg.runs)
+                eig += eg
+            probc = _Problem(tuple(runs_c), pg.P, pg.Q, pg.zero)
+            sigma2, probc, _, lam_c = _gls_cross(probc, eig, lam.get(route))
+            lam = lam | {route: lam_c}
             lams["cross_sigma2"] = sigma2 * unit**2
         else:
-            probc, kg = _build_cross(refs, L, wbar, unit, j0, kj)
+            refs_c = tuple(r for _, group in groups for r in group)
+            probc, kg = _build_cross(refs_c, L, wbar, unit, j0, kj)
         xg = kg * h
         x_mid = 0.5 * (L + d)
 
-        def post_cross(th):
+        def post_cross(th, xg=xg, x_mid=x_mid):
             return (*stats(xg, filt(th * scale_j), x_mid), 0.0)
 
-        redc, lams["cross"], thc, secs["cross"] = _fit(probc, lam.get("cross"), solver, compress)
-        bm, ba, _ = _boot_joint(redc, probc, lams["cross"], idx, post_cross)
-        cross_x, cross_v = xg, thc * scale_j
-        rm, ra, _ = _per_run(redc, probc, lams["cross"], post_cross)
-        lines["cross"] = Line(xg, filt(cross_v), *post_cross(thc)[:2], bm, ba, rm, ra)
+        redc, lams[route], thc, secs[route] = _fit(probc, lam.get(route), solver, compress)
+        # One entry per run (its bogies together) for the bootstrap and per-run fits.
+        redc = _merge_runs(redc, n_runs)
+        bm, ba, _ = _boot_joint(redc, probc, lams[route], idx, post_cross)
+        rm, ra, _ = _per_run(redc, probc, lams[route], post_cross)
+        lines[route] = Line(xg, filt(thc * scale_j), *post_cross(thc)[:2], bm, ba, rm, ra)
+        if route == "cross" or cross_x is None:
+            cross_x, cross_v = xg, thc * scale_j
 
     if "weights" in routes:
         try:
@@ -1459,4 +1530,5 @@ def mr_il(
         cross=cross_v,
         analysis=analysis,
         common_mode=cm,
+        complete_model=bool(getattr(profiles, "complete_model", True)),
     )

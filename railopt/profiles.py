@@ -16,7 +16,7 @@ from .apparent_profile import (
     to_grid,
 )
 from .batch import Batch, write_table
-from .properties import Properties
+from .properties import ANALYSIS_MODELS, Properties
 
 #: Default grid spacing of the position grid, m.
 DX_M = 0.05
@@ -55,6 +55,9 @@ class BatchProfiles:
     grid: np.ndarray
     runs: tuple[RunProfile, ...]
     analysis: str
+    #: False when the analysis model lacks part of the vehicle that recorded the batch
+    #: (a half-car standing for one bogie of a carriage: no body forces).
+    complete_model: bool = True
 
     @property
     def stack(self) -> np.ndarray:
@@ -114,7 +117,8 @@ def profile_batch(
     if progress is not None:
         idx = progress(idx)
     runs = tuple(run_profile(batch, props, i, analysis, grid) for i in idx)
-    return BatchProfiles(grid, runs, analysis)
+    complete = ANALYSIS_MODELS[analysis] == batch.vehicle.model
+    return BatchProfiles(grid, runs, analysis, complete)
 
 
 def write_profiles(out: Path, profiles: BatchProfiles) -> None:

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_influence import synthetic_batch
 
-from railopt.damage import NoBaselineError, best_route, damage, eq24
+from railopt.damage import GLS_ABOVE, NoBaselineError, best_route, damage, eq24
 from railopt.errors import InputError, RailoptError
 from railopt.influence import mr_il
 
@@ -132,17 +132,20 @@ def test_baselines_on_another_track_are_set_aside():
     assert res.n_baseline_runs == i_own.n_runs
 
 
-def test_weights_route_is_blind_to_errors_common_to_both_axles():
+def test_common_mode_error_switches_to_gls_cross_route():
     """An error common to both axles (a half-car analysis's missing body force) ruins the
-    profile-free route but not the weights route, which separates the 1 mm profile from
-    the deflection by the runs' load spread; the route rule sees the error and switches."""
+    profile-free route by ordinary least squares; weighted by the off-bridge error
+    covariance (GLS) it does not, nor does the weights route, which separates the 1 mm
+    profile from the deflection by the runs' load spread. The route rule sees the error
+    (ratio above GLS_ABOVE) and switches to the GLS cross route."""
     kw = dict(profile_rms=1e-3, common_mode=3e-4, n_runs=8)
     h = synthetic_batch(L=L, EI=EI, seed=1, **kw)
     d = synthetic_batch(L=L, EI=EI * 0.9, seed=2, **kw)
     ih, idd = (mr_il(b, L, site_id="s", n_boot=20) for b in (h, d))
-    assert idd.cross_error_ratio > 0.1
+    assert idd.cross_error_ratio > GLS_ABOVE
     res = damage(idd, [ih])
-    assert res.route == "weights"
+    assert res.route == "cross-gls"
     assert res.D1_percent == pytest.approx(10, abs=1.0)
     assert res.D2_percent == pytest.approx(10, abs=1.0)
+    assert res.by_route["weights"][0] == pytest.approx(10, abs=1.0)
     assert abs(res.by_route["cross"][1] - 10) > 3 * abs(res.D2_percent - 10)
