@@ -177,7 +177,7 @@ def assess(
     """
     if globals_mode not in ("fleet", "batch", "off"):
         raise ValueError(f"globals_mode must be fleet, batch or off, not {globals_mode!r}")
-    if globals_mode == "fleet" and model == "carriage":
+    if globals_mode == "fleet":
         try:
             fleet = fleet_globals(batches, method)
         except RailoptError:

@@ -15,7 +15,7 @@ from .apparent_profile import (
     position_grid,
     to_grid,
 )
-from .batch import Batch, write_table
+from .batch import CARRIAGE, Batch, write_table
 from .properties import ANALYSIS_MODELS, Properties
 
 #: Default grid spacing of the position grid, m.
@@ -71,14 +71,56 @@ class BatchProfiles:
             return np.nanmean(self.stack, axis=0)
 
 
-def run_profile(batch: Batch, props: Properties, i: int, analysis: str = "carriage", grid=None):
-    """Apparent profile of run ``i`` (Appendix A), drift removed off the bridge."""
+#: How a half-car analysis of a carriage's bogie 1 treats the carriage body:
+#: ``"delayed"`` or ``"none"`` (see :func:`run_profile`).
+HALFCAR_BODIES = ("delayed", "none")
+
+
+def trailing_from_leading(signals: dict, t, delay_s: float) -> dict:
+    """Bogie 2's signals taken as bogie 1's delayed by ``delay_s`` (zero before it).
+
+    The trailing bogie runs over the same track ``delay_s = 2 L_v / v`` later; what
+    differs (the body's share of each bogie's motion, ~10 % RMS on the blind test) is
+    left out.
+    """
+    out = dict(signals)
+    for c in ("acc", "pitch_rate"):
+        out[f"bogie2_{c}"] = np.interp(t - delay_s, t, signals[f"bogie1_{c}"], left=0.0)
+    return out
+
+
+def run_profile(
+    batch: Batch,
+    props: Properties,
+    i: int,
+    analysis: str = "carriage",
+    grid=None,
+    halfcar_body: str = "delayed",
+):
+    """Apparent profile of run ``i`` (Appendix A), drift removed off the bridge.
+
+    A half-car analysis of a carriage batch reads bogie 1 only. With
+    ``halfcar_body="none"`` it is the paper's 2-DOF half-car (Table 6), which lacks the
+    force of the carriage body on the bogie (its secondary suspension: 0.3-0.5 mm of AP
+    error common to both axles on the blind test). With ``"delayed"`` (default) that
+    force comes from the carriage body of the batch's site means, driven by bogie 1's
+    record and by its copy delayed by the bogie spacing for the unmeasured bogie 2
+    (:func:`trailing_from_leading`); the bogie's own equations are the half-car's.
+    """
+    if halfcar_body not in HALFCAR_BODIES:
+        raise ValueError(f"halfcar_body must be one of {HALFCAR_BODIES}, not {halfcar_body!r}")
     run = batch.runs[i]
     veh = props.vehicle(i, analysis)
     sysm = veh.system()
     signals = {c: run.signals[c] for c in sysm.channels}
-    ap = apparent_profile(sysm, signals, batch.dt)
     speed = props.runs[i].speed_mps
+    if _delayed_body(batch, analysis, halfcar_body):
+        car = props.vehicle(i, "carriage").system()
+        delay = (car.axle_offsets_m[2] - car.axle_offsets_m[0]) / speed
+        ap = apparent_profile(car, trailing_from_leading(signals, run.time_s, delay), batch.dt)
+        ap = ap[: len(sysm.axle_offsets_m)]
+    else:
+        ap = apparent_profile(sysm, signals, batch.dt)
     x = axle_positions(run.time_s, speed, run.bridge_entry_time_s, sysm.axle_offsets_m)
     ap_d, drift = off_bridge_detrend(ap, run.time_s, x)
     if grid is None:
@@ -88,8 +130,17 @@ def run_profile(batch: Batch, props: Properties, i: int, analysis: str = "carria
     )
 
 
+def _delayed_body(batch: Batch, analysis: str, halfcar_body: str) -> bool:
+    return analysis == "halfcar" and batch.vehicle.model == CARRIAGE and halfcar_body == "delayed"
+
+
 def profile_batch(
-    batch: Batch, props: Properties, analysis: str = "carriage", dx: float = DX_M, progress=None
+    batch: Batch,
+    props: Properties,
+    analysis: str = "carriage",
+    dx: float = DX_M,
+    progress=None,
+    halfcar_body: str = "delayed",
 ) -> BatchProfiles:
     """Apparent profiles of every run of a batch on one uniform grid.
 
@@ -104,6 +155,8 @@ def profile_batch(
         Grid spacing, m.
     progress : callable, optional
         Wraps the iterable of runs (e.g. a tqdm progress bar).
+    halfcar_body : {"delayed", "none"}
+        Half-car analysis of a carriage batch: the body force model (:func:`run_profile`).
     """
     lo, hi = np.inf, -np.inf
     for i, run in enumerate(batch.runs):
@@ -116,8 +169,10 @@ def profile_batch(
     idx = range(len(batch.runs))
     if progress is not None:
         idx = progress(idx)
-    runs = tuple(run_profile(batch, props, i, analysis, grid) for i in idx)
-    complete = ANALYSIS_MODELS[analysis] == batch.vehicle.model
+    runs = tuple(run_profile(batch, props, i, analysis, grid, halfcar_body) for i in idx)
+    complete = ANALYSIS_MODELS[analysis] == batch.vehicle.model or _delayed_body(
+        batch, analysis, halfcar_body
+    )
     return BatchProfiles(grid, runs, analysis, complete)
 
 
