@@ -111,18 +111,28 @@ def analyse_batch(
     return BatchAnalysis(path, batch, props, calib, profiles, il, tc, time.perf_counter() - t0)
 
 
-def fleet_globals(batches: Sequence[tuple[str, Batch]], method: str = "ipopt") -> dict:
-    """Global properties of each vehicle, calibrated once on one of its baseline batches.
+#: Batches of one vehicle whose off-bridge data calibrate its global properties jointly
+#: (healthy ones first). On the blind test one batch left k_p, k_s and I_b 1.7-2.9 %
+#: off; four brought them within 0.5 % (``calibrate_fleet_globals``, ~40 s).
+FLEET_BATCHES = 4
+
+
+def fleet_globals(
+    batches: Sequence[tuple[str, Batch]], method: str = "ipopt", n_batches: int = FLEET_BATCHES
+) -> dict:
+    """Global properties of each vehicle, calibrated once on up to ``n_batches`` of its
+    batches.
 
     The global properties (suspension, bogie) are those of the vehicle, the same in every
     batch it recorded; their reference values in ``batch.json`` are a few percent off.
-    They are calibrated jointly with the local ones on the vehicle's first healthy batch
-    (or its first batch) by :func:`railopt.calibration.globals.calibrate_globals`, and
-    then used as the reference of all its batches. Returns a map from the vehicle's
-    reference key to the calibrated globals.
+    They are calibrated jointly with the local ones on the vehicle's healthy batches
+    first, then its others, by
+    :func:`railopt.calibration.globals.calibrate_fleet_globals`, and then used as the
+    reference of all its batches. Returns a map from the vehicle's reference key to the
+    calibrated globals.
     """
     from .calibration import calibrate
-    from .calibration.globals import calibrate_globals
+    from .calibration.globals import calibrate_fleet_globals
 
     out = {}
     groups: dict = {}
@@ -130,9 +140,9 @@ def fleet_globals(batches: Sequence[tuple[str, Batch]], method: str = "ipopt") -
         if b.vehicle.model == "carriage-4axle":
             groups.setdefault(_vehicle_key(b), []).append(b)
     for key, group in groups.items():
-        base = next((b for b in group if b.site.healthy is True), group[0])
-        local = calibrate(base, method=method).properties
-        out[key] = calibrate_globals(base, local)[0].global_
+        chosen = sorted(group, key=lambda b: b.site.healthy is not True)[:n_batches]
+        local = [calibrate(b, method=method).properties for b in chosen]
+        out[key] = calibrate_fleet_globals(chosen, local)[0][0].global_
     return out
 
 

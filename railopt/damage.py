@@ -145,16 +145,15 @@ def best_route(il: InfluenceLine, baselines: Sequence[InfluenceLine] = ()) -> st
     L, d = il.bridge_length_m, il.spacing_m
     group = [il, *baselines]
     errors = [g.cross_error_ratio for g in group]
+    has = {r: all(r in g.lines for g in group) for r in ("cross", "cross-gls")}
     if (
-        "cross" in il.lines
+        (has["cross"] or has["cross-gls"])
         and L - d >= 0.5 * L
         and all(g.complete_model for g in group)
         and all(np.isfinite(e) and e <= MAX_CROSS_ERROR for e in errors)
     ):
         gls = max(errors) > GLS_ABOVE
-        if gls and all("cross-gls" in g.lines for g in group):
-            return "cross-gls"
-        return "cross"
+        return "cross-gls" if has["cross-gls"] and (gls or not has["cross"]) else "cross"
     if "weights" in il.lines:
         return "weights"
     return "bridge"

@@ -135,69 +135,149 @@ def calibrate_globals(
     info : dict  ``ratio`` (g / g_ref per key), ``objective_start``, ``objective``,
         ``nfev``, ``seconds``, ``status``, ``posterior_sd_log`` (per key, Gauss-Newton)
     """
-    if batch.vehicle.model != CARRIAGE or analysis != "carriage":
-        raise CalibrationError(
-            f"{batch.path}: global calibration needs a carriage batch and analysis"
-        )
+    props, info = calibrate_fleet_globals(
+        [batch],
+        [properties],
+        keys=keys,
+        prior_sd=prior_sd,
+        bound=bound,
+        analysis=analysis,
+        problem_options=problem_options,
+        max_nfev=max_nfev,
+        mass_level=mass_level,
+        **lsq_options,
+    )
+    return props[0], info
+
+
+def calibrate_fleet_globals(
+    batches,
+    properties=None,
+    *,
+    keys: tuple[str, ...] = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b"),
+    prior_sd: float = 0.05,
+    bound: float = 0.25,
+    analysis: str = "carriage",
+    problem_options: ProblemOptions | None = None,
+    max_nfev: int = 30,
+    mass_level: str = "data",
+    **lsq_options,
+) -> tuple[list[Properties], dict]:
+    """One vehicle's global properties fitted jointly with the locals of several batches.
+
+    The batches were recorded by the same vehicle (the same reference globals in their
+    ``batch.json``); each keeps its own objective (its runs' APs agree with each other,
+    off the bridge), and the sum is minimised over the shared g and every batch's
+    locals. More runs and speeds than one batch holds pin g down better.
+
+    Parameters
+    ----------
+    batches : sequence of Batch
+    properties : sequence of (Properties or None), optional
+        Start points per batch (see :func:`calibrate_globals`).
+    Other parameters as :func:`calibrate_globals`.
+
+    Returns
+    -------
+    properties : list of Properties  per batch, all with the fitted globals
+    info : dict  as :func:`calibrate_globals`, plus ``batches`` (their count)
+    """
+    batches = list(batches)
+    if not batches:
+        raise CalibrationError("no batch to calibrate the global properties on")
+    properties = list(properties) if properties is not None else [None] * len(batches)
+    for batch in batches:
+        if batch.vehicle.model != CARRIAGE or analysis != "carriage":
+            raise CalibrationError(
+                f"{batch.path}: global calibration needs a carriage batch and analysis"
+            )
     bad = [k for k in keys if k not in GLOBAL_KEYS]
     if bad:
         raise CalibrationError(f"cannot calibrate global(s) {bad}: one of {GLOBAL_KEYS}")
+    if mass_level not in ("site-mean", "data"):
+        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
     t0 = time.perf_counter()
-    g_ref = {k: float(batch.vehicle.global_[k]) for k in keys}
-    props0 = properties or default_properties(batch)
-    base_global = dict(batch.vehicle.global_)
-    problem = build_problem(batch, analysis, problem_options)
-    n = problem.n_runs
-    free = problem.free
-    nf = int(free.sum())
-    ref = problem.theta_ref
-    theta0 = problem.start()
-    by_file = {r.file: r for r in props0.runs}
-    for i, f in enumerate(problem.files):
-        r = by_file.get(f)
-        if r is not None:
-            theta0[i] = [r.local["m_v"], r.local["I_v"], r.speed_mps]
-    theta0 = np.clip(theta0, problem.lower, problem.upper)
-    y_g0 = np.array([np.log(float(props0.global_.get(k, g_ref[k])) / g_ref[k]) for k in keys])
+    first = batches[0]
+    g_ref = {k: float(first.vehicle.global_[k]) for k in keys}
+    for batch in batches[1:]:
+        if any(abs(batch.vehicle.global_[k] - g_ref[k]) > 1e-9 * abs(g_ref[k]) for k in keys):
+            raise CalibrationError(
+                f"{batch.path}: other reference globals than {first.path}: not one vehicle"
+            )
+    parts = []
+    for batch, pr in zip(batches, properties, strict=True):
+        props0 = pr or default_properties(batch)
+        problem = build_problem(batch, analysis, problem_options)
+        theta0 = problem.start()
+        by_file = {r.file: r for r in props0.runs}
+        for i, f in enumerate(problem.files):
+            r = by_file.get(f)
+            if r is not None:
+                theta0[i] = [r.local["m_v"], r.local["I_v"], r.speed_mps]
+        theta0 = np.clip(theta0, problem.lower, problem.upper)
+        parts.append((batch, props0, problem, theta0))
+    props_first = parts[0][1]
+    y_g0 = np.array([np.log(float(props_first.global_.get(k, g_ref[k])) / g_ref[k]) for k in keys])
     ng = len(keys)
+    sizes = [int(pt[2].free.sum()) * pt[2].n_runs for pt in parts]
+    offs = np.concatenate([[ng], ng + np.cumsum(sizes)])
     cache: dict = {}
 
-    def glob(yg):
-        return base_global | {k: g_ref[k] * float(np.exp(v)) for k, v in zip(keys, yg, strict=True)}
+    def glob(batch, yg):
+        g = {k: g_ref[k] * float(np.exp(v)) for k, v in zip(keys, yg, strict=True)}
+        return dict(batch.vehicle.global_) | g
 
-    def prob_at(yg):
+    def probs_at(yg):
         key = tuple(np.round(yg, 12))
         if key not in cache:
             if len(cache) > 16:
                 cache.clear()
-            cache[key] = rebuild(problem, batch, glob(yg))
+            cache[key] = [rebuild(pb, b, glob(b, yg)) for b, _, pb, _ in parts]
         return cache[key]
 
-    def unpack(p):
+    def unpack(p, j):
+        _, _, problem, theta0 = parts[j]
+        free, ref = problem.free, problem.theta_ref
         th = theta0.copy()
-        th[:, free] = p[ng:].reshape(n, nf) * ref[:, free]
+        th[:, free] = p[offs[j] : offs[j + 1]].reshape(problem.n_runs, -1) * ref[:, free]
         return th
 
     def fun(p):
-        r = prob_at(p[:ng]).residuals(unpack(p))
-        return np.concatenate([r, p[:ng] / prior_sd])
+        probs = probs_at(p[:ng])
+        res = [pb.residuals(unpack(p, j)) for j, pb in enumerate(probs)]
+        return np.concatenate(res + [p[:ng] / prior_sd])
 
     def jac(p):
-        pr = prob_at(p[:ng])
-        th = unpack(p)
-        r0, Jt = pr.residuals(th, jacobian=True)
-        Jg = np.zeros((len(r0), ng))
-        for j in range(ng):
-            yg = p[:ng].copy()
-            yg[j] += _FD_STEP
-            Jg[:, j] = (rebuild(problem, batch, glob(yg)).residuals(th) - r0) / _FD_STEP
-        top = np.hstack([Jg, Jt * ref[:, free].ravel()[None, :]])
-        bottom = np.hstack([np.eye(ng) / prior_sd, np.zeros((ng, n * nf))])
-        return np.vstack([top, bottom])
+        probs = probs_at(p[:ng])
+        blocks = []
+        for j, pb in enumerate(probs):
+            b, _, problem, _ = parts[j]
+            th = unpack(p, j)
+            r0, Jt = pb.residuals(th, jacobian=True)
+            Jg = np.zeros((len(r0), ng))
+            for k in range(ng):
+                yg = p[:ng].copy()
+                yg[k] += _FD_STEP
+                Jg[:, k] = (rebuild(problem, b, glob(b, yg)).residuals(th) - r0) / _FD_STEP
+            row = np.zeros((len(r0), len(p)))
+            row[:, :ng] = Jg
+            row[:, offs[j] : offs[j + 1]] = Jt * problem.theta_ref[:, problem.free].ravel()[None]
+            blocks.append(row)
+        prior = np.zeros((ng, len(p)))
+        prior[:, :ng] = np.eye(ng) / prior_sd
+        return np.vstack(blocks + [prior])
 
-    p0 = np.concatenate([y_g0, (theta0 / ref)[:, free].ravel()])
-    lo = np.concatenate([np.full(ng, -bound), (problem.lower / ref)[:, free].ravel()])
-    hi = np.concatenate([np.full(ng, bound), (problem.upper / ref)[:, free].ravel()])
+    p0 = np.concatenate(
+        [y_g0] + [(th / pb.theta_ref)[:, pb.free].ravel() for _, _, pb, th in parts]
+    )
+    lo = np.concatenate(
+        [np.full(ng, -bound)]
+        + [(pb.lower / pb.theta_ref)[:, pb.free].ravel() for *_, pb, _ in parts]
+    )
+    hi = np.concatenate(
+        [np.full(ng, bound)]
+        + [(pb.upper / pb.theta_ref)[:, pb.free].ravel() for *_, pb, _ in parts]
+    )
     p0 = np.clip(p0, lo + 1e-9, hi - 1e-9)
     f0 = 0.5 * float(np.sum(fun(p0) ** 2))
     res = least_squares(
@@ -210,23 +290,25 @@ def calibrate_globals(
         max_nfev=max_nfev,
         **lsq_options,
     )
-    theta = unpack(res.x)
-    if mass_level == "site-mean":
-        theta = problem.anchor(theta)
-    elif mass_level != "data":
-        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
     try:
         H = res.jac.T @ res.jac
         cov = np.linalg.pinv(H)
         post = np.sqrt(np.clip(np.diag(cov)[:ng], 0, None))
     except np.linalg.LinAlgError:
         post = np.full(ng, np.nan)
-    g = glob(res.x[:ng])
-    runs = tuple(
-        RunProperties(f, {"m_v": float(th[0]), "I_v": float(th[1])}, float(th[2]))
-        for f, th in zip(problem.files, theta, strict=True)
-    )
-    out = Properties(batch.vehicle.model, g, runs, dict(props0.extra))
+    out = []
+    for j, (batch, props0, problem, _) in enumerate(parts):
+        theta = unpack(res.x, j)
+        if mass_level == "site-mean":
+            theta = problem.anchor(theta)
+        runs = tuple(
+            RunProperties(f, {"m_v": float(th[0]), "I_v": float(th[1])}, float(th[2]))
+            for f, th in zip(problem.files, theta, strict=True)
+        )
+        out.append(
+            Properties(batch.vehicle.model, glob(batch, res.x[:ng]), runs, dict(props0.extra))
+        )
+    g = out[0].global_
     info = {
         "ratio": {k: g[k] / g_ref[k] for k in keys},
         "objective_start": f0,
@@ -236,8 +318,9 @@ def calibrate_globals(
         "seconds": time.perf_counter() - t0,
         "posterior_sd_log": dict(zip(keys, post.tolist(), strict=True)),
         "prior_sd": prior_sd,
+        "batches": len(parts),
     }
     return out, info
 
 
-__all__ = ["GLOBAL_KEYS", "calibrate_globals", "rebuild"]
+__all__ = ["GLOBAL_KEYS", "calibrate_fleet_globals", "calibrate_globals", "rebuild"]
