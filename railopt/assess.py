@@ -264,6 +264,8 @@ def assessment_json(result: Assessment) -> dict:
                 if isinstance(v, (tuple, list))
                 else (None if v is None else float(v))
             )
+        if b.damage is not None:
+            row["route"] = b.damage.route
         if b.analysis is not None:
             row["track_sd_d1_mm"] = b.analysis.track.sd_d1_mm
             cal = b.analysis.calibration

@@ -204,6 +204,36 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
                     ),
                 )
             )
+        best = [
+            (_slug(b.path), b.damage.route, b.analysis.influence.lines[b.damage.route])
+            for b in done
+            if b.damage is not None and b.damage.route in b.analysis.influence.lines
+        ]
+        if best:
+            routes = sorted({r for _, r, _ in best})
+            figs.append(
+                (
+                    f"Best-estimate MR-IL per batch (route {', '.join(routes)}: profile and "
+                    "track compliance removed; what D1 and D2 are read on)",
+                    fig_mean_il(
+                        [(n, ln.x, ln.value) for n, _, ln in best],
+                        fig_dir / "best_mr_il.png",
+                        title=f"Best-estimate MR-IL ({', '.join(routes)})",
+                    ),
+                )
+            )
+            runs_mid = [(n, ln.run_mid) for n, _, ln in best if len(ln.run_mid)]
+            if runs_mid:
+                figs.append(
+                    (
+                        "Mid-span value of every run's own best-estimate line per batch",
+                        fig_box_mid_span(
+                            runs_mid,
+                            fig_dir / "box_best_mid_span.png",
+                            title="Mid-span best-estimate MR-IL per run",
+                        ),
+                    )
+                )
         figs.append(
             (
                 "Mid-span MR-IL of every run per batch (Figures 12-13)",

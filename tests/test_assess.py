@@ -80,7 +80,7 @@ def test_assess_hand_made_batches(sample_assessment):
     assert abs(rows["healthy"]["D1_percent"]) < 1e-6 and abs(rows["healthy"]["D2_percent"]) < 1e-6
     report = (out / "report.md").read_text()
     assert "later" in report and "figures/box_mid_span.png" in report
-    for png in ("mean_mr_il.png", "box_mid_span.png", "ap_bridge.png"):
+    for png in ("mean_mr_il.png", "box_mid_span.png", "ap_bridge.png", "best_mr_il.png"):
         assert (out / "figures" / png).stat().st_size > 1000
 
 
