@@ -48,10 +48,12 @@ from .influence import InfluenceLine
 #: batch or a baseline, else by ordinary least squares. Otherwise the weights route
 #: (profile as a shared unknown, separated by the runs' load spread) when the loads
 #: vary; else the bridge part of the joint J⁰ (compliance removed; the profile then is
-#: not). Measured on the simulator's blind test (carriage, calibrated properties, both
-#: bogies): the error is 0.04-0.05 without sensor noise, where OLS is better (largest
-#: error 1.5 against 1.2-1.4 points), and 0.13-0.17 with 3 % noise, where GLS is
-#: (2.0 against 4.5 points); a half-car for the carriage's bogie has 0.22-0.75.
+#: not). Measured on the simulator's blind test (carriage, both bogies, largest error
+#: over 6 states of one profile, OLS against GLS): the error is 0.02-0.05 without sensor
+#: noise, where OLS is the better with the true properties (0.42 against 1.40 points)
+#: and the two are close with calibrated ones (1.47 / 1.24 on profile 1, 0.63 / 1.06 on
+#: profile 2); it is 0.12-0.17 with 3 % noise, where GLS is (1.99 against 4.46). A
+#: half-car standing for the carriage's bogie without the body force has 0.22-0.75.
 BEST_ROUTE_RULE = (
     "cross if L - d >= L/2, complete model and error <= 0.5 "
     "(cross-gls if error > 0.1 in the batch or a baseline), else weights, else bridge"
