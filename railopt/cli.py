@@ -158,6 +158,10 @@ def cmd_blind_test(args) -> int:
     problem = Path(args.problem) if args.problem else DEFAULT_PROBLEM
     if not problem.is_file():
         raise InputError(f"{problem}: scenario file not found")
+    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    bad = [m for m in models if m not in ("carriage", "halfcar")]
+    if not models or bad:
+        raise InputError(f"--models: expected carriage and/or halfcar, got {args.models!r}")
     out = Path(args.out)
     _, text = run_blind_test(
         out,
@@ -165,13 +169,12 @@ def cmd_blind_test(args) -> int:
         seed=args.seed,
         problem=problem,
         method=args.method,
+        models=models,
         progress=_batch_progress,
     )
     print(text)
-    print(
-        f"reports: {out / 'carriage' / 'report.md'}, {out / 'halfcar' / 'report.md'}, "
-        f"{out / 'table5.md'}"
-    )
+    reports = [str(out / m / "report.md") for m in models] + [str(out / "table5.md")]
+    print("reports: " + ", ".join(reports))
     return 0
 
 

@@ -157,6 +157,7 @@ def test_blind_test_end_to_end_few_runs(tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert status == 0 and "d1_true" in text
+    assert not (out / "halfcar").exists()  # only the model asked for
     data = json.loads((out / "carriage" / "assessment.json").read_text())
     errs = []
     for r in data["batches"]:
