@@ -138,6 +138,7 @@ def moving_reference(
     bogie: int = 1,
     margin_m: float | None = None,
     dx: float = DX_TARGET_M,
+    spacing_m: float | None = None,
 ) -> tuple[MovingReference, ...]:
     """Moving-reference APs of the axles of a bogie across the bridge, per run.
 
@@ -155,6 +156,9 @@ def moving_reference(
         default the span length.
     dx : float
         Target scan spacing, m.
+    spacing_m : float, optional
+        Axle spacing that sets the scan grid (another bogie's, so that both share one
+        grid); the runs' own spacing must agree with it to 1e-6.
     """
     L = float(bridge_length_m)
     if not np.isfinite(L) or L <= 0:
@@ -162,7 +166,7 @@ def moving_reference(
     if not profiles.runs:
         raise InputError("the batch has no runs")
     margin = L if margin_m is None else float(margin_m)
-    d = axle_spacing(profiles.runs[0], bogie)
+    d = axle_spacing(profiles.runs[0], bogie) if spacing_m is None else float(spacing_m)
     h, c = scan_grid(d, dx)
     k = np.arange(int(np.floor((-margin - d) / h)), int(np.ceil((L + d + margin) / h)) + 1)
     a, b = 2 * (bogie - 1), 2 * (bogie - 1) + 1
@@ -724,7 +728,7 @@ def _other_bogies(profiles, L, bogie, margin_m, which) -> list:
         if other == bogie:
             continue
         try:
-            refs = moving_reference(profiles, L, other, margin_m)
+            refs = moving_reference(profiles, L, other, margin_m, spacing_m=d)
         except InputError:
             continue
         covered = all(
@@ -732,7 +736,7 @@ def _other_bogies(profiles, L, bogie, margin_m, which) -> list:
             and np.isfinite(r.r_b[(r.x >= 0) & (r.x <= L)]).all()
             for r in refs
         )
-        if covered and abs(refs[0].spacing_m - d) <= 1e-6 * max(d, 1.0):
+        if covered:
             out.append((other, refs))
     return out
 

@@ -229,3 +229,51 @@ def test_bad_inputs_are_one_line_errors():
     empty = BatchProfiles(P.grid, (), "halfcar")
     with pytest.raises(InputError, match="no runs"):
         mr_il(empty, 15.0)
+
+
+def _two_bogies(a: BatchProfiles, b: BatchProfiles) -> BatchProfiles:
+    """A 4-axle batch whose bogie 2 passages are those of ``b`` (same bridge); the
+    shorter record of each pair is padded (positions continued, APs NaN)."""
+
+    def pad(r, n):
+        k = n - r.x.shape[1]
+        if k <= 0:
+            return r.x[:, :n], r.ap_time[:, :n]
+        step = (r.x[:, -1] - r.x[:, -2])[:, None]
+        x = np.hstack([r.x, r.x[:, -1:] + step * np.arange(1, k + 1)[None, :]])
+        return x, np.hstack([r.ap_time, np.full((r.x.shape[0], k), np.nan)])
+
+    runs = []
+    for ra, rb in zip(a.runs, b.runs, strict=True):
+        n = max(ra.x.shape[1], rb.x.shape[1])
+        (xa, apa), (xb, apb) = pad(ra, n), pad(rb, n)
+        t = np.arange(n) * (ra.t[1] - ra.t[0])
+        runs.append(
+            RunProfile(
+                ra.file,
+                t,
+                np.vstack([xa, xb]),
+                np.vstack([apa, apb]),
+                np.zeros((4, n)),
+                np.vstack([ra.ap, rb.ap]),
+                ra.speed_mps,
+                np.concatenate([ra.axle_loads_N, rb.axle_loads_N]),
+            )
+        )
+    return BatchProfiles(a.grid, tuple(runs), "carriage")
+
+
+def test_cross_route_uses_both_bogies():
+    """The cross MR-IL is the bridge's, whichever bogie loads it: fitted to the passages
+    of both bogies (twice the passages, independent noise) it is closer to the beam's
+    than from bogie 1 alone."""
+    L, EI, d = 15.0, 5e9, 2.56
+    kw = dict(n_runs=6, L=L, EI=EI, d=d, noise=1e-4)
+    P = _two_bogies(synthetic_batch(seed=1, **kw), synthetic_batch(seed=2, **kw))
+    both = mr_il(P, L, routes=("raw", "cross"), n_boot=20)
+    one = mr_il(P, L, routes=("raw", "cross"), n_boot=20, cross_bogies="one")
+    g_true = beam_G(both.cross_x, both.cross_x - d, L, EI)
+    err_both = np.max(abs(both.cross - g_true)) / g_true.max()
+    err_one = np.max(abs(one.cross - g_true)) / g_true.max()
+    assert err_both < 0.03 and err_both < 0.9 * err_one
+    assert len(both.lines["cross"].run_mid) == 6  # per run: its two bogies together
