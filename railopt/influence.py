@@ -1441,13 +1441,18 @@ def mr_il(
         if route not in routes:
             continue
         if route == "cross-gls":
-            # Each bogie's rows whitened by its own off-bridge error spectrum.
+            # Each bogie's rows whitened by its own off-bridge error spectrum; without
+            # enough off-bridge track for it the GLS line is left out (the route rule then
+            # keeps ordinary least squares).
             runs_c, eig = [], []
-            for bg, group in groups:
-                spec = offbridge_spectrum(profiles, bg, h)
-                pg, kg, eg = _build_cross(group, L, wbar, unit, j0, kj, spectrum=spec)
-                runs_c += list(pg.runs)
-                eig += eg
+            try:
+                for bg, group in groups:
+                    spec = offbridge_spectrum(profiles, bg, h)
+                    pg, kg, eg = _build_cross(group, L, wbar, unit, j0, kj, spectrum=spec)
+                    runs_c += list(pg.runs)
+                    eig += eg
+            except InputError:
+                continue
             probc = _Problem(tuple(runs_c), pg.P, pg.Q, pg.zero)
             sigma2, probc, _, lam_c = _gls_cross(probc, eig, lam.get(route))
             lam = lam | {route: lam_c}

@@ -21,6 +21,7 @@ from railopt.influence import (
     matrix_method,
     moving_reference,
     mr_il,
+    offbridge_spectrum,
     scan_grid,
 )
 from railopt.profiles import BatchProfiles, RunProfile
@@ -277,3 +278,14 @@ def test_cross_route_uses_both_bogies():
     err_one = np.max(abs(one.cross - g_true)) / g_true.max()
     assert err_both < 0.03 and err_both < 0.9 * err_one
     assert len(both.lines["cross"].run_mid) == 6  # per run: its two bogies together
+
+
+def test_short_approach_leaves_out_the_gls_line():
+    """Records that start 15 m before the bridge hold too little track for the GLS error
+    model: the cross-gls line is left out, the others are still computed."""
+    L = 15.0
+    P = synthetic_batch(n_runs=4, L=L, pre=15.0, noise=1e-5)
+    il = mr_il(P, L, n_boot=0)
+    assert "cross-gls" not in il.lines and "cross" in il.lines and "paper" in il.lines
+    with pytest.raises(InputError, match="too little off-bridge track"):
+        offbridge_spectrum(P)
