@@ -566,6 +566,19 @@ def _bridge_basis(x: np.ndarray, L: float, n_seg: int = BRIDGE_SEGMENTS) -> np.n
     return BSpline.design_matrix(xc, t, 3).toarray()
 
 
+def _split_unknowns(kj, h, L):
+    """θ = [bridge part (B-spline on the scans ``kj``), compliance]: the basis ``B``, the
+    entries held to zero (value and slope of the bridge part at the abutments) and the
+    smoothness penalty on the bridge part."""
+    B = _bridge_basis(kj * h, L)
+    nb = B.shape[1]
+    zero = np.zeros(nb + 1, bool)
+    zero[[0, 1, nb - 2, nb - 1]] = True
+    P = np.zeros((nb + 1, nb + 1))
+    P[:nb, :nb] = _smoothness(nb, pad=False)
+    return B, zero, P
+
+
 def _build_raw(refs, L, wbar, unit, split=True, degree=NUISANCE_DEGREE):
     """Eq 16–17 rows.
 
@@ -581,15 +594,9 @@ def _build_raw(refs, L, wbar, unit, split=True, degree=NUISANCE_DEGREE):
     kj = _knots(h, 0.0, L)
     nj = len(kj)
     if split:
-        B = _bridge_basis(kj * h, L)
-        nb = B.shape[1]
-        zero = np.zeros(nb + 1, bool)
-        zero[[0, 1, nb - 2, nb - 1]] = True
-        P = np.zeros((nb + 1, nb + 1))
-        P[:nb, :nb] = _smoothness(nb, pad=False)
+        B, zero, P = _split_unknowns(kj, h, L)
     else:
         B = np.eye(nj)
-        nb = nj
         zero = np.zeros(nj + 1, bool)
         zero[nj] = True
         P = np.zeros((nj + 1, nj + 1))
@@ -629,12 +636,7 @@ def _build_weights(refs, L, wbar, unit, degree=NUISANCE_DEGREE):
     """
     h, c = _check(refs)
     kj = _knots(h, 0.0, L)
-    B = _bridge_basis(kj * h, L)
-    nb = B.shape[1]
-    zero = np.zeros(nb + 1, bool)
-    zero[[0, 1, nb - 2, nb - 1]] = True
-    P = np.zeros((nb + 1, nb + 1))
-    P[:nb, :nb] = _smoothness(nb, pad=False)
+    B, zero, P = _split_unknowns(kj, h, L)
     a = np.array([r.w_a / wbar for r in refs])
     bw = np.array([r.w_b**2 / (r.w_a * wbar) for r in refs])
     if len(refs) < 3 or np.std(a) < MIN_LOAD_SPREAD * np.mean(a):

@@ -142,19 +142,18 @@ def test_blind_test_end_to_end_few_runs(tmp_path, capsys):
         "[profile]\ncount = 1\n"
     )
     out = tmp_path / "bt"
-    status = main(
-        [
-            "blind-test",
-            "--problem",
-            str(problem),
-            "--out",
-            str(out),
-            "--method",
-            "lsq",
-            "--models",
-            "carriage",
-        ]
-    )
+    argv = [
+        "blind-test",
+        "--problem",
+        str(problem),
+        "--out",
+        str(out),
+        "--method",
+        "lsq",
+        "--models",
+        "carriage",
+    ]
+    status = main(argv)
     text = capsys.readouterr().out
     assert status == 0 and "d1_true" in text
     assert not (out / "halfcar").exists()  # only the model asked for
@@ -176,20 +175,5 @@ def test_blind_test_end_to_end_few_runs(tmp_path, capsys):
     }
     assert by_damage[11.0]["D1_percent"] > by_damage[5.0]["D1_percent"] > 0.0
     # A second call reuses the simulation.
-    assert (
-        main(
-            [
-                "blind-test",
-                "--problem",
-                str(problem),
-                "--out",
-                str(out),
-                "--method",
-                "lsq",
-                "--models",
-                "carriage",
-            ]
-        )
-        == 0
-    )
+    assert main(argv) == 0
     assert "cached" in capsys.readouterr().err

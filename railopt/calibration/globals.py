@@ -94,40 +94,11 @@ def rebuild(problem: CalibrationProblem, batch: Batch, global_: dict) -> Calibra
 
 
 def calibrate_globals(
-    batch: Batch,
-    properties: Properties | None = None,
-    *,
-    keys: tuple[str, ...] = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b"),
-    prior_sd: float = 0.05,
-    bound: float = 0.25,
-    analysis: str = "carriage",
-    problem_options: ProblemOptions | None = None,
-    max_nfev: int = 30,
-    mass_level: str = "data",
-    **lsq_options,
+    batch: Batch, properties: Properties | None = None, **options
 ) -> tuple[Properties, dict]:
     """Fit the batch's global properties jointly with the runs' locals.
 
-    Parameters
-    ----------
-    batch : Batch  (a carriage batch)
-    properties : Properties, optional
-        Start point: its locals and speeds (e.g. from ``calibrate(batch, "lsq")``); its
-        globals are the start of g. Default: the batch's reference properties.
-    keys : tuple of str
-        Globals to calibrate (of :data:`GLOBAL_KEYS`).
-    prior_sd : float
-        Sd of the Gaussian prior on ln(g / g_ref), g_ref the batch.json reference.
-    bound : float
-        Box on |ln(g / g_ref)| (a safeguard; far outside the prior).
-    analysis : {"carriage"}
-    problem_options : ProblemOptions, optional
-    max_nfev : int
-        Function evaluations of the least-squares solver.
-    mass_level : {"data", "site-mean"}
-        Report the fitted m_v, I_v (``"data"``) or scale them to the site mean.
-    **lsq_options
-        Passed to ``scipy.optimize.least_squares`` (e.g. ``ftol``).
+    The one-batch case of :func:`calibrate_fleet_globals` (``options`` as there).
 
     Returns
     -------
@@ -135,18 +106,7 @@ def calibrate_globals(
     info : dict  ``ratio`` (g / g_ref per key), ``objective_start``, ``objective``,
         ``nfev``, ``seconds``, ``status``, ``posterior_sd_log`` (per key, Gauss-Newton)
     """
-    props, info = calibrate_fleet_globals(
-        [batch],
-        [properties],
-        keys=keys,
-        prior_sd=prior_sd,
-        bound=bound,
-        analysis=analysis,
-        problem_options=problem_options,
-        max_nfev=max_nfev,
-        mass_level=mass_level,
-        **lsq_options,
-    )
+    props, info = calibrate_fleet_globals([batch], [properties], **options)
     return props[0], info
 
 
@@ -172,15 +132,32 @@ def calibrate_fleet_globals(
 
     Parameters
     ----------
-    batches : sequence of Batch
+    batches : sequence of Batch  (carriage batches of one vehicle)
     properties : sequence of (Properties or None), optional
-        Start points per batch (see :func:`calibrate_globals`).
-    Other parameters as :func:`calibrate_globals`.
+        Start points per batch: their locals and speeds (e.g. from
+        ``calibrate(batch, "lsq")``); the first one's globals are the start of g.
+        Default: each batch's reference properties.
+    keys : tuple of str
+        Globals to calibrate (of :data:`GLOBAL_KEYS`).
+    prior_sd : float
+        Sd of the Gaussian prior on ln(g / g_ref), g_ref the batch.json reference.
+    bound : float
+        Box on |ln(g / g_ref)| (a safeguard; far outside the prior).
+    analysis : {"carriage"}
+    problem_options : ProblemOptions, optional
+    max_nfev : int
+        Function evaluations of the least-squares solver.
+    mass_level : {"data", "site-mean"}
+        Report the fitted m_v, I_v (``"data"``) or scale them to the site mean.
+    **lsq_options
+        Passed to ``scipy.optimize.least_squares`` (e.g. ``ftol``).
 
     Returns
     -------
     properties : list of Properties  per batch, all with the fitted globals
-    info : dict  as :func:`calibrate_globals`, plus ``batches`` (their count)
+    info : dict  ``ratio`` (g / g_ref per key), ``objective_start``, ``objective``,
+        ``nfev``, ``seconds``, ``status``, ``posterior_sd_log`` (per key, Gauss-Newton),
+        ``prior_sd``, ``batches`` (their count)
     """
     batches = list(batches)
     if not batches:
