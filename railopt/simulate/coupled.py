@@ -107,8 +107,9 @@ class StructureSolver:
         w = slice(lo, hi)
         nw = hi - lo
         factor = BandedSPD(self._Kh[w, w])
-        K_out = -2 * self.structure.K[w, :].tolil()
-        K_out[:, lo:hi] = 0
+        K_out = -2 * sp.csr_matrix(self.structure.K[w, :])
+        K_out.data[(K_out.indices >= lo) & (K_out.indices < hi)] = 0.0
+        K_out.eliminate_zeros()
         cdofs = self._contact[(self._contact >= lo) & (self._contact < hi)] - lo
         colmap = np.full(nw + 1, len(cdofs))
         colmap[cdofs] = np.arange(len(cdofs))
@@ -117,7 +118,7 @@ class StructureSolver:
         ZT = np.zeros((len(cdofs) + 1, nw + 1))
         ZT[: len(cdofs), :nw] = factor.solve(E).T
         H = sp.hstack([_padded(self._A[w, w]), _padded(self._M2[w, w])]).tocsr()
-        return Window(lo, hi, factor.cb, H, sp.csr_matrix(K_out), ZT, colmap)
+        return Window(lo, hi, factor.cb, H, K_out, ZT, colmap)
 
     def windows_for(self, x_rear, x_front):
         """Window DOF ranges ``(lo, hi)`` for vehicle positions (arrays, m)."""
@@ -152,6 +153,25 @@ class StructureSolver:
         if self._mass is None:
             self._mass = splu(sp.csc_matrix(self.structure.M))
         return self._mass
+
+
+def _csr_matvec(A: sp.csr_matrix, x: np.ndarray, out: np.ndarray):
+    """A function returning ``A @ x`` for the current contents of ``x``, written into
+    ``out``: SciPy's own CSR kernel without the per-call dispatch of ``A @ x`` (a few
+    microseconds, a tenth of a time step here), or ``A @ x`` if the kernel moved."""
+    try:
+        from scipy.sparse._sparsetools import csr_matvec
+    except ImportError:  # pragma: no cover - private SciPy module renamed
+        return lambda: A @ x
+    nr, nc = A.shape
+    args = (nr, nc, A.indptr, A.indices, A.data, x, out)
+
+    def f():
+        out[:] = 0.0
+        csr_matvec(*args)
+        return out
+
+    return f
 
 
 def _padded(A):
@@ -315,12 +335,32 @@ def simulate_run(
         us = Tu @ sv_ + KW + Qs @ (k_p * r + c_p * cz1)
         bB = cB @ NL[:, :, 3]
         bD = cD @ NL[:, :, 3]
-        return np.concatenate([p0 - bB + kappa * (S.T @ us) + StQs @ bD, us, bD])
+        # With the new contact forces ΔP: u' = us + Qs (bD + D·ΔP) and the new sprung
+        # state sv' = E1 u' − E2 sv, whose part without ΔP is affine in xi too.
+        sv_free = E1 @ (us + Qs @ bD) - E2 @ sv_
+        return np.concatenate([p0 - bB + kappa * (S.T @ us) + StQs @ bD, sv_free])
 
     n_xi = 3 * ns + 3 * na + 12 * na
     t_const = local_terms(np.zeros(n_xi))
     T_loc = np.column_stack([local_terms(e) - t_const for e in np.eye(n_xi)])
+    # Split by the parts of xi: the sprung state, the profile terms (known for every step
+    # beforehand) and NL, its columns reordered from (c, j, m) to (m, j, c).
+    T_sv = T_loc[:, : 3 * ns]
+    T_rr = T_loc[:, 3 * ns : 3 * ns + 3 * na]
+    T_nl = (
+        T_loc[:, 3 * ns + 3 * na :]
+        .reshape(-1, 3, na, 4)
+        .transpose(0, 3, 2, 1)
+        .reshape(len(t_const), 12 * na)
+    )
     RR = np.concatenate([R, Rp, Rpp], axis=1)  # (steps, 3 na)
+    O_rr = RR @ T_rr.T + t_const  # (steps, n_o)
+    # The (c, i) blocks of McH and CDH in (i, c) order, as the A of the loop below has them.
+    perm = np.array([c * na + i for i in range(na) for c in range(3)])
+    # Rows: the contact equations' matrix (eye + McH A) and sv' = sv_free + G_sv A ΔP.
+    MGv = np.vstack([McH[:, perm], E1 @ Qs @ CDH[:, perm]])
+    # Newmark update of (q, q̇, q̈) from the rows (q, q̇, q̈, qs, Δq) of the window state.
+    Mup = np.array([[1.0, 0, 0, 0, 1.0], [0, -1.0, 0, 0, a1], [0, -a2, -1.0, 0, a0]])
 
     # Initial state: static equilibrium, at speed.
     q0, u0, z0, P0 = static_state(solver, vehicle, X[0], profile)
@@ -363,6 +403,10 @@ def simulate_run(
     cuts = np.flatnonzero((np.diff(lo_k[1:]) != 0) | (np.diff(hi_k[1:]) != 0)) + 2
     bounds = [1, *cuts.tolist(), n_steps + 1]
     f_prev = (W[0] * (P0 + dP)[:, None]).ravel()
+    # Per output sample: the sprung state, the contact forces and (q, q̇) at the contact
+    # DOFs (the wheel kinematics are formed after the loop).
+    out_sv = np.empty((n_out, 3 * ns))
+    out_G = np.zeros((n_out, 2, 4 * na))
     for k0, k1 in zip(bounds[:-1], bounds[1:], strict=False):
         if k1 <= k0:
             continue
@@ -378,53 +422,64 @@ def simulate_run(
         CIDXl = win.colmap[IDXl]
         changed = np.any(CIDXl[1:] != CIDXl[:-1], axis=2)
         any_changed = np.any(changed, axis=1)
+        IDXf = IDXl.reshape(len(IDXl), 4 * na)
+        # Shape vectors of the steps k0 … k1 − 1 as block matrices over the wheels:
+        # WB[(j, k), (j, c)] = (N, N', N'')_c[j, k], NB[(j, k), j] = N[j, k].
+        seg = NS[k0:k1]
+        WB = np.zeros((k1 - k0, na, 4, na, 3))
+        for j in range(na):
+            WB[:, j, :, j, :] = seg[:, :, j, :].transpose(0, 2, 1)
+        WB = WB.reshape(k1 - k0, 4 * na, 3 * na)
+        NB = np.ascontiguousarray(WB[:, :, 0::3])
+        # o = T_sv sv + TW (q, q̇, q̈, qs) at the contact DOFs + O_rr, and the contact
+        # matrix and the sprung state's ΔP term from MG K̂⁻¹[contacts, contacts] NB.
+        TW = np.matmul(T_nl.reshape(1, -1, 3 * na), WB.transpose(0, 2, 1))
+        TW = TW.reshape(k1 - k0, -1, 4, 4 * na).reshape(k1 - k0, -1, 16 * na)
+        MG = np.matmul(MGv, WB.transpose(0, 2, 1))
         H, ZT, cb = win.H, win.ZT, win.cb
-        Y = np.zeros((4, nw + 1))  # q, q̇, q̈ and the prediction qs
+        Y = np.zeros((5, nw + 1))  # q, q̇, q̈, the prediction qs, and Δq
         Y[0, :nw], Y[1, :nw], Y[2, :nw] = q_g[lo:hi], qd_g[lo:hi], qdd_g[lo:hi]
+        qs, dq = Y[3], Y[4]
         c_out = win.K_out @ q_g[:n]
         Xs = Y[:2].reshape(-1)
-        dq = np.empty(nw + 1)
-        tmp = np.empty(nw + 1)
         rows = np.ascontiguousarray(ZT[CIDXl[0].ravel()])
-        Zs = rows[:, IDXl[0].ravel()].reshape(na, 4, na, 4)
+        Zs = rows[:, IDXf[0]]
+        Zf = f_prev @ rows  # K̂⁻¹ of the last contact loads
+        hx = np.empty(nw + 1)
+        matvec = _csr_matvec(H, Xs, hx)
         for m, k in enumerate(range(k0, k1), start=1):
-            idx, Nst = IDXl[m], NS[k]
-            N = Nst[0]
-            x, info = dpbtrs(cb, (H @ Xs)[:nw] + c_out)
-            Y[3, :nw] = x
-            Y[3] += f_prev @ rows
+            s_ = k - k0
+            idx = IDXf[m]
+            x, info = dpbtrs(cb, matvec()[:nw] + c_out, overwrite_b=True)
+            qs[:nw] = x
+            qs += Zf
             if any_changed[m - 1]:
                 for j in np.flatnonzero(changed[m - 1]):
                     rows[4 * j : 4 * j + 4] = ZT[CIDXl[m, j]]
-                Zs = rows[:, idx.ravel()].reshape(na, 4, na, 4)
-            NL = np.einsum("cjk,mjk->cjm", Nst, Y[:, idx])
-            o = T_loc @ np.concatenate((sv, RR[k], NL.ravel())) + t_const
-            A = np.einsum("cik,ikjl,jl->cij", Nst, Zs, N, optimize=False).reshape(3 * na, na)
-            _, _, P, info = dgesv(eye + McH @ A, o[:na])
-            f_prev = (N * P[:, None]).ravel()
+                Zs = rows[:, idx]
+            o = T_sv @ sv + TW[s_] @ Y[:4, idx].ravel() + O_rr[k]
+            B = MG[s_] @ Zs @ NB[s_]
+            _, _, P, info = dgesv(eye + B[:na], o[:na])
+            f_prev = NB[s_] @ P
+            Zf = f_prev @ rows
             # New state: q' = qs + K̂⁻¹ N P, then Newmark acceleration and velocity.
-            np.subtract(Y[3], Y[0], out=dq)
-            dq += f_prev @ rows
-            np.multiply(Y[1], -a2, out=tmp)
-            tmp -= Y[2]
-            np.multiply(dq, a0, out=Y[2])
-            Y[2] += tmp
-            Y[0] += dq
-            np.multiply(dq, a1, out=tmp)
-            Y[1] *= -1.0
-            Y[1] += tmp
-            u_new = o[na : na + ns] + Qs @ (o[na + ns :] + (CDH @ A) @ P)
-            sv = E1 @ u_new - E2 @ sv
+            np.subtract(qs, Y[0], out=dq)
+            dq += Zf
+            Y[:3] = Mup @ Y
+            sv = o[na:] + B[na:] @ P
             if k % substeps == 0:
                 i = k // substeps
-                out_acc[i], out_rate[i], out_P[i] = sv[accs], sv[rate], P
-                yl = Y[:2, idx]
-                out_z[i] = np.sum(N * yl[0], 1) + R[k]
-                out_zd[i] = np.sum(N * yl[1] + v * Nst[1] * yl[0], 1) + v * Rp[k]
+                out_sv[i], out_P[i] = sv, P
+                out_G[i] = Y[:2, idx]
         # Back to the whole structure; DOFs that the next window leaves out stay put.
         q_g[lo:hi], qd_g[lo:hi], qdd_g[lo:hi] = Y[0, :nw], Y[1, :nw], Y[2, :nw]
         qd_g[:lo] = qd_g[hi:] = 0.0
         qdd_g[:lo] = qdd_g[hi:] = 0.0
+    ko = substeps * np.arange(1, n_out)
+    Gq, Gqd = out_G[1:, 0].reshape(-1, na, 4), out_G[1:, 1].reshape(-1, na, 4)
+    out_z[1:] = np.sum(W[ko] * Gq, 2) + R[ko]
+    out_zd[1:] = np.sum(W[ko] * Gqd + v * dW[ko] * Gq, 2) + v * Rp[ko]
+    out_acc[1:], out_rate[1:] = out_sv[1:, accs], out_sv[1:, rate]
     signals = {}
     for b in range(len(acc)):
         signals[f"bogie{b + 1}_acc"] = out_acc[:, b]
