@@ -43,6 +43,7 @@ shift by the axle spacing is exactly ``c`` scans, as in Eq 17.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -235,7 +236,7 @@ def _reduce(prob: _Problem, per_run: bool = True) -> _Reduced:
     """
     A, b, yy, n, q = [], [], [], [], []
     for rd in prob.runs:
-        X = rd.X.toarray()
+        X = rd.X.toarray() if sp.issparse(rd.X) else np.asarray(rd.X)
         N = rd.N
         if N.shape[1]:
             Qn, _ = np.linalg.qr(N)
@@ -757,14 +758,32 @@ def _merge_runs(red: _Reduced, n_runs: int) -> _Reduced:
     return _Reduced(s(red.A), s(red.b), s(red.yy), s(red.n), s(red.q))
 
 
-def _whiten(prob: _Problem, eig, sigma2: float) -> tuple[_Problem, float]:
+def _rotate(prob: _Problem, eig) -> list:
+    """Each run's rows in the eigenbasis of its error covariance: ``(Vᵀ X, Vᵀ N, Vᵀ y)``
+    (dense), the part of the whitening that does not depend on σ²."""
+    return [
+        (V.T @ rd.X.toarray(), V.T @ rd.N, V.T @ rd.y)
+        for rd, (_, V) in zip(prob.runs, eig, strict=True)
+    ]
+
+
+def _whiten(prob: _Problem, eig, sigma2: float, rotated=None) -> tuple[_Problem, float]:
     """Rows of each run whitened by ``Σ = C_e + σ² I`` (``C_e = V diag(ev) Vᵀ``), and
-    the part of the restricted log-likelihood that depends on Σ: ``−½ Σ_r log|Σ_r|``."""
+    the part of the restricted log-likelihood that depends on Σ: ``−½ Σ_r log|Σ_r|``.
+
+    ``rotated`` (:func:`_rotate` of the same problem, to reuse over σ²) gives the same
+    rows; the whitened ``X`` are then dense arrays (which :func:`_reduce` takes too).
+    """
     runs, logdet = [], 0.0
-    for rd, (ev, V) in zip(prob.runs, eig, strict=True):
+    if rotated is None:
+        rotated = _rotate(prob, eig)
+        dense = False
+    else:
+        dense = True
+    for (ev, _), (VX, VN, Vy) in zip(eig, rotated, strict=True):
         s = 1.0 / np.sqrt(ev + sigma2)
-        X = s[:, None] * (V.T @ rd.X.toarray())
-        runs.append(_RunData(sp.csr_matrix(X), s[:, None] * (V.T @ rd.N), s * (V.T @ rd.y)))
+        X = s[:, None] * VX
+        runs.append(_RunData(X if dense else sp.csr_matrix(X), s[:, None] * VN, s * Vy))
         logdet += float(np.sum(np.log(ev + sigma2)))
     return _Problem(tuple(runs), prob.P, prob.Q, prob.zero), -0.5 * logdet
 
@@ -778,8 +797,9 @@ def _gls_cross(prob: _Problem, eig, lam=None):
     """
     c0 = max(float(np.mean([ev.mean() for ev, _ in eig])), 1e-30)  # C_e(0)
     best = None
+    rotated = _rotate(prob, eig)
     for f in np.logspace(-4, 2, 13):
-        wp, half_logdet = _whiten(prob, eig, f * c0)
+        wp, half_logdet = _whiten(prob, eig, f * c0, rotated)
         red = _reduce(wp)
         free = wp.free
         P, Q = wp.P[np.ix_(free, free)], wp.Q[np.ix_(free, free)]
@@ -797,7 +817,10 @@ def _gls_cross(prob: _Problem, eig, lam=None):
     _, sigma2, wp, red, lam_f = best
     sc = float(np.sqrt(sigma2))
     wp = _Problem(
-        tuple(_RunData(sc * rd.X, sc * rd.N, sc * rd.y) for rd in wp.runs), wp.P, wp.Q, wp.zero
+        tuple(_RunData(sp.csr_matrix(sc * rd.X), sc * rd.N, sc * rd.y) for rd in wp.runs),
+        wp.P,
+        wp.Q,
+        wp.zero,
     )
     red = _Reduced(red.A * sigma2, red.b * sigma2, red.yy * sigma2, red.n, red.q)
     return sigma2, wp, red, lam_f * sigma2
@@ -990,6 +1013,15 @@ def _fit(prob: _Problem, lam=None, solver="clarabel", compress="normal", red=Non
     return red, lam, theta, secs
 
 
+@functools.lru_cache(maxsize=64)
+def _butter_lowpass(order: int, wn: float) -> np.ndarray:
+    """Second-order sections of a Butterworth low-pass, designed once per cut-off (the
+    bootstrap filters hundreds of lines with the same one); callers take a copy."""
+    from scipy.signal import butter
+
+    return butter(order, wn, output="sos")
+
+
 def lowpass(values, dx, cutoff_wavelength_m, order=4):
     """Zero-phase Butterworth low-pass in space (Table 3's filter), zero-padded ends.
 
@@ -1000,12 +1032,12 @@ def lowpass(values, dx, cutoff_wavelength_m, order=4):
     cutoff_wavelength_m : float
         Wavelengths shorter than this are removed, m.
     """
-    from scipy.signal import butter, sosfiltfilt
+    from scipy.signal import sosfiltfilt
 
     nyq_wavelength = 2 * dx
     if cutoff_wavelength_m <= nyq_wavelength:
         return np.asarray(values, float)
-    sos = butter(order, nyq_wavelength / cutoff_wavelength_m, output="sos")
+    sos = _butter_lowpass(order, nyq_wavelength / cutoff_wavelength_m).copy()
     pad = len(values)
     z = np.concatenate([np.zeros(pad), values, np.zeros(pad)])
     return sosfiltfilt(sos, z)[pad:-pad]

@@ -57,6 +57,7 @@ default.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from dataclasses import dataclass, field, replace
 
@@ -477,11 +478,18 @@ def _cubic_weights(t):
     return w, dw
 
 
+@functools.lru_cache(maxsize=64)
+def _butter_lowpass(f_cut: float, fs: float) -> np.ndarray:
+    """The 6th-order Butterworth low-pass of :func:`_lowpass_decimate`, designed once per
+    cut-off (the fleet globals' Jacobian filters thousands of records with a few)."""
+    return butter(6, f_cut, fs=fs, output="sos")
+
+
 def _lowpass_decimate(y, fs, f_cut, fs_new):
     """Zero-phase Butterworth low-pass at ``f_cut`` then decimation to ~``fs_new``."""
     q = max(int(np.floor(fs / fs_new)), 1)
     if f_cut < 0.45 * fs:
-        sos = butter(6, f_cut, fs=fs, output="sos")
+        sos = _butter_lowpass(float(f_cut), float(fs)).copy()
         y = sosfiltfilt(sos, y, axis=-1)
     return y[..., ::q], q / fs
 

@@ -122,7 +122,7 @@ def delay_speed(
 
     taus = np.arange(baseline_m / (2 * v_guess), baseline_m / (0.5 * v_guess), dt / 2)
     taus = taus[taus < t_end - t_start - 1.0] if np.any(taus < t_end - t_start - 1.0) else taus
-    corrs = np.array([misfit(tau)[1] for tau in taus])
+    corrs = _coarse_correlations(spl, t, b, taus, t_start, t_end)
     k = int(np.argmax(corrs))
     lo, hi = taus[max(k - 2, 0)], taus[min(k + 2, len(taus) - 1)]
     res = minimize_scalar(
@@ -137,6 +137,34 @@ def delay_speed(
     var_tau = mse / max(slope @ slope * n_eff / ok.sum(), 1e-300)
     v = baseline_m / tau
     return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m)
+
+
+def _coarse_correlations(spl, t, b, taus, t_start: float, t_end: float) -> np.ndarray:
+    """Normalised correlation of ``spl(t − tau)`` with ``b`` over the window of each tau
+    (``t_start + tau ≤ t ≤ t_end``; 0 for fewer than 10 samples), for ``taus`` half a
+    sample apart.
+
+    The spline is evaluated only twice, at ``t − taus[0]`` and ``t − taus[1]``: the grid
+    of tau ``taus[2m + p]`` is that of ``taus[p]`` shifted by m samples. The values are
+    those of evaluating it at every tau to round-off (~1e-13), far below the differences
+    between neighbouring taus that the coarse search compares.
+    """
+    i1 = int(np.searchsorted(t, t_end, "right"))  # t <= t_end
+    i0 = np.searchsorted(t, t_start + taus, "left")  # t >= t_start + tau
+    corrs = np.zeros(len(taus))
+    if i1 == 0:
+        return corrs
+    base = t[:i1]
+    grids = [spl(base - taus[p]) for p in range(min(2, len(taus)))]
+    for j in range(len(taus)):
+        lo = int(i0[j])
+        if i1 - lo < 10:
+            continue
+        m, p = divmod(j, 2)
+        pred = grids[p][lo - m : i1 - m]
+        obs = b[lo:i1]
+        corrs[j] = float(pred @ obs / np.sqrt((pred @ pred) * (obs @ obs) + 1e-300))
+    return corrs
 
 
 def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, DelaySpeed]:
