@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 from .batch import Batch
 from .errors import RailoptError
+from .parallel import default_workers, process_pool
 from .profiles import BatchProfiles, profile_batch
 from .properties import Properties
 from .track import TrackCondition, track_condition
@@ -158,12 +159,39 @@ def with_globals(batch: Batch, global_: dict) -> Batch:
     return replace(batch, vehicle=replace(batch.vehicle, global_=glob))
 
 
+def fleet_globals_or_empty(batches: Sequence[tuple[str, Batch]], method: str = "ipopt") -> dict:
+    """:func:`fleet_globals`, or ``{}`` (the reference globals kept) when its calibration
+    fails: what :func:`assess` uses in ``globals_mode="fleet"``."""
+    try:
+        return fleet_globals(batches, method)
+    except RailoptError:
+        return {}
+
+
+def _analyse_or_error(path, batch, model, method, progress, calibrate_globals):
+    """:func:`analyse_batch`, or the :class:`BatchAssessment` of the error that stopped it."""
+    try:
+        return analyse_batch(
+            path, batch, model, method, progress, calibrate_globals=calibrate_globals
+        )
+    except RailoptError as exc:
+        return BatchAssessment(None, path, error=str(exc))
+
+
+def _analyse_task(args):
+    """One batch in a worker process (no progress bar of its own)."""
+    return _analyse_or_error(*args)
+
+
 def assess(
     batches: Sequence[tuple[str, Batch]],
     model: str = "carriage",
     method: str = "ipopt",
     progress: Callable | None = None,
     globals_mode: str = "fleet",
+    *,
+    fleet: dict | None = None,
+    workers: int | None = None,
 ) -> Assessment:
     """Assess every batch against the healthy baselines of its site.
 
@@ -172,12 +200,20 @@ def assess(
     batches : sequence of (path as given, Batch)
     model, method : see :func:`analyse_batch`
     progress : callable, optional
-        Wraps the iterable of batches (a progress bar).
+        Wraps the iterable of batches (a progress bar); with worker processes, the
+        iterable of their results, in batch order.
     globals_mode : {"fleet", "batch", "off"}
         Carriage model: calibrate the vehicle's global properties once per vehicle
         (``"fleet"``, :func:`fleet_globals`), jointly with the locals in every batch
         (``"batch"``: the most accurate on the blind test, about 30 s more per batch), or
         keep the reference values (``"off"``). See README, Status, for the measurements.
+    fleet : dict, optional
+        With ``globals_mode="fleet"``: the fleet globals of these batches, already
+        calibrated (:func:`fleet_globals_or_empty` of the same batches and method, e.g.
+        shared by the assessments of several analysis models); computed here if not given.
+    workers : int, optional
+        Worker processes over the batches (default: every core; 1 runs in this process).
+        The results are those of the sequential run, batch by batch.
 
     Returns
     -------
@@ -188,27 +224,35 @@ def assess(
     if globals_mode not in ("fleet", "batch", "off"):
         raise ValueError(f"globals_mode must be fleet, batch or off, not {globals_mode!r}")
     if globals_mode == "fleet":
-        try:
-            fleet = fleet_globals(batches, method)
-        except RailoptError:
-            fleet = {}
+        if fleet is None:
+            fleet = fleet_globals_or_empty(batches, method)
         batches = [
             (p, with_globals(b, fleet[_vehicle_key(b)]) if _vehicle_key(b) in fleet else b)
             for p, b in batches
         ]
     from .damage import damage
 
-    analyses: list[BatchAnalysis | BatchAssessment] = []
-    it = progress(batches) if progress else batches
-    for path, batch in it:
-        try:
-            analyses.append(
-                analyse_batch(
-                    path, batch, model, method, progress, calibrate_globals=globals_mode == "batch"
-                )
-            )
-        except RailoptError as exc:
-            analyses.append(BatchAssessment(None, path, error=str(exc)))
+    per_batch = globals_mode == "batch"
+    n_workers = default_workers(len(batches), workers)
+    analyses: list[BatchAnalysis | BatchAssessment]
+    if n_workers <= 1:
+        it = progress(batches) if progress else batches
+        analyses = [
+            _analyse_or_error(path, batch, model, method, progress, per_batch) for path, batch in it
+        ]
+    else:
+        with process_pool(n_workers) as pool:
+            futures = [
+                pool.submit(_analyse_task, (path, batch, model, method, None, per_batch))
+                for path, batch in batches
+            ]
+            try:
+                it = progress(futures) if progress else futures
+                analyses = [f.result() for f in it]
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
     ok = [a for a in analyses if isinstance(a, BatchAnalysis)]
     out = []
     for a in analyses:

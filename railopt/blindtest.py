@@ -170,11 +170,16 @@ def run_blind_test(
     models=MODELS,
     progress=None,
 ) -> tuple[list, str]:
-    """Simulate (cached), assess with every model, score; writes the reports under ``out``."""
-    from .assess import assess
+    """Simulate (cached), assess with every model, score; writes the reports under ``out``.
+
+    The fleet globals depend on the batches and the method only: calibrated once, for
+    every model.
+    """
+    from .assess import assess, fleet_globals_or_empty
 
     paths = simulate_cached(problem, out / "batches", runs, seed)
     batches = [(str(p), read_batch(p)) for p in paths]
+    fleet = fleet_globals_or_empty(batches, method)
     scores = []
     for model in models:
         result = assess(
@@ -182,6 +187,7 @@ def run_blind_test(
             model=model,
             method=method,
             progress=progress(f"assess {model}") if progress else None,
+            fleet=fleet,
         )
         truths = {b.path: read_truth(b.path) for b in result.batches}
         write_assessment(out / model, result, truths)

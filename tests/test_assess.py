@@ -177,3 +177,69 @@ def test_blind_test_end_to_end_few_runs(tmp_path, capsys):
     # A second call reuses the simulation.
     assert main(argv) == 0
     assert "cached" in capsys.readouterr().err
+
+
+def _without_seconds(result):
+    from railopt.assess import assessment_json
+
+    rows = assessment_json(result)["batches"]
+    for r in rows:
+        r.get("calibration", {}).pop("seconds", None)
+    return rows
+
+
+def _close(a, b, rel=1e-9):
+    """Equal structures, floats to ``rel`` (the workers use one BLAS thread; this process
+    may use several, whose sums round differently)."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], rel) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_close(x, y, rel) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or abs(a - b) <= rel * max(abs(a), abs(b))
+    return a == b
+
+
+def test_assess_in_worker_processes_equals_sequential():
+    """Batches analysed in two worker processes give the sequential results (to the
+    round-off of the BLAS thread count), in batch order, with one progress item per
+    batch; the fleet globals passed in are those that ``assess`` would calibrate itself."""
+    from railopt.assess import assess, fleet_globals_or_empty
+    from railopt.batch import read_batch
+
+    batches = [(str(SAMPLES / n), read_batch(SAMPLES / n)) for n in ("healthy", "later")]
+    fleet = fleet_globals_or_empty(batches, "lsq")
+    seen = []
+
+    def bar(it):
+        items = list(it)
+        seen.append(len(items))
+        return items
+
+    seq = assess(batches, method="lsq", workers=1, progress=bar)
+    par = assess(batches, method="lsq", fleet=fleet, workers=2, progress=bar)
+    assert seen == [2, 2]
+    assert [b.path for b in par.batches] == [p for p, _ in batches]
+    assert _close(_without_seconds(par), _without_seconds(seq))
+
+
+def test_assess_error_in_one_batch_marks_that_batch(monkeypatch):
+    """A RailoptError while analysing one batch marks that batch; the others go on."""
+    import railopt.assess as assess_mod
+    from railopt.batch import read_batch
+    from railopt.errors import SolverError
+
+    batches = [(str(SAMPLES / n), read_batch(SAMPLES / n)) for n in ("healthy", "later")]
+    real = assess_mod.analyse_batch
+
+    def failing(path, *args, **kwargs):
+        if path.endswith("later"):
+            raise SolverError("later: the solver gave up")
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(assess_mod, "analyse_batch", failing)
+    res = assess_mod.assess(batches, method="lsq", globals_mode="off", workers=1)
+    by_name = {Path(b.path).name: b for b in res.batches}
+    assert by_name["later"].error == "later: the solver gave up"
+    assert by_name["later"].analysis is None
+    assert by_name["healthy"].error is None and by_name["healthy"].damage is not None

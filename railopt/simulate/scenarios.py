@@ -41,19 +41,18 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import sys
 import tomllib
 from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, fields
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from ..batch import CARRIAGE, GLOBAL_KEYS, LOCAL_KEYS, write_batch, write_json, write_table
 from ..errors import InputError
+from ..parallel import default_workers, process_pool
 from ..vehicles import make_vehicle, parameter_sets
 from .bridge import BridgeParams, SoilParams, build_structure, deck_rigidity, static_mril
 from .coupled import StructureSolver, simulate_run
@@ -620,7 +619,7 @@ def simulate_scenario(
                     where,
                 )
             )
-    n_workers = min(workers or os.cpu_count() or 1, len(tasks))
+    n_workers = default_workers(len(tasks), workers)
     pending = {b: set() for b in range(len(plan.batches))}
     mril_cache: dict = {}
     bar = None
@@ -644,19 +643,9 @@ def simulate_scenario(
         for task in tasks:
             collect(_run_task(task))
     else:
-        # One BLAS thread per worker: the workers already use every core.
-        saved = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-        os.environ.update({k: "1" for k in saved})
-        try:
-            with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn")) as pool:
-                for fut in as_completed([pool.submit(_run_task, t) for t in tasks]):
-                    collect(fut.result())
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        with process_pool(n_workers) as pool:  # one BLAS thread per worker
+            for fut in as_completed([pool.submit(_run_task, t) for t in tasks]):
+                collect(fut.result())
     if bar is not None:
         bar.close()
     return paths

@@ -1,0 +1,46 @@
+"""Worker processes for the jobs that run one task per run or per batch.
+
+The workers are started by ``spawn`` (a fresh interpreter: no copy of the parent's
+threads, locks or open solver handles) and use one BLAS thread each: the workers
+already use every core, and more threads would only compete for them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from multiprocessing import get_context
+
+#: Thread-count variables read by the BLAS libraries when a worker starts.
+THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def default_workers(n_tasks: int, workers: int | None = None) -> int:
+    """Worker processes for ``n_tasks`` tasks: ``workers`` (default: every core), at most
+    one per task, at least 1 (1 means: run in this process)."""
+    return max(1, min(workers or os.cpu_count() or 1, n_tasks))
+
+
+@contextmanager
+def process_pool(n_workers: int) -> Iterator[ProcessPoolExecutor]:
+    """A ``spawn`` process pool whose workers use one BLAS thread each.
+
+    The thread variables are set while the pool lives (workers may start on demand) and
+    restored afterwards; this process's own BLAS is already loaded and keeps its threads.
+    """
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update({k: "1" for k in saved})
+    try:
+        with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn")) as pool:
+            yield pool
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+__all__ = ["THREAD_VARS", "default_workers", "process_pool"]
