@@ -66,6 +66,13 @@ class LinearVehicle:
             names += [f"bogie{b + 1}_acc", f"bogie{b + 1}_pitch_rate"]
         return tuple(names)
 
+    def natural_frequencies_hz(self) -> np.ndarray:
+        """Undamped natural frequencies on fixed wheels, ascending, Hz."""
+        from scipy.linalg import eigh
+
+        lam = eigh(self.K, self.M, eigvals_only=True)
+        return np.sqrt(np.clip(lam, 0.0, None)) / (2 * np.pi)
+
     def axle_loads(self) -> np.ndarray:
         """Static load of each axle on the rail, N (the weights W of Section 5)."""
         u = np.linalg.solve(self.K, self.gravity)

@@ -40,8 +40,36 @@ from .problem import (
 #: Globals the data can inform; geometry (L_b, L_v) is known and never calibrated.
 GLOBAL_KEYS = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b", "m_w")
 
+#: The globals' objective keeps frequencies up to this multiple of the vehicle's highest
+#: natural frequency (on fixed wheels: the bogie's pitch, ~12 Hz for Table 4). The local
+#: calibration's band (2 m wavelengths: 12.5 Hz at 25 m/s) barely reaches the bogie modes,
+#: which are what carries m_b; in it the fit traded m_b against k_p, c_p and k_s and left
+#: m_b 4.2 % off on the blind test (14 batches: 5.3 %), which moved D by up to 0.6 points
+#: (carriage) and 2 (half-car). With the band at twice the mode: 1.2 %
+#: (``scripts/error_budget.py``, README, Blind test).
+GLOBAL_BAND_FACTOR = 2.0
+
 #: Relative step of the forward differences in ln g (the AP is smooth in g).
 _FD_STEP = 1e-4
+
+
+def global_band_options(batches, factor: float = GLOBAL_BAND_FACTOR) -> ProblemOptions:
+    """Problem options whose band reaches ``factor`` × the vehicle's highest natural
+    frequency at the slowest GPS speed of ``batches`` (never narrower than the default).
+
+    Parameters
+    ----------
+    batches : sequence of Batch  (one vehicle)
+    factor : float
+        Multiple of the highest natural frequency (Hz) kept in the objective.
+    """
+    default = ProblemOptions()
+    batch = batches[0]
+    f_max = float(default_properties(batch).vehicle(0).system().natural_frequencies_hz()[-1])
+    v_min = min(float(r.speed_gps_mps) for b in batches for r in b.runs)
+    f_cut = min(factor * f_max, 0.4 * float(batch.sample_rate_hz))  # below Nyquist
+    wavelength = v_min / f_cut  # m
+    return replace(default, min_wavelength_m=min(default.min_wavelength_m, wavelength))
 
 
 def rebuild(problem: CalibrationProblem, batch: Batch, global_: dict) -> CalibrationProblem:
@@ -145,6 +173,7 @@ def calibrate_fleet_globals(
         Box on |ln(g / g_ref)| (a safeguard; far outside the prior).
     analysis : {"carriage"}
     problem_options : ProblemOptions, optional
+        Default: :func:`global_band_options` (a band that holds the bogie's modes).
     max_nfev : int
         Function evaluations of the least-squares solver.
     mass_level : {"data", "site-mean"}
@@ -181,6 +210,8 @@ def calibrate_fleet_globals(
             raise CalibrationError(
                 f"{batch.path}: other reference globals than {first.path}: not one vehicle"
             )
+    if problem_options is None:
+        problem_options = global_band_options(batches)
     parts = []
     for batch, pr in zip(batches, properties, strict=True):
         props0 = pr or default_properties(batch)
