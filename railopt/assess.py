@@ -80,6 +80,7 @@ def analyse_batch(
     method: str = "ipopt",
     progress=None,
     calibrate_globals: bool = False,
+    halfcar_masses: str = "site-mean",
 ) -> BatchAnalysis:
     """Calibrate (carriage model), profile, MR-IL and track condition of one batch.
 
@@ -92,6 +93,11 @@ def analyse_batch(
         Analysis model; the half-car uses the site means (Section 6.2).
     method : {"ipopt", "ce"}
         Calibration solver for the carriage model.
+    calibrate_globals : bool
+        Fit the global properties in this batch too (``assess(globals_mode="batch")``).
+    halfcar_masses : {"site-mean", "calibrated"}
+        Half-car of a carriage batch: the runs' body masses (see
+        :func:`railopt.calibration.calibrate`).
     """
     from .calibration import calibrate
     from .calibration import globals as _globals
@@ -102,7 +108,13 @@ def analyse_batch(
     # calibrated, by the same objective on the two axles of bogie 1.
     # A calibration that did not converge still gives its best estimate: the batch is
     # assessed with it and marked (the CLI then exits with status 3).
-    calib = calibrate(batch, method=method, analysis=model, progress=progress is not None)
+    calib = calibrate(
+        batch,
+        method=method,
+        analysis=model,
+        progress=progress is not None,
+        halfcar_masses=halfcar_masses,
+    )
     props = calib.properties
     if calibrate_globals and model == "carriage":  # opt-in: batch-level k_p, k_s, ... fit
         props = _globals.calibrate_globals(batch, props)[0]
@@ -168,11 +180,11 @@ def fleet_globals_or_empty(batches: Sequence[tuple[str, Batch]], method: str = "
         return {}
 
 
-def _analyse_or_error(path, batch, model, method, progress, calibrate_globals):
+def _analyse_or_error(path, batch, model, method, progress, calibrate_globals, halfcar_masses):
     """:func:`analyse_batch`, or the :class:`BatchAssessment` of the error that stopped it."""
     try:
         return analyse_batch(
-            path, batch, model, method, progress, calibrate_globals=calibrate_globals
+            path, batch, model, method, progress, calibrate_globals, halfcar_masses
         )
     except RailoptError as exc:
         return BatchAssessment(None, path, error=str(exc))
@@ -192,6 +204,7 @@ def assess(
     *,
     fleet: dict | None = None,
     workers: int | None = None,
+    halfcar_masses: str = "site-mean",
 ) -> Assessment:
     """Assess every batch against the healthy baselines of its site.
 
@@ -214,6 +227,9 @@ def assess(
     workers : int, optional
         Worker processes over the batches (default: every core; 1 runs in this process).
         The results are those of the sequential run, batch by batch.
+    halfcar_masses : {"site-mean", "calibrated"}
+        Half-car of a carriage batch: the runs' body masses (see
+        :func:`railopt.calibration.calibrate`).
 
     Returns
     -------
@@ -238,12 +254,15 @@ def assess(
     if n_workers <= 1:
         it = progress(batches) if progress else batches
         analyses = [
-            _analyse_or_error(path, batch, model, method, progress, per_batch) for path, batch in it
+            _analyse_or_error(path, batch, model, method, progress, per_batch, halfcar_masses)
+            for path, batch in it
         ]
     else:
         with process_pool(n_workers) as pool:
             futures = [
-                pool.submit(_analyse_task, (path, batch, model, method, None, per_batch))
+                pool.submit(
+                    _analyse_task, (path, batch, model, method, None, per_batch, halfcar_masses)
+                )
                 for path, batch in batches
             ]
             try:

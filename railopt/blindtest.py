@@ -169,11 +169,12 @@ def run_blind_test(
     method: str = "ipopt",
     models=MODELS,
     progress=None,
+    halfcar_masses: str = "site-mean",
 ) -> tuple[list, str]:
     """Simulate (cached), assess with every model, score; writes the reports under ``out``.
 
     The fleet globals depend on the batches and the method only: calibrated once, for
-    every model.
+    every model. ``halfcar_masses``: see :func:`railopt.calibration.calibrate`.
     """
     from .assess import assess, fleet_globals_or_empty
 
@@ -188,6 +189,7 @@ def run_blind_test(
             method=method,
             progress=progress(f"assess {model}") if progress else None,
             fleet=fleet,
+            halfcar_masses=halfcar_masses,
         )
         truths = {b.path: read_truth(b.path) for b in result.batches}
         write_assessment(out / model, result, truths)

@@ -96,8 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("fleet", "batch", "off"),
         default="fleet",
         help="calibrate the global vehicle properties once per vehicle (default), "
-        "in every batch (slower, more accurate), or not at all",
+        "in every batch (slower), or not at all",
     )
+    _halfcar_masses_option(q)
     q.set_defaults(func=cmd_assess)
 
     q = sub.add_parser("blind-test", help="the paper's blind test: simulate, assess, Table 5")
@@ -107,8 +108,19 @@ def build_parser() -> argparse.ArgumentParser:
     _method_option(q)
     q.add_argument("--out", default="out/blind-test", help="output folder (simulation cached)")
     q.add_argument("--models", default="carriage,halfcar", help="analysis models, comma-separated")
+    _halfcar_masses_option(q)
     q.set_defaults(func=cmd_blind_test)
     return p
+
+
+def _halfcar_masses_option(q) -> None:
+    q.add_argument(
+        "--halfcar-masses",
+        choices=("site-mean", "calibrated"),
+        default="site-mean",
+        help="half-car of a carriage batch: the runs' body masses, the site means "
+        "(default, the paper's Section 6.2) or the carriage calibration's",
+    )
 
 
 def _batch_progress(desc: str):
@@ -129,6 +141,8 @@ def cmd_assess(args) -> int:
         model=args.model,
         method=args.method,
         progress=_batch_progress(f"assess {args.model}"),
+        globals_mode=args.globals,
+        halfcar_masses=args.halfcar_masses,
     )
     write_assessment(out, result)
     for b in result.batches:
@@ -171,6 +185,7 @@ def cmd_blind_test(args) -> int:
         method=args.method,
         models=models,
         progress=_batch_progress,
+        halfcar_masses=args.halfcar_masses,
     )
     print(text)
     reports = [str(out / m / "report.md") for m in models] + [str(out / "table5.md")]

@@ -232,6 +232,20 @@ def test_halfcar_calibrates_speed_only(synth):
     assert all(r.local["m_v"] == batch.vehicle.local_mean["m_v"] for r in res.properties.runs)
 
 
+def test_halfcar_can_take_the_carriage_masses(synth):
+    """``halfcar_masses="calibrated"``: the half-car's runs carry the masses the carriage
+    problem found (near the truth), not the site means; a bad choice is an error."""
+    batch, truth = synth
+    car = calibrate(batch, method="lsq")
+    half = calibrate(batch, method="lsq", analysis="halfcar", halfcar_masses="calibrated")
+    m_half = np.array([r.local["m_v"] for r in half.properties.runs])
+    np.testing.assert_allclose(m_half, [r.local["m_v"] for r in car.properties.runs])
+    assert np.max(rel_err(m_half, truth[:, 0])) < 0.02
+    assert np.ptp(m_half) > 0.02 * m_half.mean()  # the runs differ, as their truth does
+    with pytest.raises(CalibrationError, match="halfcar_masses"):
+        calibrate(batch, method="lsq", analysis="halfcar", halfcar_masses="nominal")
+
+
 def test_sample_batch_speeds_and_masses():
     """On the independent simulator's sample batch (globals 5 % off)."""
     from railopt.batch import read_truth

@@ -85,6 +85,10 @@ def solve(problem: CalibrationProblem, method: str = "ipopt", progress=None, **o
     raise CalibrationError(f"unknown calibration method {method!r} (one of {', '.join(METHODS)})")
 
 
+#: What a half-car analysis of a carriage batch takes for the runs' body masses.
+HALFCAR_MASSES = ("site-mean", "calibrated")
+
+
 def calibrate(
     batch: Batch,
     method: str = "ipopt",
@@ -92,6 +96,7 @@ def calibrate(
     progress: bool = False,
     problem_options: ProblemOptions | None = None,
     mass_level: str = "data",
+    halfcar_masses: str = "site-mean",
     **options,
 ) -> CalibrationResult:
     """Calibrate every run's local properties from the off-bridge data of a batch.
@@ -116,6 +121,12 @@ def calibrate(
         batch mean is the site mean: the best estimate of the *physical* masses. Both are
         in the result (``theta`` and ``extra["theta_site_level"]`` / ``theta_fit``) and in
         ``calibration.json`` (``m_v``, ``I_v`` and ``m_v_site_level``, ``I_v_site_level``).
+    halfcar_masses : {"site-mean", "calibrated"}
+        Half-car analysis of a carriage batch: keep the site-mean m_v, I_v (default, the
+        paper's Section 6.2: the half-car is not given the runs' masses) or report the
+        masses of the carriage problem that is solved for the speeds anyway. The axle
+        loads scale the MR-IL, so a batch's mean load error is a damage error of about
+        as many points (README, Blind test: where the error comes from).
     **options
         Passed to the solver (e.g. ``population``, ``seed`` for CE; ``max_iter`` for IPOPT).
 
@@ -129,6 +140,10 @@ def calibrate(
         Too short an off-bridge stretch, an unknown method, or site means that the data
         contradict (a wrong prior).
     """
+    if halfcar_masses not in HALFCAR_MASSES:
+        raise CalibrationError(
+            f"halfcar_masses must be one of {', '.join(HALFCAR_MASSES)}, not {halfcar_masses!r}"
+        )
     if method not in METHODS:
         raise CalibrationError(
             f"unknown calibration method {method!r} (one of {', '.join(METHODS)})"
@@ -178,7 +193,8 @@ def calibrate(
         theta = problem.anchor(theta_fit)
     elif mass_level != "data":
         raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
-    keys = problem.local_keys if analysis == "carriage" else ()
+    own = analysis == "carriage" or (fit_model == "carriage" and halfcar_masses == "calibrated")
+    keys = problem.local_keys if own else ()
     if not keys:  # the half-car reports the site means
         theta = theta.copy()
         theta[:, :2] = problem.theta_ref[:, :2]
