@@ -188,15 +188,18 @@ def _without_seconds(result):
     return rows
 
 
-def _close(a, b, rel=1e-9):
+def _close(a, b, rel=1e-9, atol=0.0):
     """Equal structures, floats to ``rel`` (the workers use one BLAS thread; this process
-    may use several, whose sums round differently)."""
+    may use several, whose sums round differently); damage indicators (percent) also to
+    1e-12 points (a healthy baseline's own D: 0 or 2e-14)."""
     if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_close(a[k], b[k], rel) for k in a)
+        return a.keys() == b.keys() and all(
+            _close(a[k], b[k], rel, 1e-12 if ("percent" in k or "ci95" in k) else atol) for k in a
+        )
     if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(_close(x, y, rel) for x, y in zip(a, b, strict=True))
+        return len(a) == len(b) and all(_close(x, y, rel, atol) for x, y in zip(a, b, strict=True))
     if isinstance(a, float) and isinstance(b, float):
-        return a == b or abs(a - b) <= rel * max(abs(a), abs(b))
+        return a == b or abs(a - b) <= rel * max(abs(a), abs(b)) + atol
     return a == b
 
 
