@@ -17,7 +17,15 @@ from .report import markdown_table, write_assessment
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROBLEM = ROOT / "problems" / "blind-test.toml"
-MODELS = ("carriage", "halfcar")
+#: The blind test's analyses: name → (analysis model, the half-car's body masses). The
+#: half-car of Section 6.2 keeps the site means; its second line takes the carriage
+#: calibration's masses, which shows what the site means cost.
+ANALYSES = {
+    "carriage": ("carriage", "site-mean"),
+    "halfcar": ("halfcar", "site-mean"),
+    "halfcar-calibrated-masses": ("halfcar", "calibrated"),
+}
+MODELS = tuple(ANALYSES)
 
 
 @dataclass(frozen=True)
@@ -169,12 +177,12 @@ def run_blind_test(
     method: str = "ipopt",
     models=MODELS,
     progress=None,
-    halfcar_masses: str = "site-mean",
 ) -> tuple[list, str]:
-    """Simulate (cached), assess with every model, score; writes the reports under ``out``.
+    """Simulate (cached), assess with every analysis of ``models`` (names of
+    :data:`ANALYSES`), score; writes the reports under ``out/<name>``.
 
     The fleet globals depend on the batches and the method only: calibrated once, for
-    every model. ``halfcar_masses``: see :func:`railopt.calibration.calibrate`.
+    every model.
     """
     from .assess import assess, fleet_globals_or_empty
 
@@ -182,18 +190,19 @@ def run_blind_test(
     batches = [(str(p), read_batch(p)) for p in paths]
     fleet = fleet_globals_or_empty(batches, method)
     scores = []
-    for model in models:
+    for name in models:
+        model, halfcar_masses = ANALYSES[name]
         result = assess(
             batches,
             model=model,
             method=method,
-            progress=progress(f"assess {model}") if progress else None,
+            progress=progress(f"assess {name}") if progress else None,
             fleet=fleet,
             halfcar_masses=halfcar_masses,
         )
         truths = {b.path: read_truth(b.path) for b in result.batches}
-        write_assessment(out / model, result, truths)
-        scores += score(result, model)
+        write_assessment(out / name, result, truths)
+        scores += score(result, name)
     text = table5(scores)
     (out / "table5.md").write_text("# Blind test (Table 5 analogue)\n\n" + text + "\n")
     return scores, text

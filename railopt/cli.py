@@ -10,6 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .blindtest import MODELS as BLIND_TEST_MODELS
 from .errors import InputError, RailoptError
 
 
@@ -107,8 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--problem", default=None, help="scenario (default problems/blind-test.toml)")
     _method_option(q)
     q.add_argument("--out", default="out/blind-test", help="output folder (simulation cached)")
-    q.add_argument("--models", default="carriage,halfcar", help="analysis models, comma-separated")
-    _halfcar_masses_option(q)
+    q.add_argument(
+        "--models",
+        default=",".join(BLIND_TEST_MODELS),
+        help="analyses, comma-separated (default: all of them)",
+    )
     q.set_defaults(func=cmd_blind_test)
     return p
 
@@ -173,9 +177,11 @@ def cmd_blind_test(args) -> int:
     if not problem.is_file():
         raise InputError(f"{problem}: scenario file not found")
     models = tuple(m.strip() for m in args.models.split(",") if m.strip())
-    bad = [m for m in models if m not in ("carriage", "halfcar")]
+    bad = [m for m in models if m not in BLIND_TEST_MODELS]
     if not models or bad:
-        raise InputError(f"--models: expected carriage and/or halfcar, got {args.models!r}")
+        raise InputError(
+            f"--models: expected some of {', '.join(BLIND_TEST_MODELS)}, got {args.models!r}"
+        )
     out = Path(args.out)
     _, text = run_blind_test(
         out,
@@ -185,7 +191,6 @@ def cmd_blind_test(args) -> int:
         method=args.method,
         models=models,
         progress=_batch_progress,
-        halfcar_masses=args.halfcar_masses,
     )
     print(text)
     reports = [str(out / m / "report.md") for m in models] + [str(out / "table5.md")]
