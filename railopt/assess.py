@@ -125,8 +125,9 @@ def analyse_batch(
 
 
 #: Batches of one vehicle whose off-bridge data calibrate its global properties jointly
-#: (healthy ones first). On the blind test one batch left k_p, k_s and I_b 1.7-2.9 %
-#: off; four brought them within 0.5 % (``calibrate_fleet_globals``, ~40 s).
+#: (healthy ones first). On the blind test four batches bring m_b from 6.3 % off (the
+#: reference) to 1.3 %, k_p from 10.8 % to 2.2 %, the others within 1.3 %
+#: (``calibrate_fleet_globals`` on its band, ~15 s).
 FLEET_BATCHES = 4
 
 

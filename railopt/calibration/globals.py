@@ -45,7 +45,7 @@ GLOBAL_KEYS = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b", "m_w")
 #: calibration's band (2 m wavelengths: 12.5 Hz at 25 m/s) barely reaches the bogie modes,
 #: which are what carries m_b; in it the fit traded m_b against k_p, c_p and k_s and left
 #: m_b 4.2 % off on the blind test (14 batches: 5.3 %), which moved D by up to 0.6 points
-#: (carriage) and 2 (half-car). With the band at twice the mode: 1.2 %
+#: (carriage) and 2 (half-car). With the band at twice the mode: 1.3 %
 #: (``scripts/error_budget.py``, README, Blind test).
 GLOBAL_BAND_FACTOR = 2.0
 
