@@ -104,8 +104,8 @@ def analyse_batch(
     from .influence import mr_il
 
     t0 = time.perf_counter()
-    # The half-car keeps the site means for the body (Section 6.2); only its speeds are
-    # calibrated, by the same objective on the two axles of bogie 1.
+    # On a carriage batch the half-car's speeds come from the carriage problem; its body
+    # masses are the site means (Section 6.2) unless halfcar_masses="calibrated".
     # A calibration that did not converge still gives its best estimate: the batch is
     # assessed with it and marked (the CLI then exits with status 3).
     calib = calibrate(
@@ -172,6 +172,15 @@ def with_globals(batch: Batch, global_: dict) -> Batch:
     return replace(batch, vehicle=replace(batch.vehicle, global_=glob))
 
 
+def with_fleet_globals(batches: Sequence[tuple[str, Batch]], fleet: dict) -> list:
+    """``(path, batch)`` pairs with each batch's vehicle given its fleet globals (those of
+    :func:`fleet_globals`; a vehicle not in ``fleet`` keeps its reference)."""
+    return [
+        (p, with_globals(b, fleet[_vehicle_key(b)]) if _vehicle_key(b) in fleet else b)
+        for p, b in batches
+    ]
+
+
 def fleet_globals_or_empty(batches: Sequence[tuple[str, Batch]], method: str = "ipopt") -> dict:
     """:func:`fleet_globals`, or ``{}`` (the reference globals kept) when its calibration
     fails: what :func:`assess` uses in ``globals_mode="fleet"``."""
@@ -189,11 +198,6 @@ def _analyse_or_error(path, batch, model, method, progress, calibrate_globals, h
         )
     except RailoptError as exc:
         return BatchAssessment(None, path, error=str(exc))
-
-
-def _analyse_task(args):
-    """One batch in a worker process (no progress bar of its own)."""
-    return _analyse_or_error(*args)
 
 
 def assess(
@@ -243,10 +247,7 @@ def assess(
     if globals_mode == "fleet":
         if fleet is None:
             fleet = fleet_globals_or_empty(batches, method)
-        batches = [
-            (p, with_globals(b, fleet[_vehicle_key(b)]) if _vehicle_key(b) in fleet else b)
-            for p, b in batches
-        ]
+        batches = with_fleet_globals(batches, fleet)
     from .damage import damage
 
     per_batch = globals_mode == "batch"
@@ -260,9 +261,9 @@ def assess(
         ]
     else:
         with process_pool(n_workers) as pool:
-            futures = [
+            futures = [  # no progress bar of their own in the workers
                 pool.submit(
-                    _analyse_task, (path, batch, model, method, None, per_batch, halfcar_masses)
+                    _analyse_or_error, path, batch, model, method, None, per_batch, halfcar_masses
                 )
                 for path, batch in batches
             ]

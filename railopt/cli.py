@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .blindtest import MODELS as BLIND_TEST_MODELS
 from .errors import InputError, RailoptError
+from .properties import HALFCAR_MASSES
 
 
 def _out_dir(path: str, force: bool) -> Path:
@@ -120,8 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _halfcar_masses_option(q) -> None:
     q.add_argument(
         "--halfcar-masses",
-        choices=("site-mean", "calibrated"),
-        default="site-mean",
+        choices=HALFCAR_MASSES,
+        default=HALFCAR_MASSES[0],
         help="half-car of a carriage batch: the runs' body masses, the site means "
         "(default, the paper's Section 6.2) or the carriage calibration's",
     )

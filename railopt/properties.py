@@ -19,6 +19,10 @@ from .vehicles import Carriage, HalfCar, halfcar_for_bogie, make_vehicle
 
 ANALYSIS_MODELS = {"carriage": CARRIAGE, "halfcar": HALFCAR}
 
+#: What a half-car analysis of a carriage batch takes for the runs' body masses: the site
+#: means (Section 6.2) or those of the carriage calibration.
+HALFCAR_MASSES = ("site-mean", "calibrated")
+
 
 @dataclass(frozen=True)
 class RunProperties:

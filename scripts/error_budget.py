@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from railopt.assess import _vehicle_key, fleet_globals, with_globals  # noqa: E402
+from railopt.assess import fleet_globals, with_fleet_globals  # noqa: E402
 from railopt.batch import read_batch, read_truth  # noqa: E402
 from railopt.calibration import calibrate  # noqa: E402
 from railopt.damage import damage  # noqa: E402
@@ -48,13 +48,10 @@ GROUPS = {"locals": ("masses", "speeds")}
 
 def pipeline_properties(batches) -> dict:
     """Per batch name: the carriage calibration's Properties (fleet globals), as assess."""
-    fleet = fleet_globals(batches)
-    out = {}
-    for path, b in batches:
-        key = _vehicle_key(b)
-        b2 = with_globals(b, fleet[key]) if key in fleet else b
-        out[Path(path).name] = calibrate(b2).properties
-    return out
+    return {
+        Path(path).name: calibrate(b).properties
+        for path, b in with_fleet_globals(batches, fleet_globals(batches))
+    }
 
 
 def swapped(props: Properties, batch, truth, model: str, case: str) -> Properties:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..batch import CARRIAGE, Batch, write_json
-from ..properties import Properties, RunProperties, default_properties
+from ..properties import HALFCAR_MASSES, Properties, RunProperties, default_properties
 from .problem import CalibrationError, CalibrationProblem, ProblemOptions, build_problem
 from .result import CalibrationResult
 
@@ -83,10 +83,6 @@ def solve(problem: CalibrationProblem, method: str = "ipopt", progress=None, **o
         }
         return nlp.ipopt_full(problem, hessian=hessian[method], **options)
     raise CalibrationError(f"unknown calibration method {method!r} (one of {', '.join(METHODS)})")
-
-
-#: What a half-car analysis of a carriage batch takes for the runs' body masses.
-HALFCAR_MASSES = ("site-mean", "calibrated")
 
 
 def calibrate(
