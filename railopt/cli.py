@@ -59,8 +59,15 @@ def _method_option(q) -> None:
     )
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors reach the user as every other bad input does: one line, exit 2."""
+
+    def error(self, message):
+        raise InputError(f"{self.prog}: {message}")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="railopt", description=__doc__.splitlines()[0])
+    p = _Parser(prog="railopt", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     q = sub.add_parser("profile", help="apparent profile of every run of a batch")
@@ -223,8 +230,8 @@ def cmd_calibrate(args) -> int:
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
         return int(args.func(args) or 0)
     except RailoptError as exc:
         msg = str(exc).replace("\n", " ")

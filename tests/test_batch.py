@@ -31,6 +31,24 @@ def expect_error(capsys, tmp_path, batch, *needles):
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["assess", "b", "--out", "o", "--halfcar-masses", "heavy"], "--halfcar-masses"),
+        (["profile", "b", "--out", "o", "--model", "trolley"], "--model"),
+        (["assess", "--out", "o"], "BATCH"),
+        (["nonsense"], "nonsense"),
+    ],
+)
+def test_usage_errors_are_one_line(capsys, tmp_path, argv, needle):
+    """A wrong option or a missing argument: one line naming it, exit 2, nothing written."""
+    status, err = run_cli(capsys, *[str(tmp_path / a) if a in ("b", "o") else a for a in argv])
+    assert status == 2
+    assert len(err) == 1 and err[0].startswith("railopt: error: ")
+    assert needle in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
 def test_reads_samples_from_independent_simulator():
     b = read_batch(SAMPLES / "healthy")
     assert len(b.runs) == 6 and b.sample_rate_hz == 1000.0
