@@ -165,6 +165,54 @@ class ProfileOperator:
         return out[0] if single else out
 
 
+def dynamic_wheel_loads(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt, r):
+    """Dynamic part of each wheel's load on the rail, from the bogie signals and the AP.
+
+    The primary suspensions carry what the bogie's inertia and its secondary suspension
+    ask of them (the bogie rows of Eq 1 with the primary terms moved right:
+    ``S_m f = M_m ü_m + C_s u̇ + K_s u``, the body's motion from its own equations as in
+    :class:`ProfileOperator`); each wheelset passes that force on to the rail less its own
+    inertia: ``ΔQ = −f − m_w r″``. Why it matters: the track under a wheel deflects by
+    its compliance times this load, which an irregular track makes differ from axle to
+    axle and from run to run (see :mod:`railopt.influence`).
+
+    Parameters
+    ----------
+    vehicle : LinearVehicle
+    signals : mapping
+        ``bogieB_acc`` (m/s²) and ``bogieB_pitch_rate`` (rad/s) per bogie.
+    dt : float
+        Sample interval, s.
+    r : ndarray (n_axles, N)
+        The apparent profile in time (wheel displacements), m, positive downward.
+
+    Returns
+    -------
+    ndarray (n_axles, N)
+        ΔQ, N, positive downward (more load on the rail).
+    """
+    M, C, K, S = vehicle.M, vehicle.C, vehicle.K, vehicle.S
+    n = M.shape[0]
+    m_idx, um, vm, _ = measured_states(vehicle, signals, dt)
+    # Central differences, not the recursion of Eq A5: its (−1)ᵏ error mode would pass
+    # into the loads at the Nyquist frequency, which the position grid then aliases.
+    am = np.gradient(vm, dt, axis=-1)
+    b_idx = [i for i in range(n) if i not in m_idx]
+    u = np.zeros((n, um.shape[1]))
+    v = np.zeros_like(u)
+    u[m_idx], v[m_idx] = um, vm
+    q = -(C[np.ix_(b_idx, m_idx)] @ vm + K[np.ix_(b_idx, m_idx)] @ um)
+    for j, i in enumerate(b_idx):
+        den, num_u, num_v, _ = sdof_filters(M[i, i], C[i, i], K[i, i], dt)
+        u[i], v[i] = lfilter(num_u, den, q[j]), lfilter(num_v, den, q[j])
+    C_s = C - vehicle.c_p * S @ S.T
+    K_s = K - vehicle.k_p * S @ S.T
+    rows = M[m_idx][:, m_idx] @ am + C_s[m_idx] @ v + K_s[m_idx] @ u
+    f = np.linalg.solve(S[m_idx], rows)
+    r_dd = np.gradient(np.gradient(np.asarray(r, float), dt, axis=-1), dt, axis=-1)
+    return -f - vehicle.m_w * r_dd
+
+
 def body_masses(vehicle: LinearVehicle) -> np.ndarray:
     """Diagonal masses of the unmeasured DOFs of a vehicle (carriage: m_v, I_v)."""
     m_idx = set(vehicle.acc_dofs) | set(vehicle.rate_dofs)

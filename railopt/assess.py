@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
-from .batch import Batch
+from .batch import CARRIAGE, Batch
 from .errors import RailoptError
 from .parallel import default_workers, process_pool
 from .profiles import BatchProfiles, profile_batch
@@ -32,6 +32,7 @@ class BatchAnalysis:
     influence: object
     track: TrackCondition
     seconds: float
+    refinement: object | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,6 +82,7 @@ def analyse_batch(
     progress=None,
     calibrate_globals: bool = False,
     halfcar_masses: str = "site-mean",
+    refine: bool = True,
 ) -> BatchAnalysis:
     """Calibrate (carriage model), profile, MR-IL and track condition of one batch.
 
@@ -98,6 +100,10 @@ def analyse_batch(
     halfcar_masses : {"site-mean", "calibrated"}
         Half-car of a carriage batch: the runs' body masses (see
         :func:`railopt.calibration.calibrate`).
+    refine : bool
+        Carriage batches, carriage model or half-car with the calibrated masses: refine
+        the calibrated properties on the within-bogie agreement off the bridge
+        (:func:`railopt.refine.refine_bogie`).
     """
     from .calibration import calibrate
     from .calibration import globals as _globals
@@ -118,10 +124,20 @@ def analyse_batch(
     props = calib.properties
     if calibrate_globals and model == "carriage":  # opt-in: batch-level k_p, k_s, ... fit
         props = _globals.calibrate_globals(batch, props)[0]
+    refined = None
+    # The half-car with the carriage's masses is refined with them, on the carriage's
+    # two bogies; the site-mean half-car is left as Section 6.2 has it.
+    if refine and (model == "carriage" or halfcar_masses == "calibrated"):
+        from .refine import refine_bogie
+
+        if batch.vehicle.model == CARRIAGE:
+            refined = refine_bogie(batch, props, "carriage")
+            props = refined.properties
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     tc = track_condition(profiles)
-    return BatchAnalysis(path, batch, props, calib, profiles, il, tc, time.perf_counter() - t0)
+    seconds = time.perf_counter() - t0
+    return BatchAnalysis(path, batch, props, calib, profiles, il, tc, seconds, refined)
 
 
 #: Batches of one vehicle whose off-bridge data calibrate its global properties jointly
@@ -190,12 +206,10 @@ def fleet_globals_or_empty(batches: Sequence[tuple[str, Batch]], method: str = "
         return {}
 
 
-def _analyse_or_error(path, batch, model, method, progress, calibrate_globals, halfcar_masses):
+def _analyse_or_error(path, batch, model, method, progress, options: dict):
     """:func:`analyse_batch`, or the :class:`BatchAssessment` of the error that stopped it."""
     try:
-        return analyse_batch(
-            path, batch, model, method, progress, calibrate_globals, halfcar_masses
-        )
+        return analyse_batch(path, batch, model, method, progress, **options)
     except RailoptError as exc:
         return BatchAssessment(None, path, error=str(exc))
 
@@ -210,6 +224,7 @@ def assess(
     fleet: dict | None = None,
     workers: int | None = None,
     halfcar_masses: str = "site-mean",
+    refine: bool = True,
 ) -> Assessment:
     """Assess every batch against the healthy baselines of its site.
 
@@ -235,6 +250,9 @@ def assess(
     halfcar_masses : {"site-mean", "calibrated"}
         Half-car of a carriage batch: the runs' body masses (see
         :func:`railopt.calibration.calibrate`).
+    refine : bool
+        Carriage model: the within-bogie refinement of every batch's properties
+        (:func:`railopt.refine.refine_bogie`).
 
     Returns
     -------
@@ -250,21 +268,20 @@ def assess(
         batches = with_fleet_globals(batches, fleet)
     from .damage import damage
 
-    per_batch = globals_mode == "batch"
+    options = dict(
+        calibrate_globals=globals_mode == "batch", halfcar_masses=halfcar_masses, refine=refine
+    )
     n_workers = default_workers(len(batches), workers)
     analyses: list[BatchAnalysis | BatchAssessment]
     if n_workers <= 1:
         it = progress(batches) if progress else batches
         analyses = [
-            _analyse_or_error(path, batch, model, method, progress, per_batch, halfcar_masses)
-            for path, batch in it
+            _analyse_or_error(path, batch, model, method, progress, options) for path, batch in it
         ]
     else:
         with process_pool(n_workers) as pool:
             futures = [  # no progress bar of their own in the workers
-                pool.submit(
-                    _analyse_or_error, path, batch, model, method, None, per_batch, halfcar_masses
-                )
+                pool.submit(_analyse_or_error, path, batch, model, method, None, options)
                 for path, batch in batches
             ]
             try:
@@ -340,6 +357,12 @@ def assessment_json(result: Assessment) -> dict:
                     "seconds": float(cal.seconds),
                     "objective": float(cal.objective),
                 }
+            if b.analysis.refinement is not None:
+                row["refinement"] = b.analysis.refinement.to_json()
+            lam = b.analysis.influence.lam
+            if "track_compliance" in lam:
+                row["track_compliance_m_per_N"] = float(lam["track_compliance"])
+                row["dynamic_loads"] = bool(lam.get("dynamic_loads", 0.0))
         if b.error:
             row["error"] = b.error
         rows.append(row)

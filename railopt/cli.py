@@ -108,6 +108,13 @@ def build_parser() -> argparse.ArgumentParser:
         "in every batch (slower), or not at all",
     )
     _halfcar_masses_option(q)
+    q.add_argument(
+        "--refine",
+        choices=("on", "off"),
+        default="on",
+        help="carriage model: refine each batch's calibrated properties on the agreement of "
+        "each bogie's two axles off the bridge (default on)",
+    )
     q.set_defaults(func=cmd_assess)
 
     q = sub.add_parser("blind-test", help="the paper's blind test: simulate, assess, Table 5")
@@ -155,6 +162,7 @@ def cmd_assess(args) -> int:
         progress=_batch_progress(f"assess {args.model}"),
         globals_mode=args.globals,
         halfcar_masses=args.halfcar_masses,
+        refine=args.refine == "on",
     )
     write_assessment(out, result)
     for b in result.batches:

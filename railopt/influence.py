@@ -37,6 +37,20 @@ difference) are measured on the batch-mean AP off the bridge; J⁰, the complian
 are fitted to the APs themselves, so the profile is told apart from the deflection only
 by the spread of the runs' axle loads.
 
+Dynamic loads (cross routes): the loads on the rail are not the static ``W`` alone. The
+irregular track makes each wheelset's load vary by ``ΔQ(t)`` (the inverse gives it:
+:func:`railopt.apparent_profile.dynamic_wheel_loads`), and the track under a wheel
+deflects by its compliance ``c`` times the load. The two axles pass one position at
+different times, so ``c (ΔQ_A(x) − ΔQ_B(x))`` stays in ``r_A(x) − r_B(x)``: an error that
+does not scale with the deck's EI and, all runs being on one track, does not average out
+(on a 15 m span at 20-30 m/s, rough track: 1-2 points of D per batch). The cross rows
+therefore weight g by the actual loads, ``W_B + ΔQ_B`` and ``W_A + ΔQ_A`` at the times
+that matter, and take ``c (ΔQ_A − ΔQ_B)`` off, with ``c`` fitted where nothing else is
+there: off the bridge (:func:`track_compliance`). Used only where that fit is physical
+(c > 0) and explains at least :data:`MIN_COMPLIANCE_R2` of the axles' off-bridge
+difference; otherwise (an analysis model whose own error dominates the difference, such
+as a half-car standing for a carriage's bogie) the static loads are kept.
+
 Grid: the scan spacing is ``h = d / c`` with the integer ``c = round(d / 0.05 m)``, so the
 shift by the axle spacing is exactly ``c`` scans, as in Eq 17.
 """
@@ -68,6 +82,9 @@ BRIDGE_SEGMENTS = 12
 TRACK_SIGNATURE_M = 60.0
 #: Least relative spread (SD) of the runs' axle loads for the weights route.
 MIN_LOAD_SPREAD = 0.01
+#: Least share of the axles' off-bridge difference that the track compliance times their
+#: dynamic loads must explain for the cross routes to use the dynamic loads.
+MIN_COMPLIANCE_R2 = 0.5
 #: Number of bootstrap replicates over runs.
 N_BOOT = 100
 ROUTES = ("raw", "cross", "cross-gls", "weights", "profile")
@@ -101,6 +118,11 @@ class MovingReference:
     spacing_m : float
         Axle spacing d, m.
     speed_mps : float
+    dq_a, dq_b : ndarray (K,) or None
+        Dynamic load of axle A / B when *that* axle is at ``x``, N (positive down).
+    dq_a_lead, dq_b_trail : ndarray (K,) or None
+        Dynamic load of axle A when B is at ``x`` (A at x + d), and of axle B when A is
+        at ``x`` (B at x − d), N.
     """
 
     file: str
@@ -113,6 +135,14 @@ class MovingReference:
     w_b: float
     spacing_m: float
     speed_mps: float
+    dq_a: np.ndarray | None = None
+    dq_b: np.ndarray | None = None
+    dq_a_lead: np.ndarray | None = None
+    dq_b_trail: np.ndarray | None = None
+
+    @property
+    def has_dynamic_loads(self) -> bool:
+        return self.dq_a is not None
 
     @property
     def x(self) -> np.ndarray:
@@ -180,8 +210,20 @@ def moving_reference(
         ra = np.interp(xs, run.x[a], run.ap_time[a], left=np.nan, right=np.nan)
         rb = np.interp(xs, run.x[b], run.ap_time[b], left=np.nan, right=np.nan)
         w = np.asarray(run.axle_loads_N, dtype=float)
+        dq = {}
+        if run.dyn_load_N is not None:
+
+            def at(axle, pos, run=run):
+                x, q = run.x[axle], run.dyn_load_N[axle]
+                return np.interp(pos, x, q, left=np.nan, right=np.nan)
+
+            dq = dict(
+                dq_a=at(a, xs), dq_b=at(b, xs), dq_a_lead=at(a, xs + d), dq_b_trail=at(b, xs - d)
+            )
         out.append(
-            MovingReference(run.file, k, h, c, ra, rb, float(w[a]), float(w[b]), d, run.speed_mps)
+            MovingReference(
+                run.file, k, h, c, ra, rb, float(w[a]), float(w[b]), d, run.speed_mps, **dq
+            )
         )
     return tuple(out)
 
@@ -676,8 +718,16 @@ def _build_cross(
     margin=CROSS_MARGIN_M,
     degree=NUISANCE_DEGREE,
     spectrum=None,
+    compliance=None,
+    dynamic_j0=False,
 ):
     """Profile-free rows ``r_A(x) − r_B(x)``; θ = g on d − m .. L + m (ends zero).
+
+    With a track ``compliance`` (m/N, :func:`track_compliance`) and references that carry
+    the dynamic loads, the axles' loads are their static loads plus their dynamic parts
+    at each position, and the compliance times the two axles' dynamic-load difference is
+    taken off the rows (module doc, "Dynamic loads"); ``dynamic_j0`` adds the deck's
+    deflection under the two axles' dynamic-load difference.
 
     With ``spectrum`` (from :func:`offbridge_spectrum`) it also returns, per run, the
     eigen-decomposition of the covariance of the off-bridge difference at that run's
@@ -689,19 +739,35 @@ def _build_cross(
     if len(kg) < 5:
         raise InputError("the axle spacing leaves no cross MR-IL on this span")
     p = len(kg)
+    dyn = compliance is not None and all(r.has_dynamic_loads for r in refs)
     zero = np.zeros(p, bool)
     zero[[0, p - 1]] = True
     runs, eig = [], []
     for r in refs:
         y = (r.r_a - r.r_b) / unit
+        if dyn:
+            y = y - compliance * (r.dq_a - r.dq_b) / unit
         if j0_known is not None and r.w_a != r.w_b:
             # (W_A − W_B) J⁰(x): static loads of a bogie's axles are equal for the
             # project's vehicles; otherwise the raw route's J⁰ stands in for it.
             y = y - (r.w_a - r.w_b) * np.interp(r.k * h, kj * h, j0_known, 0, 0) / unit
         m = np.isfinite(y)
+        if dyn:
+            m &= np.isfinite(r.dq_a + r.dq_b + r.dq_a_lead + r.dq_b_trail)
         _rows(m & (r.k * h >= 0) & (r.k * h <= L), r.file, "cross")
         kr = r.k[m]
-        X = (r.w_b / wbar) * _select(kr, kg) - (r.w_a / wbar) * _select(kr + c, kg)
+        s_here, s_ahead = _select(kr, kg), _select(kr + c, kg)
+        if dyn:
+            q_b = sp.diags((r.w_b + r.dq_b_trail[m]) / wbar)
+            q_a = sp.diags((r.w_a + r.dq_a_lead[m]) / wbar)
+            X = q_b @ s_here - q_a @ s_ahead
+            if dynamic_j0:
+                # (ΔQ_A − ΔQ_B)(x) J⁰(x), with J⁰(x) ≈ (g(x) + g(x + d)) / 2 (a beam's
+                # influence line is smooth at the load: ~17 % low at mid-span for d = L/6).
+                diff = (r.dq_a[m] - r.dq_b[m]) / wbar
+                X = X + sp.diags(0.5 * diff) @ (s_here + s_ahead)
+        else:
+            X = (r.w_b / wbar) * s_here - (r.w_a / wbar) * s_ahead
         N = _nuisance(kr * h, L, degree)
         yr = y[m]
         if spectrum is not None:
@@ -714,6 +780,79 @@ def _build_cross(
     D = _second_difference(p)
     prob = _Problem(tuple(runs), (D.T @ D).toarray(), np.zeros((p, p)), zero)
     return (prob, kg, eig) if spectrum is not None else (prob, kg)
+
+
+def offbridge_differences(
+    refs: tuple[MovingReference, ...],
+    bridge_length_m: float,
+    margin_m: float = CROSS_MARGIN_M,
+    degree: int = NUISANCE_DEGREE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The two axles' AP and dynamic-load differences off the bridge, drift removed.
+
+    Rows more than ``margin_m`` beyond either abutment, each reference's polynomial
+    nuisance projected out, stacked over the references.
+
+    Returns
+    -------
+    y : ndarray
+        ``P⊥(r_A − r_B)``, m.
+    q : ndarray
+        ``P⊥(ΔQ_A − ΔQ_B)``, N (empty when a reference carries no dynamic loads).
+    """
+    L = float(bridge_length_m)
+    ys, qs = [], []
+    for r in refs:
+        if not r.has_dynamic_loads:
+            return np.zeros(0), np.zeros(0)
+        x = r.x
+        y, q = r.r_a - r.r_b, r.dq_a - r.dq_b
+        m = np.isfinite(y + q) & ((x < -margin_m) | (x > L + margin_m))
+        if m.sum() <= 3 * (degree + 1):
+            continue
+        Qn, _ = np.linalg.qr(_nuisance(x[m], L, degree))
+        ys.append(y[m] - Qn @ (Qn.T @ y[m]))
+        qs.append(q[m] - Qn @ (Qn.T @ q[m]))
+    if not ys:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(ys), np.concatenate(qs)
+
+
+def compliance_fit(y: np.ndarray, q: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Least-squares ``c`` of ``y ≈ c q``, the share of ``y`` it explains, the residual."""
+    qq, yy = float(q @ q), float(y @ y)
+    if qq <= 0 or yy <= 0:
+        return 0.0, 0.0, y
+    c = float(y @ q) / qq
+    res = y - c * q
+    return c, 1.0 - float(res @ res) / yy, res
+
+
+def track_compliance(
+    refs: tuple[MovingReference, ...],
+    bridge_length_m: float,
+    margin_m: float = CROSS_MARGIN_M,
+    degree: int = NUISANCE_DEGREE,
+) -> tuple[float, float]:
+    """Track compliance seen in the two axles' difference off the bridge, m/N, and R².
+
+    Off the bridge ``r_A(x) − r_B(x) = c (ΔQ_A(x) − ΔQ_B(x))`` plus each run's drift
+    polynomial: the least-squares ``c`` over every run's rows more than ``margin_m``
+    beyond either abutment (:func:`offbridge_differences`). Only the off-bridge rows are
+    used: on the deck the loads' dynamic part is partly the vehicle's answer to the
+    deck's own deflection, so a compliance fitted there would trade with the line.
+
+    Returns
+    -------
+    c : float
+        Compliance, m/N (0 when the references carry no dynamic loads or no off-bridge
+        rows).
+    r2 : float
+        Share of the off-bridge difference (drift removed) that ``c ΔQ`` explains.
+    """
+    y, q = offbridge_differences(refs, bridge_length_m, margin_m, degree)
+    c, r2, _ = compliance_fit(y, q)
+    return c, r2
 
 
 def _other_bogies(profiles, L, bogie, margin_m, which) -> list:
@@ -1321,6 +1460,8 @@ def mr_il(
     smooth_mid: bool = True,
     body_correction: bool | str = False,
     cross_bogies: str = "all",
+    dynamic_loads: bool = True,
+    dynamic_j0: bool = False,
 ) -> InfluenceLine:
     """Moving-reference influence lines of one batch (Section 5), by every route asked.
 
@@ -1375,6 +1516,16 @@ def mr_il(
         ``"all"``: the cross MR-IL is fitted jointly to the passages of every bogie of
         the analysis model whose records cover the bridge (a carriage: both), one shared
         g (the bridge's, whichever bogie loads it); ``"one"``: only ``bogie``'s.
+    dynamic_loads : bool
+        Cross routes: the axles' loads include their dynamic parts (``dyn_load_N`` of the
+        profiles) and the track compliance is fitted (module doc, "Dynamic loads");
+        False: static loads only.
+    dynamic_j0 : bool
+        With the dynamic loads, also model the deck's deflection under the two axles'
+        dynamic-load difference at x, ``(ΔQ_A − ΔQ_B) J⁰(x)``. Off by default: where the
+        axles' loads are independent (the synthetic test) it removes a ~1 point error;
+        on both simulators we have, whose bogies couple their axles' loads, it moved D by
+        +0.1 to +0.2 points, away from the truth.
 
     Returns
     -------
@@ -1471,6 +1622,16 @@ def mr_il(
 
     cross_x = cross_v = None
     groups = [(bogie, refs)] + _other_bogies(profiles, L, bogie, margin_m, cross_bogies)
+    # One track compliance for the batch (from every bogie's off-bridge rows), m/N; the
+    # loads' dynamic parts are used only where it is physical and explains the axles'
+    # difference off the bridge (an analysis model without the carriage body does not:
+    # its difference is mostly its own error, R² < 0.3 on the blind test, against
+    # 0.7-0.9 for the carriage).
+    c_track, r2_track = track_compliance(tuple(r for _, g in groups for r in g), L)
+    use_dyn = dynamic_loads and c_track > 0 and r2_track >= MIN_COMPLIANCE_R2
+    lams["track_compliance"], lams["track_compliance_r2"] = c_track, r2_track
+    lams["dynamic_loads"] = float(use_dyn)
+    cross_c = {bg: c_track if use_dyn else None for bg, _ in groups}
     for route in ("cross", "cross-gls"):
         if route not in routes:
             continue
@@ -1482,7 +1643,17 @@ def mr_il(
             try:
                 for bg, group in groups:
                     spec = offbridge_spectrum(profiles, bg, h)
-                    pg, kg, eg = _build_cross(group, L, wbar, unit, j0, kj, spectrum=spec)
+                    pg, kg, eg = _build_cross(
+                        group,
+                        L,
+                        wbar,
+                        unit,
+                        j0,
+                        kj,
+                        spectrum=spec,
+                        compliance=cross_c[bg],
+                        dynamic_j0=dynamic_j0,
+                    )
                     runs_c += list(pg.runs)
                     eig += eg
             except InputError:
@@ -1493,7 +1664,9 @@ def mr_il(
             lams["cross_sigma2"] = sigma2 * unit**2
         else:
             refs_c = tuple(r for _, group in groups for r in group)
-            probc, kg = _build_cross(refs_c, L, wbar, unit, j0, kj)
+            probc, kg = _build_cross(
+                refs_c, L, wbar, unit, j0, kj, compliance=cross_c[bogie], dynamic_j0=dynamic_j0
+            )
         xg = kg * h
         x_mid = 0.5 * (L + d)
 

@@ -11,6 +11,7 @@ import numpy as np
 from .apparent_profile import (
     apparent_profile,
     axle_positions,
+    dynamic_wheel_loads,
     off_bridge_detrend,
     position_grid,
     to_grid,
@@ -36,6 +37,8 @@ class RunProfile:
     ap : ndarray (n_axles, K)  AP on the grid, NaN where the axle has no data, m
     speed_mps : float
     axle_loads_N : ndarray (n_axles,)  static axle loads used for the influence line
+    dyn_load_N : ndarray (n_axles, N)  dynamic part of each axle's load on the rail, N,
+        positive down (:func:`railopt.newmark.dynamic_wheel_loads`); None if not computed
     """
 
     file: str
@@ -46,6 +49,7 @@ class RunProfile:
     ap: np.ndarray
     speed_mps: float
     axle_loads_N: np.ndarray
+    dyn_load_N: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,16 +121,27 @@ def run_profile(
     if _delayed_body(batch, analysis, halfcar_body):
         car = props.vehicle(i, "carriage").system()
         delay = (car.axle_offsets_m[2] - car.axle_offsets_m[0]) / speed
-        ap = apparent_profile(car, trailing_from_leading(signals, run.time_s, delay), batch.dt)
+        delayed = trailing_from_leading(signals, run.time_s, delay)
+        ap = apparent_profile(car, delayed, batch.dt)
+        dq = dynamic_wheel_loads(car, delayed, batch.dt, ap)[: len(sysm.axle_offsets_m)]
         ap = ap[: len(sysm.axle_offsets_m)]
     else:
         ap = apparent_profile(sysm, signals, batch.dt)
+        dq = dynamic_wheel_loads(sysm, signals, batch.dt, ap)
     x = axle_positions(run.time_s, speed, run.bridge_entry_time_s, sysm.axle_offsets_m)
     ap_d, drift = off_bridge_detrend(ap, run.time_s, x)
     if grid is None:
         grid = position_grid(x.min(), x.max(), DX_M)
     return RunProfile(
-        run.file, run.time_s, x, ap_d, drift, to_grid(ap_d, x, grid), speed, sysm.axle_loads()
+        run.file,
+        run.time_s,
+        x,
+        ap_d,
+        drift,
+        to_grid(ap_d, x, grid),
+        speed,
+        sysm.axle_loads(),
+        dq,
     )
 
 

@@ -5,8 +5,9 @@
                                    [--cache FILE]
 
 Starts from the properties ``railopt assess`` uses (vehicle globals calibrated once on
-four batches, every batch's runs calibrated by IPOPT; the half-car keeps the site-mean
-masses, Section 6.2), then swaps parts of them for the truth of ``truth.json``, one case
+four batches, every batch's runs calibrated by IPOPT, then refined on the within-bogie
+agreement, :mod:`railopt.refine`; the half-car keeps the site-mean masses, Section 6.2),
+then swaps parts of them for the truth of ``truth.json``, one case
 per comma-separated entry, ``+`` joining swaps:
 
 * ``pipeline``: nothing swapped (the numbers of ``make run``);
@@ -42,14 +43,16 @@ from railopt.damage import damage  # noqa: E402
 from railopt.influence import mr_il  # noqa: E402
 from railopt.profiles import profile_batch  # noqa: E402
 from railopt.properties import Properties, RunProperties  # noqa: E402
+from railopt.refine import refine_bogie  # noqa: E402
 
 GROUPS = {"locals": ("masses", "speeds")}
 
 
 def pipeline_properties(batches) -> dict:
-    """Per batch name: the carriage calibration's Properties (fleet globals), as assess."""
+    """Per batch name: the carriage calibration's Properties (fleet globals), refined on
+    the within-bogie agreement, as assess."""
     return {
-        Path(path).name: calibrate(b).properties
+        Path(path).name: refine_bogie(b, calibrate(b).properties).properties
         for path, b in with_fleet_globals(batches, fleet_globals(batches))
     }
 

@@ -116,10 +116,13 @@ def test_assess_bad_input_one_line_exit_2(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_assess_samples_within_three_points(sample_assessment):
+def test_assess_samples_within_one_point(sample_assessment):
     """The damaged independent sample batch, calibrated (globals once on the healthy batch,
-    then locals per batch) and assessed: D1, D2 within 3 points of the truth (6 runs;
-    measured 7.75 / 7.73 against 9.27 / 9.05)."""
+    then locals per batch), refined on the within-bogie agreement and assessed with the
+    dynamic loads: D1, D2 within 1 point of the truth (6 runs; ``railopt assess`` with
+    IPOPT measured 9.20 / 9.28 against 9.27 / 9.05; 8.57 / 8.53 without the refinement
+    and the dynamic loads). The refinement must have raised the share of the off-bridge
+    axle difference that the track compliance explains."""
     status, out = sample_assessment
     assert status == 0
     rows = {
@@ -127,8 +130,13 @@ def test_assess_samples_within_three_points(sample_assessment):
         for r in json.loads((out / "assessment.json").read_text())["batches"]
     }
     truth = json.loads((SAMPLES / "later" / "truth.json").read_text())
-    assert abs(rows["later"]["D1_percent"] - truth["d1_true"]) < 3.0
-    assert abs(rows["later"]["D2_percent"] - truth["d2_true"]) < 3.0
+    assert abs(rows["later"]["D1_percent"] - truth["d1_true"]) < 1.0
+    assert abs(rows["later"]["D2_percent"] - truth["d2_true"]) < 1.0
+    for r in rows.values():
+        ref = r["refinement"]
+        assert ref["applied"] and ref["r2_after"] > max(ref["r2_before"], 0.5)
+        assert all(abs(np.log(f)) <= 0.25 + 1e-9 for f in ref["scales"].values())
+        assert r["dynamic_loads"] and 1e-10 < r["track_compliance_m_per_N"] < 1e-7
 
 
 @pytest.mark.slow
@@ -188,16 +196,19 @@ def _without_seconds(result):
     return rows
 
 
-def _close(a, b, rel=1e-9, atol=0.0):
+def _close(a, b, rel=1e-9, atol=0.0, pct_atol=1e-12):
     """Equal structures, floats to ``rel`` (the workers use one BLAS thread; this process
     may use several, whose sums round differently); damage indicators (percent) also to
-    1e-12 points (a healthy baseline's own D: 0 or 2e-14)."""
+    ``pct_atol`` points (a healthy baseline's own D: 0 or 2e-14)."""
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(
-            _close(a[k], b[k], rel, 1e-12 if ("percent" in k or "ci95" in k) else atol) for k in a
+            _close(a[k], b[k], rel, pct_atol if ("percent" in k or "ci95" in k) else atol, pct_atol)
+            for k in a
         )
     if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(_close(x, y, rel, atol) for x, y in zip(a, b, strict=True))
+        return len(a) == len(b) and all(
+            _close(x, y, rel, atol, pct_atol) for x, y in zip(a, b, strict=True)
+        )
     if isinstance(a, float) and isinstance(b, float):
         return a == b or abs(a - b) <= rel * max(abs(a), abs(b)) + atol
     return a == b
@@ -223,7 +234,9 @@ def test_assess_in_worker_processes_equals_sequential():
     par = assess(batches, method="lsq", fleet=fleet, workers=2, progress=bar)
     assert seen == [2, 2]
     assert [b.path for b in par.batches] == [p for p, _ in batches]
-    assert _close(_without_seconds(par), _without_seconds(seq))
+    # The within-bogie refinement's finite-difference Jacobian turns that round-off into
+    # differences of ~1e-6 relative (1e-5 points of D).
+    assert _close(_without_seconds(par), _without_seconds(seq), rel=1e-5, pct_atol=1e-4)
 
 
 def test_assess_error_in_one_batch_marks_that_batch(monkeypatch):

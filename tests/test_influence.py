@@ -23,6 +23,7 @@ from railopt.influence import (
     mr_il,
     offbridge_spectrum,
     scan_grid,
+    track_compliance,
 )
 from railopt.profiles import BatchProfiles, RunProfile
 
@@ -55,6 +56,8 @@ def synthetic_batch(
     fs=500.0,
     profile_seed=7,
     common_mode=0.0,
+    dyn_rms=0.0,
+    track_compliance=0.0,
 ):
     """Quasi-static APs of a 2-axle bogie over a simply supported beam.
 
@@ -62,7 +65,9 @@ def synthetic_batch(
     profile (same for every run) + the beam's deflection under both axles + the track
     compliance ``compliance`` (m/N) under the wheel while it is on the bridge + an
     optional quadratic drift and white noise; the drift is then removed as
-    :func:`railopt.profiles.run_profile` does.
+    :func:`railopt.profiles.run_profile` does. With ``dyn_rms`` (N) each axle's load has
+    a dynamic part of its own (random sines of 1-6 Hz), which loads the beam and, through
+    ``track_compliance`` (m/N, on and off the bridge), the track under that wheel.
     """
     rng = np.random.default_rng(seed)
 
@@ -83,8 +88,14 @@ def synthetic_batch(
         xb = xa - d
         on_a = ((xa >= 0) & (xa <= L)).astype(float)
         on_b = ((xb >= 0) & (xb <= L)).astype(float)
-        ra = prof(xa) + W * (beam_j0(xa, L, EI) + beam_G(xa, xb, L, EI) + compliance * on_a)
-        rb = prof(xb) + W * (beam_j0(xb, L, EI) + beam_G(xb, xa, L, EI) + compliance * on_b)
+        rng_q = np.random.default_rng([seed, i])  # apart: the other draws stay as they were
+        f = rng_q.uniform(1.0, 6.0, (2, 6))
+        ph = rng_q.uniform(0, 2 * np.pi, (2, 6))
+        dq = dyn_rms / np.sqrt(3) * np.sin(2 * np.pi * f[..., None] * t + ph[..., None]).sum(1)
+        qa, qb = W + dq[0], W + dq[1]
+        ra = prof(xa) + qa * (beam_j0(xa, L, EI) + compliance * on_a) + qb * beam_G(xa, xb, L, EI)
+        rb = prof(xb) + qb * (beam_j0(xb, L, EI) + compliance * on_b) + qa * beam_G(xb, xa, L, EI)
+        ra, rb = ra + track_compliance * dq[0], rb + track_compliance * dq[1]
         ap = np.array([ra, rb])
         ts = t / t[-1]
         ap = ap + drift * rng.standard_normal((2, 3)) @ np.array([np.ones_like(ts), ts, ts**2])
@@ -94,7 +105,15 @@ def synthetic_batch(
         ap_d, dr = off_bridge_detrend(ap, t, x)
         runs.append(
             RunProfile(
-                f"run_{i:03d}.csv", t, x, ap_d, dr, to_grid(ap_d, x, grid), v, np.array([W, W])
+                f"run_{i:03d}.csv",
+                t,
+                x,
+                ap_d,
+                dr,
+                to_grid(ap_d, x, grid),
+                v,
+                np.array([W, W]),
+                dq if dyn_rms else None,
             )
         )
     return BatchProfiles(grid, tuple(runs), "halfcar")
@@ -289,3 +308,43 @@ def test_short_approach_leaves_out_the_gls_line():
     assert "cross-gls" not in il.lines and "cross" in il.lines and "paper" in il.lines
     with pytest.raises(InputError, match="too little off-bridge track"):
         offbridge_spectrum(P)
+
+
+def test_track_compliance_recovered_off_the_bridge():
+    """Off the bridge the axles' difference is the compliance times their dynamic loads:
+    :func:`track_compliance` finds it (drift and all) and explains all of it."""
+    c_t = 6e-9
+    P = synthetic_batch(n_runs=4, dyn_rms=2e3, track_compliance=c_t, drift=1e-4, seed=5)
+    c, r2 = track_compliance(moving_reference(P, 15.0), 15.0)
+    assert c == pytest.approx(c_t, rel=0.01)
+    assert r2 > 0.99
+    # Without dynamic loads there is nothing to fit.
+    assert track_compliance(moving_reference(synthetic_batch(n_runs=2), 15.0), 15.0) == (0, 0)
+
+
+@pytest.mark.parametrize("seeds", [(11, 12), (31, 32)])
+def test_cross_route_with_dynamic_loads(seeds):
+    """Each axle's own dynamic load on a compliant track biases the static-load cross
+    MR-IL; with the loads, the compliance fitted off the bridge and the deck's deflection
+    under the loads' difference (``dynamic_j0``) the loss of EI is read within 0.3
+    points; the default (without that last term) halves the static route's error."""
+    L, d, EI = 15.0, 2.56, 1.6e10
+    kw = dict(n_runs=8, L=L, d=d, dyn_rms=3e3, track_compliance=7e-9, profile_rms=1e-3)
+    healthy = synthetic_batch(EI=EI, seed=seeds[0], **kw)
+    damaged = synthetic_batch(EI=EI * 0.9, seed=seeds[1], **kw)
+    err = {}
+    for name, opts in {
+        "static": dict(dynamic_loads=False),
+        "default": {},
+        "j0": dict(dynamic_j0=True),
+    }.items():
+        h, g = (mr_il(p, L, n_boot=0, routes=("raw", "cross"), **opts) for p in (healthy, damaged))
+        D = [
+            100 * (1 - getattr(h.lines["cross"], s) / getattr(g.lines["cross"], s))
+            for s in ("mid", "area")
+        ]
+        err[name] = np.max(np.abs(np.array(D) - 10.0))
+        assert g.lam["dynamic_loads"] == float(name != "static")
+        assert g.lam["track_compliance"] == pytest.approx(7e-9, rel=0.02)
+    assert err["j0"] < 0.3
+    assert err["default"] < 0.6 * err["static"]

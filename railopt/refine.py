@@ -1,0 +1,178 @@
+"""Within-bogie refinement: the two axles of a bogie must see the same rail off the bridge.
+
+The fleet self-calibration (:mod:`railopt.calibration.problem`) makes the runs of a
+batch agree with each other, axle by axle. It cannot see what every run gets wrong
+alike, and the cross MR-IL (:mod:`railopt.influence`) is sensitive to exactly that: an
+error of the vehicle model (the body's force on the bogie, the suspensions) reaches the
+two axles of a bogie at different times when they pass one position, so it does not
+cancel in their difference. On a second configuration of the blind test (15 m span,
+rough track) a 0.34 % error of the batch's body-mass level moved D by up to 1.8 points.
+
+The check used here is exact physics: off the bridge, axle A at x and axle B at x (a
+time d/v later) roll over the same rail, so their APs differ only by the track's
+compliance times the difference of their dynamic loads (:func:`~railopt.apparent_profile.
+dynamic_wheel_loads`), plus each run's drift polynomial. The refinement minimises the
+rest, over every run and bogie of the batch::
+
+    min over z   Σ_runs Σ_bogies ‖P⊥ (r_A − r_B − c (ΔQ_A − ΔQ_B))‖²   (c by least squares)
+
+with z the log-scales of the global properties :data:`REFINE_GLOBALS` and one level
+factor per body property (``m_v``, ``I_v``: the ratios between runs stay the
+calibration's). Held: ``m_b`` (scaling every mass, stiffness and damping alike leaves the
+APs unchanged, so one of them must be; the bogie mass is the best known), ``m_w`` (it
+only enters the loads) and the geometry. Solved by ``scipy.optimize.least_squares``
+(trust-region reflective, finite-difference Jacobian, bounded to ±:data:`MAX_LOG_SCALE`);
+kept only where it lowers the residual.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .batch import Batch
+from .influence import compliance_fit, moving_reference, offbridge_differences
+from .profiles import profile_batch
+from .properties import Properties, RunProperties
+
+#: Global properties the refinement rescales (see module doc for those it holds).
+REFINE_GLOBALS = ("k_p", "c_p", "k_s", "c_s", "I_b")
+#: Bound on every log-scale: the refinement corrects a calibration, it does not replace it.
+MAX_LOG_SCALE = 0.25
+#: Least off-bridge track (m, per run and bogie, on average) for the refinement to run.
+MIN_OFFBRIDGE_M = 20.0
+#: Rows this close to an abutment are left out (rail continuity; as the cross route).
+ABUTMENT_MARGIN_M = 1.0
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """Outcome of :func:`refine_bogie`.
+
+    Attributes
+    ----------
+    properties : Properties
+        The refined properties (the input ones when ``applied`` is False).
+    applied : bool
+    r2_before, r2_after : float
+        Share of the off-bridge within-bogie difference explained by the track
+        compliance times the dynamic loads, before and after.
+    scales : dict
+        Factor applied to each refined property (1 for none).
+    nfev : int
+        Residual evaluations.
+    message : str
+    """
+
+    properties: Properties
+    applied: bool
+    r2_before: float
+    r2_after: float
+    scales: dict
+    nfev: int
+    message: str
+
+    def to_json(self) -> dict:
+        return {
+            "applied": self.applied,
+            "r2_before": self.r2_before,
+            "r2_after": self.r2_after,
+            "scales": self.scales,
+            "nfev": self.nfev,
+            "message": self.message,
+        }
+
+
+def _scaled(props: Properties, z: np.ndarray, keys: tuple[str, ...], local_keys) -> Properties:
+    glob = dict(props.global_)
+    for k, zk in zip(keys, z, strict=False):
+        glob[k] = glob[k] * float(np.exp(zk))
+    f = dict(zip(local_keys, np.exp(z[len(keys) :]), strict=True))
+    runs = tuple(
+        RunProperties(
+            r.file, {k: v * float(f.get(k, 1.0)) for k, v in r.local.items()}, r.speed_mps
+        )
+        for r in props.runs
+    )
+    return replace(props, global_=glob, runs=runs)
+
+
+def _differences(batch: Batch, props: Properties, analysis: str):
+    """Off-bridge within-bogie differences over every run and bogie, and the off-bridge
+    track per run and bogie (m)."""
+    L = float(batch.site.bridge_length_m)
+    prof = profile_batch(batch, props, analysis)
+    # All the off-bridge record, not only the span's length beside the bridge.
+    margin = max(float(-prof.grid[0]), float(prof.grid[-1] - L), L)
+    refs = tuple(
+        r
+        for bogie in range(1, prof.runs[0].x.shape[0] // 2 + 1)
+        for r in moving_reference(prof, L, bogie, margin_m=margin)
+    )
+    y, q = offbridge_differences(refs, L, ABUTMENT_MARGIN_M)
+    return y, q, len(y) * refs[0].h / max(len(refs), 1)
+
+
+def refine_bogie(
+    batch: Batch,
+    props: Properties,
+    analysis: str = "carriage",
+    keys: tuple[str, ...] = REFINE_GLOBALS,
+    max_nfev: int = 60,
+) -> RefineResult:
+    """Refine a batch's calibrated properties on the within-bogie agreement (module doc).
+
+    Parameters
+    ----------
+    batch : Batch
+    props : Properties
+        The calibrated properties (globals and per-run masses and speeds).
+    analysis : str
+        Analysis model whose APs are compared (the refinement needs two axles per bogie).
+    keys : tuple of str
+        Global properties to rescale.
+    max_nfev : int
+        Budget of residual evaluations of the least-squares solver.
+
+    Returns
+    -------
+    RefineResult
+    """
+    local_keys = tuple(props.runs[0].local) if props.runs else ()
+    nz = len(keys) + len(local_keys)
+    ones = {k: 1.0 for k in (*keys, *local_keys)}
+    y, q, metres = _differences(batch, props, analysis)
+    if metres < MIN_OFFBRIDGE_M:
+        return RefineResult(
+            props,
+            False,
+            float("nan"),
+            float("nan"),
+            ones,
+            0,
+            f"{metres:.0f} m of off-bridge track per bogie (at least {MIN_OFFBRIDGE_M:.0f})",
+        )
+    r2_0 = compliance_fit(y, q)[1]
+
+    def residual(z):
+        yz, qz, _ = _differences(batch, _scaled(props, z, keys, local_keys), analysis)
+        if len(yz) != len(y):  # the rows must not change with the properties
+            return np.full(len(y), 1e3)
+        return compliance_fit(yz, qz)[2] * 1e6  # µm
+
+    sol = least_squares(
+        residual,
+        np.zeros(nz),
+        bounds=(-MAX_LOG_SCALE, MAX_LOG_SCALE),
+        diff_step=1e-3,
+        x_scale=0.05,
+        max_nfev=max_nfev,
+    )
+    refined = _scaled(props, sol.x, keys, local_keys)
+    r2_1 = compliance_fit(*_differences(batch, refined, analysis)[:2])[1]
+    scales = dict(zip((*keys, *local_keys), map(float, np.exp(sol.x)), strict=True))
+    if not r2_1 > r2_0:
+        return RefineResult(props, False, r2_0, r2_0, ones, sol.nfev, "no improvement: kept")
+    return RefineResult(refined, True, r2_0, r2_1, scales, sol.nfev, sol.message)

@@ -1,0 +1,85 @@
+"""Dynamic wheel loads from the bogie signals, and the within-bogie refinement.
+
+The loads are checked against the forward model (the vehicle driven over a known profile,
+its contact forces from its own states) and against the balance of vertical momentum of
+the whole vehicle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from conftest import SAMPLES, random_profile, wheel_inputs
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from railopt import refine as refine_mod
+from railopt.apparent_profile import dynamic_wheel_loads
+from railopt.batch import read_batch
+from railopt.newmark import forward_signals
+from railopt.properties import default_properties
+from railopt.refine import refine_bogie
+from railopt.vehicles import halfcar_for_bogie, parameter_sets
+
+
+def _forward(system, speed, seed, fs=1000.0, seconds=6.0):
+    t = np.arange(int(seconds * fs)) / fs
+    r, rd = wheel_inputs(system, lambda x: random_profile(x, rms=2e-3, seed=seed), t, speed, 0.0)
+    sig = forward_signals(system, r, rd, 1 / fs)
+    u, v, a = sig["states"]
+    rdd = np.gradient(rd, 1 / fs, axis=0)
+    spring = system.k_p * (r - u @ system.S) + system.c_p * (rd - v @ system.S)
+    true_dq = (-spring - system.m_w * rdd).T
+    return t, r.T, sig, a, true_dq
+
+
+@settings(max_examples=4, deadline=None)
+@given(st.sampled_from(["carriage", "halfcar"]), st.floats(10.0, 40.0), st.integers(0, 99))
+def test_loads_match_the_forward_model(model, speed, seed):
+    """The inverse's loads equal those of the forward model's own states (1 % RMS)."""
+    car = parameter_sets()["table4"]
+    system = (car if model == "carriage" else halfcar_for_bogie(car)).system()
+    t, r, sig, _, true_dq = _forward(system, speed, seed)
+    dq = dynamic_wheel_loads(system, sig, t[1] - t[0], r)
+    inner = slice(100, -100)  # the ends of the numerical derivatives
+    err = dq[:, inner] - true_dq[:, inner]
+    assert np.sqrt(np.mean(err**2)) < 0.01 * np.sqrt(np.mean(true_dq[:, inner] ** 2))
+
+
+def test_loads_balance_the_vehicles_momentum():
+    """Σ ΔQ = −(m_v ü_v + m_b (ü_b1 + ü_b2) + m_w Σ r̈): the suspensions' forces are
+    internal to the vehicle."""
+    car = parameter_sets()["table4"]
+    system = car.system()
+    t, r, sig, a, _ = _forward(system, 25.0, 3)
+    dt = t[1] - t[0]
+    dq = dynamic_wheel_loads(system, sig, dt, r)
+    rdd = np.gradient(np.gradient(r, dt, axis=1), dt, axis=1)
+    momentum = car.m_v * a[:, 0] + car.m_b * (a[:, 1] + a[:, 2]) + car.m_w * rdd.sum(0)
+    inner = slice(100, -100)
+    assert np.max(abs(dq.sum(0) + momentum)[inner]) < 0.01 * np.max(abs(momentum[inner]))
+
+
+def test_no_profile_no_load():
+    system = parameter_sets()["table4"].system()
+    n = 500
+    sig = {c: np.zeros(n) for c in system.channels}
+    assert np.all(dynamic_wheel_loads(system, sig, 1e-3, np.zeros((4, n))) == 0)
+
+
+def test_refinement_raises_the_within_bogie_agreement():
+    """On the independent sample (reference globals 5 % off, site-mean masses) the
+    refinement makes the track compliance explain more of the off-bridge difference of
+    each bogie's two axles, within its bounds."""
+    batch = read_batch(SAMPLES / "healthy")
+    res = refine_bogie(batch, default_properties(batch))
+    assert res.applied and res.r2_after > res.r2_before + 0.2
+    assert all(abs(np.log(f)) <= refine_mod.MAX_LOG_SCALE + 1e-9 for f in res.scales.values())
+    assert res.properties.global_["m_b"] == batch.vehicle.global_["m_b"]  # the gauge
+
+
+def test_refinement_needs_off_bridge_track(monkeypatch):
+    batch = read_batch(SAMPLES / "healthy")
+    monkeypatch.setattr(refine_mod, "MIN_OFFBRIDGE_M", 1e6)
+    res = refine_bogie(batch, default_properties(batch))
+    assert not res.applied and "off-bridge" in res.message
+    assert res.properties == default_properties(batch)
