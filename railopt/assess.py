@@ -101,9 +101,8 @@ def analyse_batch(
         Half-car of a carriage batch: the runs' body masses (see
         :func:`railopt.calibration.calibrate`).
     refine : bool
-        Carriage batches, carriage model or half-car with the calibrated masses: refine
-        the calibrated properties on the within-bogie agreement off the bridge
-        (:func:`railopt.refine.refine_bogie`).
+        Carriage model of a carriage batch: refine the calibrated properties on the
+        within-bogie agreement off the bridge (:func:`railopt.refine.refine_bogie`).
     """
     from .calibration import calibrate
     from .calibration import globals as _globals
@@ -125,14 +124,14 @@ def analyse_batch(
     if calibrate_globals and model == "carriage":  # opt-in: batch-level k_p, k_s, ... fit
         props = _globals.calibrate_globals(batch, props)[0]
     refined = None
-    # The half-car with the carriage's masses is refined with them, on the carriage's
-    # two bogies; the site-mean half-car is left as Section 6.2 has it.
-    if refine and (model == "carriage" or halfcar_masses == "calibrated"):
+    # Carriage model only: refined on the carriage's two bogies, the half-car with the
+    # carriage's masses came out worse on the blind test (largest error 1.20 against 0.93
+    # points); the site-mean half-car is left as Section 6.2 has it.
+    if refine and model == "carriage" and batch.vehicle.model == CARRIAGE:
         from .refine import refine_bogie
 
-        if batch.vehicle.model == CARRIAGE:
-            refined = refine_bogie(batch, props, "carriage")
-            props = refined.properties
+        refined = refine_bogie(batch, props, "carriage")
+        props = refined.properties
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     tc = track_condition(profiles)

@@ -75,10 +75,13 @@ class RefineResult:
     message: str
 
     def to_json(self) -> dict:
+        def num(v):
+            return None if not np.isfinite(v) else float(v)
+
         return {
             "applied": self.applied,
-            "r2_before": self.r2_before,
-            "r2_after": self.r2_after,
+            "r2_before": num(self.r2_before),
+            "r2_after": num(self.r2_after),
             "scales": self.scales,
             "nfev": self.nfev,
             "message": self.message,

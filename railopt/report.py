@@ -145,6 +145,28 @@ def fig_convergence(histories: dict, path: Path, title="Solver convergence") -> 
     return path
 
 
+def fig_refinement(entries: Sequence[tuple], path: Path) -> Path:
+    """Within-bogie agreement off the bridge per batch, before and after the refinement.
+
+    ``entries``: (label, R² before, R² after) per batch (the share of the two axles'
+    off-bridge AP difference that the track compliance times their dynamic loads explains).
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(5, 0.6 * len(entries) + 2), 3.5))
+    i = np.arange(len(entries))
+    ax.bar(i - 0.2, [e[1] for e in entries], 0.4, label="calibrated")
+    ax.bar(i + 0.2, [e[2] for e in entries], 0.4, label="refined")
+    ax.set_xticks(i, [e[0] for e in entries], rotation=60, fontsize=7, ha="right")
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("R² of c·ΔQ off the bridge")
+    ax.set_title("Within-bogie agreement (railopt.refine)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
     """A Markdown table; floats with 2 decimals, None as '–'."""
 
@@ -324,6 +346,54 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
         markdown_table(header, rows),
         "",
     ]
+    ref_rows = [
+        [
+            r["path"],
+            r["refinement"]["r2_before"],
+            r["refinement"]["r2_after"],
+            r["refinement"]["applied"],
+            *(r["refinement"]["scales"].get(k) for k in ("k_p", "k_s", "m_v", "I_v")),
+            r.get("track_compliance_m_per_N", float("nan")) * 1e9,
+            r.get("dynamic_loads"),
+        ]
+        for r in data["batches"]
+        if r.get("refinement")
+    ]
+    if ref_rows:
+        md += [
+            "## Within-bogie refinement and track compliance",
+            "",
+            "R²: share of the two axles' off-bridge AP difference that the track compliance "
+            "times their dynamic loads explains, with the calibrated and the refined "
+            "properties (`railopt.refine`); factors applied; the compliance fitted off the "
+            "bridge and whether the cross MR-IL used the dynamic loads.",
+            "",
+            markdown_table(
+                [
+                    "batch",
+                    "R² calibrated",
+                    "R² refined",
+                    "applied",
+                    "k_p ×",
+                    "k_s ×",
+                    "m_v ×",
+                    "I_v ×",
+                    "compliance (mm/MN)",
+                    "dynamic loads",
+                ],
+                ref_rows,
+            ),
+            "",
+        ]
+        figs.append(
+            (
+                "Within-bogie agreement before and after the refinement",
+                fig_refinement(
+                    [(_slug(r[0]), r[1] or np.nan, r[2] or np.nan) for r in ref_rows],
+                    fig_dir / "refinement.png",
+                ),
+            )
+        )
     for caption, path in figs:
         md += [f"## {caption}", "", f"![{caption}](figures/{Path(path).name})", ""]
     (out / "report.md").write_text("\n".join(md), encoding="utf-8")

@@ -145,7 +145,7 @@ def _stage(name: str) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="bench/results.json")
-    p.add_argument("--stages", default="inverse,simulate,calibration,influence")
+    p.add_argument("--stages", default="inverse,simulate,calibration,influence,refine")
     args = p.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
