@@ -83,8 +83,12 @@ TRACK_SIGNATURE_M = 60.0
 #: Least relative spread (SD) of the runs' axle loads for the weights route.
 MIN_LOAD_SPREAD = 0.01
 #: Least share of the axles' off-bridge difference that the track compliance times their
-#: dynamic loads must explain for the cross routes to use the dynamic loads.
-MIN_COMPLIANCE_R2 = 0.5
+#: dynamic loads must explain for the cross routes to use the dynamic loads (and for the
+#: within-bogie refinement to be kept). Measured: 0.81-0.99 on clean data of three
+#: configurations and the independent samples (refined properties); 0.52-0.58 on the
+#: noisy blind test, where the fit is the sensor noise that the AP and the wheelset's
+#: inertia term share (c 10 times too small), and below 0.3 for a half-car.
+MIN_COMPLIANCE_R2 = 0.7
 #: Number of bootstrap replicates over runs.
 N_BOOT = 100
 ROUTES = ("raw", "cross", "cross-gls", "weights", "profile")
@@ -122,7 +126,7 @@ class MovingReference:
         Dynamic load of axle A / B when *that* axle is at ``x``, N (positive down).
     dq_a_lead, dq_b_trail : ndarray (K,) or None
         Dynamic load of axle A when B is at ``x`` (A at x + d), and of axle B when A is
-        at ``x`` (B at x − d), N.
+        at ``x`` (B at x − d), low-passed at the wavelength d, N.
     """
 
     file: str
@@ -220,6 +224,13 @@ def moving_reference(
             dq = dict(
                 dq_a=at(a, xs), dq_b=at(b, xs), dq_a_lead=at(a, xs + d), dq_b_trail=at(b, xs - d)
             )
+            # The loads that weight g: what varies within one axle spacing averages out
+            # against the smooth line, and there the AP's sensor noise, made a second
+            # derivative by the wheelset's inertia, is all there is (on the noisy blind
+            # test, unfiltered weights put D off by tens of points).
+            for key in ("dq_a_lead", "dq_b_trail"):
+                ok = np.isfinite(dq[key])
+                dq[key][ok] = lowpass(dq[key][ok], h, d)
         out.append(
             MovingReference(
                 run.file, k, h, c, ra, rb, float(w[a]), float(w[b]), d, run.speed_mps, **dq
@@ -826,6 +837,22 @@ def compliance_fit(y: np.ndarray, q: np.ndarray) -> tuple[float, float, np.ndarr
     c = float(y @ q) / qq
     res = y - c * q
     return c, 1.0 - float(res @ res) / yy, res
+
+
+def offbridge_references(
+    profiles: BatchProfiles, bridge_length_m: float
+) -> tuple[MovingReference, ...]:
+    """Moving references of every bogie of the analysis model over the whole record (all
+    its off-bridge track, not only a span's length beside the bridge), for the fits that
+    use the off-bridge rows (:func:`track_compliance`, :mod:`railopt.refine`)."""
+    L = float(bridge_length_m)
+    margin = max(float(-profiles.grid[0]), float(profiles.grid[-1] - L), L)
+    n_bogies = profiles.runs[0].x.shape[0] // 2
+    return tuple(
+        r
+        for bogie in range(1, n_bogies + 1)
+        for r in moving_reference(profiles, L, bogie, margin_m=margin)
+    )
 
 
 def track_compliance(
@@ -1622,12 +1649,11 @@ def mr_il(
 
     cross_x = cross_v = None
     groups = [(bogie, refs)] + _other_bogies(profiles, L, bogie, margin_m, cross_bogies)
-    # One track compliance for the batch (from every bogie's off-bridge rows), m/N; the
+    # One track compliance for the batch (every bogie's off-bridge rows), m/N; the
     # loads' dynamic parts are used only where it is physical and explains the axles'
-    # difference off the bridge (an analysis model without the carriage body does not:
-    # its difference is mostly its own error, R² < 0.3 on the blind test, against
-    # 0.7-0.9 for the carriage).
-    c_track, r2_track = track_compliance(tuple(r for _, g in groups for r in g), L)
+    # difference off the bridge (MIN_COMPLIANCE_R2: an analysis model without the carriage
+    # body does not, nor does sensor noise that swamps the difference).
+    c_track, r2_track = track_compliance(offbridge_references(profiles, L), L)
     use_dyn = dynamic_loads and c_track > 0 and r2_track >= MIN_COMPLIANCE_R2
     lams["track_compliance"], lams["track_compliance_r2"] = c_track, r2_track
     lams["dynamic_loads"] = float(use_dyn)

@@ -22,7 +22,8 @@ calibration's). Held: ``m_b`` (scaling every mass, stiffness and damping alike l
 APs unchanged, so one of them must be; the bogie mass is the best known), ``m_w`` (it
 only enters the loads) and the geometry. Solved by ``scipy.optimize.least_squares``
 (trust-region reflective, finite-difference Jacobian, bounded to ±:data:`MAX_LOG_SCALE`);
-kept only where it lowers the residual.
+kept only where it lowers the residual and the refined properties let the compliance
+explain at least :data:`~railopt.influence.MIN_COMPLIANCE_R2` of the difference.
 """
 
 from __future__ import annotations
@@ -33,7 +34,13 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .batch import Batch
-from .influence import compliance_fit, moving_reference, offbridge_differences
+from .influence import (
+    CROSS_MARGIN_M,
+    MIN_COMPLIANCE_R2,
+    compliance_fit,
+    offbridge_differences,
+    offbridge_references,
+)
 from .profiles import profile_batch
 from .properties import Properties, RunProperties
 
@@ -44,7 +51,7 @@ MAX_LOG_SCALE = 0.25
 #: Least off-bridge track (m, per run and bogie, on average) for the refinement to run.
 MIN_OFFBRIDGE_M = 20.0
 #: Rows this close to an abutment are left out (rail continuity; as the cross route).
-ABUTMENT_MARGIN_M = 1.0
+ABUTMENT_MARGIN_M = CROSS_MARGIN_M
 
 
 @dataclass(frozen=True)
@@ -106,14 +113,7 @@ def _differences(batch: Batch, props: Properties, analysis: str):
     """Off-bridge within-bogie differences over every run and bogie, and the off-bridge
     track per run and bogie (m)."""
     L = float(batch.site.bridge_length_m)
-    prof = profile_batch(batch, props, analysis)
-    # All the off-bridge record, not only the span's length beside the bridge.
-    margin = max(float(-prof.grid[0]), float(prof.grid[-1] - L), L)
-    refs = tuple(
-        r
-        for bogie in range(1, prof.runs[0].x.shape[0] // 2 + 1)
-        for r in moving_reference(prof, L, bogie, margin_m=margin)
-    )
+    refs = offbridge_references(profile_batch(batch, props, analysis), L)
     y, q = offbridge_differences(refs, L, ABUTMENT_MARGIN_M)
     return y, q, len(y) * refs[0].h / max(len(refs), 1)
 
@@ -178,4 +178,11 @@ def refine_bogie(
     scales = dict(zip((*keys, *local_keys), map(float, np.exp(sol.x)), strict=True))
     if not r2_1 > r2_0:
         return RefineResult(props, False, r2_0, r2_0, ones, sol.nfev, "no improvement: kept")
+    if r2_1 < MIN_COMPLIANCE_R2:
+        # The data do not show the physics the refinement relies on (sensor noise swamps
+        # the within-bogie difference: R² 0.0001-0.01 on the noisy blind test, where the
+        # refined properties moved D by up to 1.8 points): kept.
+        return RefineResult(
+            props, False, r2_0, r2_1, ones, sol.nfev, f"R² {r2_1:.2f} < {MIN_COMPLIANCE_R2}: kept"
+        )
     return RefineResult(refined, True, r2_0, r2_1, scales, sol.nfev, sol.message)

@@ -67,12 +67,18 @@ def test_no_profile_no_load():
 
 
 def test_refinement_raises_the_within_bogie_agreement():
-    """On the independent sample (reference globals 5 % off, site-mean masses) the
-    refinement makes the track compliance explain more of the off-bridge difference of
-    each bogie's two axles, within its bounds."""
-    batch = read_batch(SAMPLES / "healthy")
-    res = refine_bogie(batch, default_properties(batch))
-    assert res.applied and res.r2_after > res.r2_before + 0.2
+    """On the independent sample (reference globals 5 % off), calibrated as ``assess``
+    does (fleet globals, then the runs), the refinement makes the track compliance explain
+    most of the off-bridge difference of each bogie's two axles (measured: R² 0.03 →
+    0.85), within its bounds. (From the reference globals it reaches only 0.16: it
+    refines a calibration, it does not replace the fleet's.)"""
+    from railopt.assess import fleet_globals_or_empty, with_fleet_globals
+    from railopt.calibration import calibrate
+
+    pairs = [(n, read_batch(SAMPLES / n)) for n in ("healthy", "later")]
+    (_, batch), _ = with_fleet_globals(pairs, fleet_globals_or_empty(pairs, "lsq"))
+    res = refine_bogie(batch, calibrate(batch, method="lsq").properties)
+    assert res.applied and res.r2_after > max(res.r2_before + 0.2, refine_mod.MIN_COMPLIANCE_R2)
     assert all(abs(np.log(f)) <= refine_mod.MAX_LOG_SCALE + 1e-9 for f in res.scales.values())
     assert res.properties.global_["m_b"] == batch.vehicle.global_["m_b"]  # the gauge
 
@@ -83,3 +89,21 @@ def test_refinement_needs_off_bridge_track(monkeypatch):
     res = refine_bogie(batch, default_properties(batch))
     assert not res.applied and "off-bridge" in res.message
     assert res.properties == default_properties(batch)
+
+
+def test_refinement_kept_off_where_noise_swamps_the_physics():
+    """With sensor noise far above the within-bogie signal the compliance cannot explain
+    the axles' difference, so the calibrated properties are kept as they are."""
+    from dataclasses import replace
+
+    batch = read_batch(SAMPLES / "healthy")
+    rng = np.random.default_rng(0)
+    runs = []
+    for r in batch.runs:
+        sig = {k: v + 0.2 * np.std(v) * rng.standard_normal(len(v)) for k, v in r.signals.items()}
+        runs.append(replace(r, signals=sig))
+    noisy = replace(batch, runs=tuple(runs))
+    props = default_properties(noisy)
+    res = refine_bogie(noisy, props)
+    assert not res.applied and res.properties == props
+    assert res.r2_after < 0.5
