@@ -165,14 +165,17 @@ def refine_bogie(
             return np.full(len(y), 1e3)
         return compliance_fit(yz, qz)[2] * 1e6  # µm
 
-    sol = least_squares(
-        residual,
-        np.zeros(nz),
-        bounds=(-MAX_LOG_SCALE, MAX_LOG_SCALE),
-        diff_step=1e-3,
-        x_scale=0.05,
-        max_nfev=max_nfev,
-    )
+    try:
+        sol = least_squares(
+            residual,
+            np.zeros(nz),
+            bounds=(-MAX_LOG_SCALE, MAX_LOG_SCALE),
+            diff_step=1e-3,
+            x_scale=0.05,
+            max_nfev=max_nfev,
+        )
+    except (ValueError, np.linalg.LinAlgError) as exc:  # a trial the data cannot take
+        return RefineResult(props, False, r2_0, r2_0, ones, 0, f"solver stopped: {exc}: kept")
     refined = _scaled(props, sol.x, keys, local_keys)
     r2_1 = compliance_fit(*_differences(batch, refined, analysis)[:2])[1]
     scales = dict(zip((*keys, *local_keys), map(float, np.exp(sol.x)), strict=True))
