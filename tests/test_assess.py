@@ -120,7 +120,7 @@ def test_assess_samples_within_one_point(sample_assessment):
     """The damaged independent sample batch, calibrated (globals once on the healthy batch,
     then locals per batch), refined on the within-bogie agreement and assessed with the
     dynamic loads: D1, D2 within 1 point of the truth (6 runs; ``railopt assess`` with
-    IPOPT measured 9.20 / 9.28 against 9.27 / 9.05; 8.57 / 8.53 without the refinement
+    IPOPT measured 9.23 / 9.34 against 9.27 / 9.05; 8.57 / 8.53 without the refinement
     and the dynamic loads). The refinement must have raised the share of the off-bridge
     axle difference that the track compliance explains."""
     status, out = sample_assessment
