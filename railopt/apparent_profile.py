@@ -83,6 +83,21 @@ def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], d
     return idx, np.array(us), np.array(vs), np.array(as_)
 
 
+def body_forcing(vehicle: LinearVehicle, m_idx, um, vm):
+    """The unmeasured (body) DOFs and their forcing by the measured ones (A9-A16).
+
+    Body DOF j obeys ``m_j ü_j + c_j u̇_j + k_j u_j = q_j = −(C_jm u̇_m + K_jm u_m)``.
+
+    Returns
+    -------
+    b_idx : list of int
+    q : ndarray (n_body, N)  forcing, N (N m for a pitch DOF)
+    """
+    b_idx = [i for i in range(vehicle.M.shape[0]) if i not in m_idx]
+    q = -(vehicle.C[np.ix_(b_idx, m_idx)] @ vm + vehicle.K[np.ix_(b_idx, m_idx)] @ um)
+    return b_idx, q
+
+
 @dataclass(frozen=True, eq=False)
 class ProfileOperator:
     """Apparent profile of one run as a function of the unmeasured (body) masses.
@@ -111,9 +126,8 @@ class ProfileOperator:
     def build(cls, vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt: float):
         """Precompute the operator of one run for a vehicle's global properties."""
         M, C, K, S = vehicle.M, vehicle.C, vehicle.K, vehicle.S
-        n = M.shape[0]
         m_idx, um, vm, am = measured_states(vehicle, signals, dt)
-        b_idx = [i for i in range(n) if i not in m_idx]
+        b_idx, q = body_forcing(vehicle, m_idx, um, vm)
         sub = np.ix_(b_idx, b_idx)
         for A in (M, C, K):
             if np.any(A[sub] != np.diag(np.diag(A[sub]))):
@@ -127,8 +141,6 @@ class ProfileOperator:
         base = lfilter(bp, ap, Sm_inv @ F0, axis=-1)
         if not b_idx:
             return cls(base, np.zeros((0,) + base.shape), np.zeros(0), np.zeros(0), dt)
-        # Body DOF j: m_j ü_j + c_j u̇_j + k_j u_j = q_j = -(C_jm u̇_m + K_jm u_m).
-        q = -(C[np.ix_(b_idx, m_idx)] @ vm + K[np.ix_(b_idx, m_idx)] @ um)
         _, num_u, num_v, _ = sdof_filters(1.0, 0.0, 0.0, dt)
         Pc = Sm_inv @ C[np.ix_(m_idx, b_idx)]  # (n_axles, n_body)
         Pk = Sm_inv @ K[np.ix_(m_idx, b_idx)]
@@ -192,16 +204,14 @@ def dynamic_wheel_loads(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray
         ΔQ, N, positive downward (more load on the rail).
     """
     M, C, K, S = vehicle.M, vehicle.C, vehicle.K, vehicle.S
-    n = M.shape[0]
     m_idx, um, vm, _ = measured_states(vehicle, signals, dt)
     # Central differences, not the recursion of Eq A5: its (−1)ᵏ error mode would pass
     # into the loads at the Nyquist frequency, which the position grid then aliases.
     am = np.gradient(vm, dt, axis=-1)
-    b_idx = [i for i in range(n) if i not in m_idx]
-    u = np.zeros((n, um.shape[1]))
+    b_idx, q = body_forcing(vehicle, m_idx, um, vm)
+    u = np.zeros((M.shape[0], um.shape[1]))
     v = np.zeros_like(u)
     u[m_idx], v[m_idx] = um, vm
-    q = -(C[np.ix_(b_idx, m_idx)] @ vm + K[np.ix_(b_idx, m_idx)] @ um)
     for j, i in enumerate(b_idx):
         den, num_u, num_v, _ = sdof_filters(M[i, i], C[i, i], K[i, i], dt)
         u[i], v[i] = lfilter(num_u, den, q[j]), lfilter(num_v, den, q[j])

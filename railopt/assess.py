@@ -74,6 +74,51 @@ class Assessment:
         ]
 
 
+def batch_properties(
+    batch: Batch,
+    model: str = "carriage",
+    method: str = "ipopt",
+    progress: bool = False,
+    calibrate_globals: bool = False,
+    halfcar_masses: str = "site-mean",
+    refine: bool = True,
+):
+    """The properties a batch is analysed with: calibrated, then refined.
+
+    Parameters are those of :func:`analyse_batch`.
+
+    Returns
+    -------
+    calibration : CalibrationResult
+    properties : Properties
+    refinement : RefineResult or None
+        None where the refinement does not apply (see ``refine`` of :func:`analyse_batch`).
+    """
+    from .calibration import calibrate
+    from .calibration import globals as _globals
+
+    # On a carriage batch the half-car's speeds come from the carriage problem; its body
+    # masses are the site means (Section 6.2) unless halfcar_masses="calibrated".
+    # A calibration that did not converge still gives its best estimate: the batch is
+    # assessed with it and marked (the CLI then exits with status 3).
+    calib = calibrate(
+        batch, method=method, analysis=model, progress=progress, halfcar_masses=halfcar_masses
+    )
+    props = calib.properties
+    if calibrate_globals and model == "carriage":  # opt-in: batch-level k_p, k_s, ... fit
+        props = _globals.calibrate_globals(batch, props)[0]
+    refined = None
+    # Carriage model only: refined on the carriage's two bogies, the half-car with the
+    # carriage's masses came out worse on the blind test (largest error 1.20 against 0.93
+    # points); the site-mean half-car is left as Section 6.2 has it.
+    if refine and model == "carriage" and batch.vehicle.model == CARRIAGE:
+        from .refine import refine_bogie
+
+        refined = refine_bogie(batch, props, "carriage")
+        props = refined.properties
+    return calib, props, refined
+
+
 def analyse_batch(
     path: str,
     batch: Batch,
@@ -104,34 +149,12 @@ def analyse_batch(
         Carriage model of a carriage batch: refine the calibrated properties on the
         within-bogie agreement off the bridge (:func:`railopt.refine.refine_bogie`).
     """
-    from .calibration import calibrate
-    from .calibration import globals as _globals
     from .influence import mr_il
 
     t0 = time.perf_counter()
-    # On a carriage batch the half-car's speeds come from the carriage problem; its body
-    # masses are the site means (Section 6.2) unless halfcar_masses="calibrated".
-    # A calibration that did not converge still gives its best estimate: the batch is
-    # assessed with it and marked (the CLI then exits with status 3).
-    calib = calibrate(
-        batch,
-        method=method,
-        analysis=model,
-        progress=progress is not None,
-        halfcar_masses=halfcar_masses,
+    calib, props, refined = batch_properties(
+        batch, model, method, progress is not None, calibrate_globals, halfcar_masses, refine
     )
-    props = calib.properties
-    if calibrate_globals and model == "carriage":  # opt-in: batch-level k_p, k_s, ... fit
-        props = _globals.calibrate_globals(batch, props)[0]
-    refined = None
-    # Carriage model only: refined on the carriage's two bogies, the half-car with the
-    # carriage's masses came out worse on the blind test (largest error 1.20 against 0.93
-    # points); the site-mean half-car is left as Section 6.2 has it.
-    if refine and model == "carriage" and batch.vehicle.model == CARRIAGE:
-        from .refine import refine_bogie
-
-        refined = refine_bogie(batch, props, "carriage")
-        props = refined.properties
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     tc = track_condition(profiles)

@@ -1657,7 +1657,7 @@ def mr_il(
     use_dyn = dynamic_loads and c_track > 0 and r2_track >= MIN_COMPLIANCE_R2
     lams["track_compliance"], lams["track_compliance_r2"] = c_track, r2_track
     lams["dynamic_loads"] = float(use_dyn)
-    cross_c = {bg: c_track if use_dyn else None for bg, _ in groups}
+    cross_compliance = c_track if use_dyn else None
     for route in ("cross", "cross-gls"):
         if route not in routes:
             continue
@@ -1677,7 +1677,7 @@ def mr_il(
                         j0,
                         kj,
                         spectrum=spec,
-                        compliance=cross_c[bg],
+                        compliance=cross_compliance,
                         dynamic_j0=dynamic_j0,
                     )
                     runs_c += list(pg.runs)
@@ -1691,7 +1691,7 @@ def mr_il(
         else:
             refs_c = tuple(r for _, group in groups for r in group)
             probc, kg = _build_cross(
-                refs_c, L, wbar, unit, j0, kj, compliance=cross_c[bogie], dynamic_j0=dynamic_j0
+                refs_c, L, wbar, unit, j0, kj, compliance=cross_compliance, dynamic_j0=dynamic_j0
             )
         xg = kg * h
         x_mid = 0.5 * (L + d)

@@ -38,7 +38,8 @@ class RunProfile:
     speed_mps : float
     axle_loads_N : ndarray (n_axles,)  static axle loads used for the influence line
     dyn_load_N : ndarray (n_axles, N)  dynamic part of each axle's load on the rail, N,
-        positive down (:func:`railopt.newmark.dynamic_wheel_loads`); None if not computed
+        positive down (:func:`railopt.apparent_profile.dynamic_wheel_loads`); None if not
+        computed
     """
 
     file: str

@@ -36,14 +36,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from railopt.assess import fleet_globals, with_fleet_globals  # noqa: E402
+from railopt.assess import batch_properties, fleet_globals, with_fleet_globals  # noqa: E402
 from railopt.batch import read_batch, read_truth  # noqa: E402
-from railopt.calibration import calibrate  # noqa: E402
 from railopt.damage import damage  # noqa: E402
 from railopt.influence import mr_il  # noqa: E402
 from railopt.profiles import profile_batch  # noqa: E402
 from railopt.properties import Properties, RunProperties  # noqa: E402
-from railopt.refine import refine_bogie  # noqa: E402
 
 GROUPS = {"locals": ("masses", "speeds")}
 
@@ -52,7 +50,7 @@ def pipeline_properties(batches) -> dict:
     """Per batch name: the carriage calibration's Properties (fleet globals), refined on
     the within-bogie agreement, as assess."""
     return {
-        Path(path).name: refine_bogie(b, calibrate(b).properties).properties
+        Path(path).name: batch_properties(b)[1]
         for path, b in with_fleet_globals(batches, fleet_globals(batches))
     }
 
