@@ -202,6 +202,47 @@ def test_noisy_problem_extends_the_blind_test():
     }
 
 
+def _bridge_scenarios() -> list[str]:
+    """Problem files of the train-track-bridge simulator (not the vehicle table, not the
+    scenarios of another ``kind`` run by their own scripts)."""
+    import tomllib
+
+    out = []
+    for p in sorted(PROBLEMS.glob("*.toml")):
+        data = tomllib.loads(p.read_text())
+        if p.name != "vehicles.toml" and "kind" not in data.get("scenario", {}):
+            out.append(p.name)
+    return out
+
+
+@pytest.mark.parametrize("name", _bridge_scenarios())
+def test_every_problem_file_plans(name):
+    """Scenarios are data: each one resolves, with a healthy baseline per track profile
+    where it has bridge states, and speeds inside its stated range."""
+    plan = plan_scenario(PROBLEMS / name, runs=2)
+    assert plan.batches and all(len(b.runs) == 2 for b in plan.batches)
+    veh = plan.cfg["vehicle"]
+    speeds = [r.speed_mps for b in plan.batches for r in b.runs]
+    if "speed_range_mps" in veh and "speeds_mps" not in veh:
+        lo, hi = veh["speed_range_mps"]
+        assert lo <= min(speeds) and max(speeds) <= hi
+    if len(plan.batches) > 1 and name.startswith("blind-test"):
+        for pid in {b.profile_id for b in plan.batches}:
+            assert any(b.healthy for b in plan.batches if b.profile_id == pid)
+
+
+def test_third_configuration_differs_where_it_says():
+    """The third blind-test configuration: a 20 m deck near 5 Hz (closed form of a
+    simply supported beam, f1 = pi / (2 L^2) sqrt(EI / m)), slower trains, noise."""
+    cfg = load_scenario(PROBLEMS / "blind-test-third.toml")
+    br = cfg["bridge"]
+    f1 = np.pi / (2 * br["span_m"] ** 2) * np.sqrt(br["EI"] / br["mass_per_m"])
+    assert f1 == pytest.approx(5.0, abs=0.1)
+    assert cfg["vehicle"]["speed_range_mps"] == [15.0, 25.0]
+    assert cfg["noise"]["relative_rms"] == 0.02
+    assert cfg["profile"]["spectrum"] == "german-high"
+
+
 @pytest.mark.parametrize(
     "text, msg",
     [
