@@ -45,6 +45,7 @@ class Score:
     D1_paper: float | None
     D2_paper: float | None
     error: str | None = None
+    converged: bool = True
 
     @property
     def err1(self):
@@ -111,6 +112,7 @@ def score(result, model: str) -> list[Score]:
                 D1_paper=getattr(dmg, "D1_paper_percent", None),
                 D2_paper=getattr(dmg, "D2_paper_percent", None),
                 error=b.error,
+                converged=not any(b is u for u in result.unconverged),
             )
         )
     return out

@@ -199,7 +199,7 @@ def cmd_blind_test(args) -> int:
             f"--models: expected some of {', '.join(BLIND_TEST_MODELS)}, got {args.models!r}"
         )
     out = Path(args.out)
-    _, text = run_blind_test(
+    scores, text = run_blind_test(
         out,
         runs=args.runs,
         seed=args.seed,
@@ -211,7 +211,18 @@ def cmd_blind_test(args) -> int:
     print(text)
     reports = [str(out / m / "report.md") for m in models] + [str(out / "table5.md")]
     print("reports: " + ", ".join(reports))
-    return 0
+    for s in scores:
+        if s.error:
+            print(f"railopt: error: {s.model}: {s.error}", file=sys.stderr)
+        elif not s.converged:
+            print(
+                f"railopt: warning: {s.model}: {s.batch}: calibration did not converge "
+                "(best estimate used, marked in assessment.json)",
+                file=sys.stderr,
+            )
+    if any(s.error for s in scores):
+        return 2
+    return 3 if any(not s.converged for s in scores) else 0
 
 
 def cmd_simulate(args) -> int:

@@ -187,6 +187,34 @@ def test_blind_test_end_to_end_few_runs(tmp_path, capsys):
     assert "cached" in capsys.readouterr().err
 
 
+def test_blind_test_reports_failed_batches(tmp_path, capsys):
+    """A scenario whose records start too close to the bridge for the calibration: every
+    batch's error reaches stderr as one line naming it, and the status is 2."""
+    problem = tmp_path / "short.toml"
+    problem.write_text(
+        f'extends = "{ROOT / "problems" / "blind-test.toml"}"\n'
+        "[scenario]\nruns = 2\n[site]\napproach_m = 45.0\n"
+        "[bridge]\ndamage_percent = [5.0, 0.0]\n[profile]\ncount = 1\n"
+    )
+    status = main(
+        [
+            "blind-test",
+            "--problem",
+            str(problem),
+            "--out",
+            str(tmp_path / "bt"),
+            "--models",
+            "carriage",
+        ]
+    )
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("railopt:")]
+    assert status == 2
+    assert len(err) == 2
+    for ln in err:
+        assert ln.startswith("railopt: error: carriage: ")
+        assert "off-bridge track" in ln and "profile-1_state-" in ln
+
+
 def _without_seconds(result):
     from railopt.assess import assessment_json
 
