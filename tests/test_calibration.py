@@ -8,6 +8,7 @@ the reference globals are exact, so the solvers must recover the truth closely.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -280,3 +281,26 @@ def test_not_converged_is_marked_and_cli_exits_3(tmp_path, synth, monkeypatch):
     data = json.loads((out / "calibration.json").read_text())
     assert data["converged"] is False and "warning" in data
     assert len(data["runs"]) == len(batch.runs)
+
+
+def test_ipopt_converges_on_a_large_residual_batch(tmp_path):
+    """A second vehicle (coach-b) over a real track model: the runs' APs never agree
+    exactly, and with a Gauss-Newton Hessian IPOPT used to stop at its iteration limit
+    short of ``tol`` with the properties already still (reported as not converged, exit
+    status 3 on good data). It must now report convergence, at the optimum that
+    scipy's least_squares finds independently."""
+    from railopt.simulate.scenarios import simulate_scenario
+
+    root = Path(__file__).resolve().parents[1]
+    problem = tmp_path / "coach.toml"
+    problem.write_text(
+        f'extends = "{(root / "problems" / "blind-test-coach.toml").as_posix()}"\n'
+        "[scenario]\nruns = 6\n[bridge]\ndamage_percent = [0.0]\n[profile]\ncount = 1\n"
+    )
+    (path,) = simulate_scenario(problem, tmp_path / "out")
+    batch = read_batch(path)
+    ip = calibrate(batch, method="ipopt")
+    ls = calibrate(batch, method="lsq")
+    assert ip.converged and ls.converged
+    assert np.max(np.abs(ip.theta / ls.theta - 1)) < 1e-4
+    assert ip.objective == pytest.approx(ls.objective, rel=1e-6)

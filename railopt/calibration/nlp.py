@@ -519,12 +519,21 @@ def ipopt_condensed(
     max_iter: int = 100,
     tol: float = 1e-8,
     print_level: int = 0,
+    acceptable_tol: float = 1e-4,
 ):
     """IPOPT on the condensed problem: the states, mean profile and nuisances eliminated.
 
     The unknowns are the scaled local properties only; the objective, its exact gradient
     and a Gauss-Newton Hessian JᵀJ come from the condensed residuals of
     :meth:`CalibrationProblem.residuals` (analytic Jacobian) through CasADi callbacks.
+
+    ``acceptable_tol`` is IPOPT's: it stops once the scaled NLP error has stayed below it
+    for 15 iterations. The fleet's APs never agree exactly (a large-residual problem), so
+    with a Gauss-Newton Hessian the dual infeasibility falls only linearly after the
+    properties have stopped moving: on a second vehicle (``problems/blind-test-coach.toml``)
+    4 of 6 batches hit 100 iterations (and 300) short of ``tol``; with 1e-4 they stop at
+    63-111 iterations with the same properties to 2e-7 relative (the blind test's batches
+    unchanged to 5e-11).
 
     Returns
     -------
@@ -691,6 +700,7 @@ def ipopt_condensed(
             "print_time": 0,
             "ipopt.max_iter": max_iter,
             "ipopt.tol": tol,
+            "ipopt.acceptable_tol": acceptable_tol,
             "ipopt.sb": "yes",
         },
     )
