@@ -516,7 +516,7 @@ def ipopt_full(
 def ipopt_condensed(
     problem: CalibrationProblem,
     start=None,
-    max_iter: int = 100,
+    max_iter: int = 300,
     tol: float = 1e-8,
     print_level: int = 0,
     acceptable_tol: float = 1e-4,
@@ -533,7 +533,8 @@ def ipopt_condensed(
     properties have stopped moving: on a second vehicle (``problems/blind-test-coach.toml``)
     4 of 6 batches hit 100 iterations (and 300) short of ``tol``; with 1e-4 they stop at
     63-111 iterations with the same properties to 2e-7 relative (the blind test's batches
-    unchanged to 5e-11).
+    unchanged to 5e-11). Hence also ``max_iter`` 300: a limit, not a cost, where the stop
+    comes earlier.
 
     Returns
     -------
