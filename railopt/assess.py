@@ -233,7 +233,10 @@ def _analyse_or_error(path, batch, model, method, progress, options: dict):
     try:
         return analyse_batch(path, batch, model, method, progress, **options)
     except RailoptError as exc:
-        return BatchAssessment(None, path, error=str(exc))
+        msg = str(exc)
+        if str(path) not in msg and str(batch.path) not in msg:  # every error names its batch
+            msg = f"{path}: {msg}"
+        return BatchAssessment(None, path, error=msg)
 
 
 def assess(

@@ -54,7 +54,10 @@ class Properties:
             return veh
         if self.model == CARRIAGE and analysis == "halfcar":
             return halfcar_for_bogie(veh)
-        raise InputError(f"a {self.model} batch cannot be analysed with the {analysis} model")
+        raise InputError(
+            f"a {self.model} batch cannot be analysed with the {analysis} model"
+            + (" (use --model halfcar)" if analysis == "carriage" else "")
+        )
 
     def to_json(self) -> dict:
         runs = [{"file": r.file, **r.local, "speed_mps": r.speed_mps} for r in self.runs]

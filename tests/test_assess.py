@@ -287,3 +287,19 @@ def test_assess_error_in_one_batch_marks_that_batch(monkeypatch):
     assert by_name["later"].error == "later: the solver gave up"
     assert by_name["later"].analysis is None
     assert by_name["healthy"].error is None and by_name["healthy"].damage is not None
+
+
+def test_every_batch_error_names_its_batch(monkeypatch):
+    """An error raised deep in the analysis without a path (e.g. a half-car batch given
+    to the carriage model) reaches the user prefixed with the batch as given."""
+    from railopt import assess as assess_mod
+    from railopt.batch import read_batch
+    from railopt.errors import InputError
+
+    def fail(*args, **kwargs):
+        raise InputError("a halfcar-2axle batch cannot be analysed with the carriage model")
+
+    monkeypatch.setattr(assess_mod, "analyse_batch", fail)
+    batch = read_batch(SAMPLES / "healthy")
+    res = assess_mod._analyse_or_error("given/path", batch, "carriage", "ipopt", None, {})
+    assert res.error.startswith("given/path: a halfcar-2axle batch")
