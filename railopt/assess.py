@@ -233,10 +233,12 @@ def _analyse_or_error(path, batch, model, method, progress, options: dict):
     try:
         return analyse_batch(path, batch, model, method, progress, **options)
     except RailoptError as exc:
-        msg = str(exc)
-        if str(path) not in msg and str(batch.path) not in msg:  # every error names its batch
-            msg = f"{path}: {msg}"
-        return BatchAssessment(None, path, error=msg)
+        return BatchAssessment(None, path, error=_naming(path, batch, str(exc)))
+
+
+def _naming(path, batch: Batch, msg: str) -> str:
+    """``msg`` prefixed with the batch as given, unless it already names it."""
+    return msg if str(path) in msg or str(batch.path) in msg else f"{path}: {msg}"
 
 
 def assess(
@@ -340,7 +342,7 @@ def assess(
         try:
             out.append(BatchAssessment(a, a.path, damage=damage(a.influence, base)))
         except RailoptError as exc:
-            out.append(BatchAssessment(a, a.path, error=str(exc)))
+            out.append(BatchAssessment(a, a.path, error=_naming(a.path, a.batch, str(exc))))
     return Assessment(model, method, tuple(out))
 
 

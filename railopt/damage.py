@@ -355,6 +355,15 @@ def damage(
     route = best_route(il, baseline_ils) if route == "auto" else route
     if route not in il.lines or any(route not in b.lines for b in baseline_ils):
         raise InputError(f"site {site}: the {route!r} MR-IL was not computed for every batch")
+    # A deck deflects downward under the train (positive, FORMAT): an upward line says the
+    # signals follow the other sign convention, which the axles' agreement cannot see
+    # when every channel is inverted (the samples inverted: D1 8.64 instead of 9.23).
+    if route != "paper" and not il.lines[route].mid > 0:
+        raise InputError(
+            f"the MR-IL comes out upward at mid-span ({il.lines[route].mid:.3g} m/N, route "
+            f"{route}): check the signs of the bogie signals (down positive; pitch positive "
+            "when the leading end moves down)"
+        )
     d1, c1, b1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
     d2, c2, b2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
     p1, pc1, _ = _indicator(il, baseline_ils, "paper", "mid")

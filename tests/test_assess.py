@@ -284,7 +284,8 @@ def test_assess_error_in_one_batch_marks_that_batch(monkeypatch):
     monkeypatch.setattr(assess_mod, "analyse_batch", failing)
     res = assess_mod.assess(batches, method="lsq", globals_mode="off", workers=1)
     by_name = {Path(b.path).name: b for b in res.batches}
-    assert by_name["later"].error == "later: the solver gave up"
+    # named by the batch as given (the message did not name it)
+    assert by_name["later"].error == f"{SAMPLES / 'later'}: later: the solver gave up"
     assert by_name["later"].analysis is None
     assert by_name["healthy"].error is None and by_name["healthy"].damage is not None
 
@@ -303,3 +304,61 @@ def test_every_batch_error_names_its_batch(monkeypatch):
     batch = read_batch(SAMPLES / "healthy")
     res = assess_mod._analyse_or_error("given/path", batch, "carriage", "ipopt", None, {})
     assert res.error.startswith("given/path: a halfcar-2axle batch")
+
+
+def _scaled_copy(tmp_path, name, factors):
+    """A copy of a sample batch with some columns multiplied by a factor."""
+    dst = tmp_path / name
+    shutil.copytree(SAMPLES / name, dst)
+
+    def scale(lines):
+        head = lines[0].split(",")
+        out = [lines[0]]
+        for ln in lines[1:]:
+            vals = ln.split(",")
+            out.append(
+                ",".join(
+                    repr(float(v) * factors[h]) if h in factors else v
+                    for h, v in zip(head, vals, strict=True)
+                )
+            )
+        return out
+
+    for f in dst.glob("run_*.csv*"):
+        rewrite_csv(f, scale)
+    return dst
+
+
+@pytest.mark.parametrize(
+    "factors, ratio",
+    [
+        ({"bogie1_pitch_rate": 180 / np.pi, "bogie2_pitch_rate": 180 / np.pi}, "0.7"),  # deg/s
+        ({"bogie1_acc": 1 / 9.81, "bogie2_acc": 1 / 9.81}, "0.8"),  # in g
+        ({"bogie1_pitch_rate": -1.0, "bogie2_pitch_rate": -1.0}, "0.3"),  # other pitch sign
+    ],
+)
+def test_wrong_units_or_pitch_sign_is_an_error(tmp_path, capsys, factors, ratio):
+    """Bogie signals in other units or with the other pitch sign: the two axles of a
+    bogie no longer see the same rail, and assess says so per batch, status 2."""
+    paths = [str(_scaled_copy(tmp_path, n, factors)) for n in ("healthy", "later")]
+    status = main(["assess", *paths, "--out", str(tmp_path / "out"), "--method", "lsq"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("railopt:")]
+    assert status == 2 and len(err) == 2
+    for ln, p in zip(err, paths, strict=True):
+        assert ln.startswith(f"railopt: error: {p}: the two axles of bogie 1")
+        assert "units" in ln and f"correlation of their APs {ratio}" in ln
+
+
+@pytest.mark.slow
+def test_every_channel_inverted_is_an_error(tmp_path, capsys):
+    """Every channel inverted (up positive): the axles still agree, but the deck comes
+    out deflecting upward, which assess refuses, status 2."""
+    cols = ("bogie1_acc", "bogie1_pitch_rate", "bogie2_acc", "bogie2_pitch_rate")
+    paths = [
+        str(_scaled_copy(tmp_path, n, dict.fromkeys(cols, -1.0))) for n in ("healthy", "later")
+    ]
+    status = main(["assess", *paths, "--out", str(tmp_path / "out"), "--method", "lsq"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("railopt:")]
+    assert status == 2 and len(err) == 2
+    for ln, p in zip(err, paths, strict=True):
+        assert ln.startswith(f"railopt: error: {p}: the MR-IL comes out upward")

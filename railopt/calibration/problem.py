@@ -82,6 +82,15 @@ class CalibrationError(InputError):
 #: masses are only determined with at least about two of them in the record.
 MIN_CALIBRATION_M = 40.0
 
+#: Least median (over the runs) of the delay-aligned correlation between the off-bridge
+#: APs of a bogie's two axles, computed with the reference properties. Both axles roll
+#: over the same rail, so it is 0.98-1.00 on every batch we have (four simulator
+#: configurations with and without noise, the independent samples); bogie signals in
+#: other units or with the other sign convention break the agreement (accelerations in
+#: g: 0.81; pitch rates in deg/s: 0.77; pitch sign flipped: 0.35) and would otherwise
+#: give wrong numbers without a word.
+MIN_AXLE_CORRELATION = 0.9
+
 
 @dataclass(frozen=True)
 class ProblemOptions:
@@ -494,6 +503,26 @@ def _lowpass_decimate(y, fs, f_cut, fs_new):
     return y[..., ::q], q / fs
 
 
+def check_axle_agreement(path, correlations) -> None:
+    """Raise :class:`CalibrationError` when a bogie's two axles do not see the same rail.
+
+    Parameters
+    ----------
+    path : path of the batch (for the message)
+    correlations : array (n_runs,)
+        Delay-aligned correlation of the off-bridge APs of axles 1 and 2 per run
+        (:func:`railopt.calibration.speed.run_speeds`, ``"axles"``).
+    """
+    med = float(np.median(correlations))
+    if not med >= MIN_AXLE_CORRELATION:
+        raise CalibrationError(
+            f"{path}: the two axles of bogie 1 do not see the same track off the bridge "
+            f"(median correlation of their APs {med:.2f}, at least {MIN_AXLE_CORRELATION:g} "
+            "expected): check the units of the bogie signals (m/s², rad/s) and their signs "
+            "(down positive; pitch positive when the leading end moves down)"
+        )
+
+
 def build_problem(
     batch: Batch,
     analysis: str = "carriage",
@@ -534,6 +563,7 @@ def build_problem(
     dspeed = np.empty(n)
     dsd = np.empty(n)
     corr = np.empty(n)
+    axle_corr = np.empty(n)
     for i in range(n):
         # speed is the run's, whatever the analysis model: use every bogie the batch has
         est = run_speeds(
@@ -541,6 +571,8 @@ def build_problem(
         )
         best = est.get("bogies", est["axles"])
         dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
+        axle_corr[i] = est["axles"].correlation
+    check_axle_agreement(batch.path, axle_corr)
     # A delay estimate with a poor alignment is not trusted: fall back to GPS, wide sd.
     bad = corr < 0.8
     v_prior = np.where(bad, gps, dspeed) if speeds_prior is None else np.asarray(speeds_prior)
