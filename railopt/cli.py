@@ -37,10 +37,18 @@ def cmd_profile(args) -> int:
     from .profiles import profile_batch, write_profiles
     from .properties import default_properties, read_properties
 
+    from .calibration.problem import check_axle_agreement
+    from .calibration.speed import run_speeds
+
     batch = read_batch(args.batch)
     props = (
         read_properties(args.properties, batch) if args.properties else default_properties(batch)
     )
+    # the units and signs check of the calibration, before anything is written
+    corr = [
+        run_speeds(batch, props, i, args.model)["axles"].correlation for i in range(len(batch.runs))
+    ]
+    check_axle_agreement(batch.path, corr)
     out = _out_dir(args.out, args.force)
     profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
     write_profiles(out, profiles)

@@ -226,3 +226,23 @@ def test_gz_and_plain_read_the_same(tmp_path):
     edit_json(dst / "batch.json", lambda d: d["runs"][0].update(file="run_000.csv"))
     a, b = read_batch(src).runs[0], read_batch(dst).runs[0]
     np.testing.assert_array_equal(a.signals["bogie1_acc"], b.signals["bogie1_acc"])
+
+
+def test_pitch_rates_in_degrees_are_an_error(capsys, tmp_path, sample_copy):
+    """Pitch rates in deg/s instead of rad/s: `profile` refuses the batch with one line
+    (the axles' APs disagree), exit 2, nothing written."""
+
+    def to_degrees(lines):
+        head = lines[0].split(",")
+        cols = [j for j, h in enumerate(head) if h.endswith("pitch_rate")]
+        out = [lines[0]]
+        for ln in lines[1:]:
+            v = ln.split(",")
+            for j in cols:
+                v[j] = repr(float(v[j]) * 180 / np.pi)
+            out.append(",".join(v))
+        return out
+
+    for f in sample_copy.glob("run_*.csv*"):
+        rewrite_csv(f, to_degrees)
+    expect_error(capsys, tmp_path, sample_copy, str(sample_copy), "units", "rad/s")
