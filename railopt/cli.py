@@ -34,11 +34,10 @@ def _progress(desc: str):
 
 def cmd_profile(args) -> int:
     from .batch import read_batch
-    from .profiles import profile_batch, write_profiles
-    from .properties import default_properties, read_properties
-
     from .calibration.problem import check_axle_agreement
     from .calibration.speed import run_speeds
+    from .profiles import profile_batch, write_profiles
+    from .properties import default_properties, read_properties
 
     batch = read_batch(args.batch)
     props = (
