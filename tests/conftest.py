@@ -110,3 +110,25 @@ def rewrite_csv(path: Path, fn):
     else:
         lines = path.read_text().splitlines()
         path.write_text("\n".join(fn(lines)) + "\n")
+
+
+def scale_columns(folder: Path, factors: dict) -> Path:
+    """Multiply the named columns of every run file of a batch folder by their factor
+    (other units, other sign conventions)."""
+
+    def scale(lines):
+        head = lines[0].split(",")
+        out = [lines[0]]
+        for ln in lines[1:]:
+            vals = ln.split(",")
+            out.append(
+                ",".join(
+                    repr(float(v) * factors[h]) if h in factors else v
+                    for h, v in zip(head, vals, strict=True)
+                )
+            )
+        return out
+
+    for f in sorted(folder.glob("run_*.csv*")):
+        rewrite_csv(f, scale)
+    return folder

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SAMPLES, edit_json, rewrite_csv
+from conftest import SAMPLES, edit_json, rewrite_csv, scale_columns
 
 from railopt.cli import main
 
@@ -310,23 +310,7 @@ def _scaled_copy(tmp_path, name, factors):
     """A copy of a sample batch with some columns multiplied by a factor."""
     dst = tmp_path / name
     shutil.copytree(SAMPLES / name, dst)
-
-    def scale(lines):
-        head = lines[0].split(",")
-        out = [lines[0]]
-        for ln in lines[1:]:
-            vals = ln.split(",")
-            out.append(
-                ",".join(
-                    repr(float(v) * factors[h]) if h in factors else v
-                    for h, v in zip(head, vals, strict=True)
-                )
-            )
-        return out
-
-    for f in dst.glob("run_*.csv*"):
-        rewrite_csv(f, scale)
-    return dst
+    return scale_columns(dst, factors)
 
 
 @pytest.mark.parametrize(

@@ -7,7 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import SAMPLES, edit_json, make_batch, rewrite_csv
+from conftest import SAMPLES, edit_json, make_batch, rewrite_csv, scale_columns
 
 from railopt.batch import read_batch, read_truth, read_truth_ap
 from railopt.cli import main
@@ -231,18 +231,6 @@ def test_gz_and_plain_read_the_same(tmp_path):
 def test_pitch_rates_in_degrees_are_an_error(capsys, tmp_path, sample_copy):
     """Pitch rates in deg/s instead of rad/s: `profile` refuses the batch with one line
     (the axles' APs disagree), exit 2, nothing written."""
-
-    def to_degrees(lines):
-        head = lines[0].split(",")
-        cols = [j for j, h in enumerate(head) if h.endswith("pitch_rate")]
-        out = [lines[0]]
-        for ln in lines[1:]:
-            v = ln.split(",")
-            for j in cols:
-                v[j] = repr(float(v[j]) * 180 / np.pi)
-            out.append(",".join(v))
-        return out
-
-    for f in sample_copy.glob("run_*.csv*"):
-        rewrite_csv(f, to_degrees)
+    deg = 180 / np.pi
+    scale_columns(sample_copy, {"bogie1_pitch_rate": deg, "bogie2_pitch_rate": deg})
     expect_error(capsys, tmp_path, sample_copy, str(sample_copy), "units", "rad/s")
