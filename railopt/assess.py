@@ -52,6 +52,12 @@ class BatchAssessment:
     def healthy(self):
         return self.analysis.batch.site.healthy if self.analysis else None
 
+    @property
+    def converged(self) -> bool:
+        """False when the batch's calibration stopped short of convergence."""
+        cal = self.analysis.calibration if self.analysis is not None else None
+        return cal is None or bool(cal.converged)
+
 
 @dataclass(frozen=True, eq=False)
 class Assessment:
@@ -65,13 +71,7 @@ class Assessment:
 
     @property
     def unconverged(self) -> list[BatchAssessment]:
-        return [
-            b
-            for b in self.batches
-            if b.analysis is not None
-            and b.analysis.calibration is not None
-            and not b.analysis.calibration.converged
-        ]
+        return [b for b in self.batches if not b.converged]
 
 
 def batch_properties(

@@ -112,7 +112,7 @@ def score(result, model: str) -> list[Score]:
                 D1_paper=getattr(dmg, "D1_paper_percent", None),
                 D2_paper=getattr(dmg, "D2_paper_percent", None),
                 error=b.error,
-                converged=not any(b is u for u in result.unconverged),
+                converged=b.converged,
             )
         )
     return out

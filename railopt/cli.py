@@ -35,7 +35,7 @@ def _progress(desc: str):
 def cmd_profile(args) -> int:
     from .batch import read_batch
     from .calibration.problem import check_axle_agreement
-    from .calibration.speed import run_speeds
+    from .calibration.speed import axle_correlations
     from .profiles import profile_batch, write_profiles
     from .properties import default_properties, read_properties
 
@@ -43,11 +43,8 @@ def cmd_profile(args) -> int:
     props = (
         read_properties(args.properties, batch) if args.properties else default_properties(batch)
     )
-    # the units and signs check of the calibration, before anything is written
-    corr = [
-        run_speeds(batch, props, i, args.model)["axles"].correlation for i in range(len(batch.runs))
-    ]
-    check_axle_agreement(batch.path, corr)
+    # the calibration's units-and-signs check, before anything is written
+    check_axle_agreement(batch.path, axle_correlations(batch, props, args.model))
     out = _out_dir(args.out, args.force)
     profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
     write_profiles(out, profiles)
@@ -183,14 +180,21 @@ def cmd_assess(args) -> int:
             )
     print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
     for b in result.unconverged:
-        print(
-            f"railopt: warning: {b.path}: calibration did not converge (best estimate used, "
-            "marked in assessment.json)",
-            file=sys.stderr,
-        )
-    if result.failed:
-        return 2
-    return 3 if result.unconverged else 0
+        _warn_unconverged(b.path)
+    return _status(bool(result.failed), bool(result.unconverged))
+
+
+def _warn_unconverged(where: str) -> None:
+    print(
+        f"railopt: warning: {where}: calibration did not converge (best estimate used, "
+        "marked in assessment.json)",
+        file=sys.stderr,
+    )
+
+
+def _status(failed: bool, unconverged: bool) -> int:
+    """Exit status of a run over batches: 2 if one failed, 3 if one did not converge."""
+    return 2 if failed else 3 if unconverged else 0
 
 
 def cmd_blind_test(args) -> int:
@@ -222,14 +226,8 @@ def cmd_blind_test(args) -> int:
         if s.error:
             print(f"railopt: error: {s.model}: {s.error}", file=sys.stderr)
         elif not s.converged:
-            print(
-                f"railopt: warning: {s.model}: {s.batch}: calibration did not converge "
-                "(best estimate used, marked in assessment.json)",
-                file=sys.stderr,
-            )
-    if any(s.error for s in scores):
-        return 2
-    return 3 if any(not s.converged for s in scores) else 0
+            _warn_unconverged(f"{s.model}: {s.batch}")
+    return _status(any(s.error for s in scores), any(not s.converged for s in scores))
 
 
 def cmd_simulate(args) -> int:

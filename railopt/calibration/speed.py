@@ -200,3 +200,12 @@ def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, De
             run.speed_gps_mps,
         )
     return out
+
+
+def axle_correlations(batch, props, analysis: str = "carriage") -> np.ndarray:
+    """Delay-aligned correlation of the off-bridge APs of axles 1 and 2, per run (the
+    ``"axles"`` estimate of :func:`run_speeds`), for the units-and-signs check
+    :func:`railopt.calibration.problem.check_axle_agreement`."""
+    return np.array(
+        [run_speeds(batch, props, i, analysis)["axles"].correlation for i in range(len(batch.runs))]
+    )
