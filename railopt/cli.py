@@ -44,7 +44,7 @@ def cmd_profile(args) -> int:
         read_properties(args.properties, batch) if args.properties else default_properties(batch)
     )
     # the calibration's units-and-signs check, before anything is written
-    check_axle_agreement(batch.path, axle_correlations(batch, props, args.model))
+    check_axle_agreement(batch.path, *axle_correlations(batch, props, args.model))
     out = _out_dir(args.out, args.force)
     profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
     write_profiles(out, profiles)

@@ -353,6 +353,15 @@ def damage(
     else:
         track_matched = False
     route = best_route(il, baseline_ils) if route == "auto" else route
+    if route == "bridge" and "cross" not in il.lines and il.spacing_m >= il.bridge_length_m:
+        # Eq 16 then compares the profile at points d apart: on a rough track that
+        # difference is as large as the deflection itself.
+        raise InputError(
+            f"site {site}: the axles are {il.spacing_m:.2f} m apart, longer than the "
+            f"{il.bridge_length_m:g} m span, so they are never on it together and the runs' "
+            "loads do not vary (site means): the deflection cannot be told from the track "
+            "profile (a bogie shorter than the span, or runs of known mass, are needed)"
+        )
     if route not in il.lines or any(route not in b.lines for b in baseline_ils):
         raise InputError(f"site {site}: the {route!r} MR-IL was not computed for every batch")
     # A deck deflects downward under the train (positive, FORMAT): an upward line says the

@@ -1690,9 +1690,21 @@ def mr_il(
             lams["cross_sigma2"] = sigma2 * unit**2
         else:
             refs_c = tuple(r for _, group in groups for r in group)
-            probc, kg = _build_cross(
-                refs_c, L, wbar, unit, j0, kj, compliance=cross_compliance, dynamic_j0=dynamic_j0
-            )
+            try:
+                probc, kg = _build_cross(
+                    refs_c,
+                    L,
+                    wbar,
+                    unit,
+                    j0,
+                    kj,
+                    compliance=cross_compliance,
+                    dynamic_j0=dynamic_j0,
+                )
+            except InputError:
+                # The axles are never both near the deck (d ≥ L + 2 margins): no cross
+                # MR-IL exists; the route rule then falls back to the weights route.
+                continue
         xg = kg * h
         x_mid = 0.5 * (L + d)
 

@@ -346,3 +346,49 @@ def test_every_channel_inverted_is_an_error(tmp_path, capsys):
     assert status == 2 and len(err) == 2
     for ln, p in zip(err, paths, strict=True):
         assert ln.startswith(f"railopt: error: {p}: the MR-IL comes out upward")
+
+
+def _simulated(tmp_path: Path, name: str, text: str) -> list[str]:
+    from railopt.simulate.scenarios import simulate_scenario
+
+    problem = tmp_path / f"{name}.toml"
+    problem.write_text(text)
+    paths = simulate_scenario(problem, tmp_path / name, workers=1, progress=False)
+    return [str(p) for p in paths]
+
+
+def test_too_smooth_track_is_said_so(tmp_path, capsys):
+    """The bare beam of Section 5 (no track irregularity): the axles cannot agree on a
+    track that has no features, and the message says that, not "check the units"."""
+    paths = _simulated(
+        tmp_path,
+        "beam",
+        f'extends = "{ROOT / "problems" / "mril-beam.toml"}"\n'
+        "[scenario]\nruns = 2\n[site]\napproach_m = 80.0\n[vehicle]\nspeeds_mps = [20.0]\n",
+    )
+    status = main(["assess", *paths, "--model", "halfcar", "--out", str(tmp_path / "a")])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("railopt:")]
+    assert status == 2
+    assert len(err) == len(paths) == 3
+    for p in paths:
+        (ln,) = [ln for ln in err if f"{p}:" in ln]
+        assert "too smooth to calibrate on" in ln and "units" not in ln
+
+
+def test_axles_further_apart_than_the_span_is_an_error(tmp_path, capsys):
+    """The Table 2 half-car (axles 17 m apart) on the 10.2 m culvert over rough track:
+    no cross MR-IL exists and the site-mean loads do not vary, so Eq 16 would compare
+    the profile at points 17 m apart; each batch gets one line saying why, status 2."""
+    paths = _simulated(
+        tmp_path,
+        "long",
+        f'extends = "{ROOT / "problems" / "blind-test.toml"}"\n'
+        "[scenario]\nruns = 3\n[bridge]\ndamage_percent = [0.0, 10.0]\n[profile]\ncount = 1\n"
+        "[vehicle]\nparameters = 'table2'\ninertia_ratio = 61.6\nspeed_range_mps = [20.0, 30.0]\n",
+    )
+    status = main(["assess", *paths, "--model", "halfcar", "--out", str(tmp_path / "a")])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("railopt:")]
+    assert status == 2
+    assert len(err) == 2
+    for ln in err:
+        assert "17.00 m apart, longer than the 10.2 m span" in ln

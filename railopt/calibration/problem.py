@@ -90,6 +90,11 @@ MIN_CALIBRATION_M = 40.0
 #: g: 0.81; pitch rates in deg/s: 0.77; pitch sign flipped: 0.35) and would otherwise
 #: give wrong numbers without a word.
 MIN_AXLE_CORRELATION = 0.9
+#: Least RMS of the off-bridge AP at 1-8 m wavelengths for the calibration to have
+#: track to work on, m. Measured 190-340 µm on every batch we have (five configurations,
+#: the independent samples); 0.0 on the bare beam of Section 5, where the low agreement of
+#: the axles (0.73) is then no sign of wrong units.
+MIN_TRACK_RMS_M = 10e-6
 
 
 @dataclass(frozen=True)
@@ -503,7 +508,7 @@ def _lowpass_decimate(y, fs, f_cut, fs_new):
     return y[..., ::q], q / fs
 
 
-def check_axle_agreement(path, correlations) -> None:
+def check_axle_agreement(path, correlations, rms_m=None) -> None:
     """Raise :class:`CalibrationError` when a bogie's two axles do not see the same rail.
 
     Parameters
@@ -512,15 +517,30 @@ def check_axle_agreement(path, correlations) -> None:
     correlations : array (n_runs,)
         Delay-aligned correlation of the off-bridge APs of axles 1 and 2 per run
         (:func:`railopt.calibration.speed.run_speeds`, ``"axles"``).
+    rms_m : array (n_runs,), optional
+        RMS of axle 1's band-passed off-bridge AP per run, m: below
+        :data:`MIN_TRACK_RMS_M` the track is too smooth to align or calibrate on (an
+        error of its own, whatever the correlation).
     """
     med = float(np.median(correlations))
-    if not med >= MIN_AXLE_CORRELATION:
+    rms = float(np.median(rms_m)) if rms_m is not None else float("inf")
+    # First: on a featureless track the alignment (and so the speeds) is noise, even
+    # where it happens to correlate well.
+    if rms < MIN_TRACK_RMS_M:
         raise CalibrationError(
-            f"{path}: the two axles of bogie 1 do not see the same track off the bridge "
-            f"(median correlation of their APs {med:.2f}, at least {MIN_AXLE_CORRELATION:g} "
-            "expected): check the units of the bogie signals (m/s², rad/s) and their signs "
-            "(down positive; pitch positive when the leading end moves down)"
+            f"{path}: the track before the bridge is too smooth to calibrate on (its "
+            f"apparent profile has {rms * 1e6:.1f} µm RMS at 1-8 m wavelengths, at least "
+            f"{MIN_TRACK_RMS_M * 1e6:g} µm needed): the self-calibration of Section 4 "
+            "finds the speeds and masses from the track's irregularities"
         )
+    if med >= MIN_AXLE_CORRELATION:
+        return
+    raise CalibrationError(
+        f"{path}: the two axles of bogie 1 do not see the same track off the bridge "
+        f"(median correlation of their APs {med:.2f}, at least {MIN_AXLE_CORRELATION:g} "
+        "expected): check the units of the bogie signals (m/s², rad/s) and their signs "
+        "(down positive; pitch positive when the leading end moves down)"
+    )
 
 
 def build_problem(
@@ -564,6 +584,7 @@ def build_problem(
     dsd = np.empty(n)
     corr = np.empty(n)
     axle_corr = np.empty(n)
+    axle_rms = np.empty(n)
     for i in range(n):
         # speed is the run's, whatever the analysis model: use every bogie the batch has
         est = run_speeds(
@@ -571,8 +592,8 @@ def build_problem(
         )
         best = est.get("bogies", est["axles"])
         dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
-        axle_corr[i] = est["axles"].correlation
-    check_axle_agreement(batch.path, axle_corr)
+        axle_corr[i], axle_rms[i] = est["axles"].correlation, est["axles"].rms_m
+    check_axle_agreement(batch.path, axle_corr, axle_rms)
     # A delay estimate with a poor alignment is not trusted: fall back to GPS, wide sd.
     bad = corr < 0.8
     v_prior = np.where(bad, gps, dspeed) if speeds_prior is None else np.asarray(speeds_prior)

@@ -45,12 +45,16 @@ class DelaySpeed:
         Normalised correlation of the aligned APs (1 = identical shapes).
     baseline_m : float
         Distance between the two axles, m.
+    rms_m : float
+        RMS of the leading axle's band-passed AP over the aligned window, m (how much
+        track there is to align on).
     """
 
     speed_mps: float
     sd_mps: float
     correlation: float
     baseline_m: float
+    rms_m: float = float("nan")
 
 
 def _bandpass(y, fs, v, band_m=ALIGN_BAND_M):
@@ -136,7 +140,8 @@ def delay_speed(
     n_eff = max(ok.sum() * dt * 2 * v_guess / ALIGN_BAND_M[0], 1.0)  # independent samples
     var_tau = mse / max(slope @ slope * n_eff / ok.sum(), 1e-300)
     v = baseline_m / tau
-    return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m)
+    rms = float(np.sqrt(np.mean(a[window(0.0)] ** 2)))
+    return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m, rms)
 
 
 def _coarse_correlations(spl, t, b, taus, t_start: float, t_end: float) -> np.ndarray:
@@ -202,10 +207,10 @@ def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, De
     return out
 
 
-def axle_correlations(batch, props, analysis: str = "carriage") -> np.ndarray:
-    """Delay-aligned correlation of the off-bridge APs of axles 1 and 2, per run (the
-    ``"axles"`` estimate of :func:`run_speeds`), for the units-and-signs check
+def axle_correlations(batch, props, analysis: str = "carriage") -> tuple[np.ndarray, np.ndarray]:
+    """Delay-aligned correlation of the off-bridge APs of axles 1 and 2 and the RMS of
+    axle 1's band-passed AP (m), per run (the ``"axles"`` estimate of :func:`run_speeds`),
+    for the units-and-signs check
     :func:`railopt.calibration.problem.check_axle_agreement`."""
-    return np.array(
-        [run_speeds(batch, props, i, analysis)["axles"].correlation for i in range(len(batch.runs))]
-    )
+    est = [run_speeds(batch, props, i, analysis)["axles"] for i in range(len(batch.runs))]
+    return np.array([e.correlation for e in est]), np.array([e.rms_m for e in est])
