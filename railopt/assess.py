@@ -8,6 +8,7 @@ batches (``site.healthy == true``) of the same ``site.id``.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -368,11 +369,10 @@ def assessment_json(result: Assessment) -> dict:
         )
         for k in keys:
             v = getattr(b.damage, k, None) if b.damage is not None else None
-            row[k] = (
-                [float(x) for x in v]
-                if isinstance(v, (tuple, list))
-                else (None if v is None else float(v))
-            )
+            if isinstance(v, (tuple, list)):  # an interval; null where there is none
+                row[k] = [float(x) for x in v] if all(map(math.isfinite, v)) else None
+            else:
+                row[k] = None if v is None else float(v)
         if b.damage is not None:
             row["route"] = b.damage.route
         if b.analysis is not None:

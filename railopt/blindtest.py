@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -122,7 +123,7 @@ def table5(scores: list[Score]) -> str:
     """The analogue of the paper's Table 5 as Markdown."""
 
     def ci(c):
-        return f"{c[0]:.1f} – {c[1]:.1f}" if c else "–"
+        return f"{c[0]:.1f} – {c[1]:.1f}" if c and all(map(math.isfinite, c)) else "–"
 
     rows = []
     for s in sorted(scores, key=lambda s: (s.model, s.profile_id, s.damage_percent, s.batch)):

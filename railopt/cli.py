@@ -7,6 +7,7 @@ still written, marked).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -175,13 +176,27 @@ def cmd_assess(args) -> int:
         else:
             d = b.damage
             print(
-                f"{b.path}: D1 {d.D1_percent:.2f} % [{d.D1_ci95[0]:.2f}, {d.D1_ci95[1]:.2f}], "
-                f"D2 {d.D2_percent:.2f} % [{d.D2_ci95[0]:.2f}, {d.D2_ci95[1]:.2f}]"
+                f"{b.path}: D1 {d.D1_percent:.2f} %{_interval(d.D1_ci95)}, "
+                f"D2 {d.D2_percent:.2f} %{_interval(d.D2_ci95)}{_no_interval(d)}"
             )
     print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
     for b in result.unconverged:
         _warn_unconverged(b.path)
     return _status(bool(result.failed), bool(result.unconverged))
+
+
+def _interval(ci) -> str:
+    """`` [lo, hi]`` of a 95 % interval, or nothing where there is none."""
+    return f" [{ci[0]:.2f}, {ci[1]:.2f}]" if all(map(math.isfinite, ci)) else ""
+
+
+def _no_interval(d) -> str:
+    """Why a batch's D has no interval (too few runs to resample), or nothing."""
+    from .influence import MIN_BOOT_RUNS
+
+    if all(map(math.isfinite, (*d.D1_ci95, *d.D2_ci95))):
+        return ""
+    return f" (no interval: the batch or its baseline has fewer than {MIN_BOOT_RUNS} runs)"
 
 
 def _warn_unconverged(where: str) -> None:

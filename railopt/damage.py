@@ -40,25 +40,28 @@ from .errors import InputError, RailoptError
 from .influence import InfluenceLine
 
 #: How ``route="auto"`` picks the best estimate. The profile-free cross MR-IL when the
-#: bogie's axle spacing leaves it at least half the span (L − d ≥ L/2), the analysis
-#: model is the recording vehicle's (a half-car standing for a carriage's bogie lacks
-#: the body force, which the cross difference keeps) and its error (off-bridge RMS of
-#: the two axles' difference over its on-bridge RMS) is at most MAX_CROSS_ERROR; by
-#: generalised least squares (``cross-gls``) when that error exceeds GLS_ABOVE in the
-#: batch or a baseline, else by ordinary least squares. Otherwise the weights route
-#: (profile as a shared unknown, separated by the runs' load spread) when the loads
-#: vary; else the bridge part of the joint J⁰ (compliance removed; the profile then is
-#: not). Measured on the simulator's blind test (carriage, both bogies, largest error
-#: over 6 states of one profile, OLS against GLS): the error is 0.02-0.05 without sensor
-#: noise, where OLS is the better with the true properties (0.42 against 1.40 points)
-#: and the two are close with calibrated ones (1.47 / 1.24 on profile 1, 0.63 / 1.06 on
-#: profile 2); it is 0.12-0.17 with 3 % noise, where GLS is (1.99 against 4.46). A
+#: analysis model is the recording vehicle's (a half-car standing for a carriage's bogie
+#: lacks the body force, which the cross difference keeps) and its error (off-bridge RMS
+#: of the two axles' difference over its on-bridge RMS) is at most MAX_CROSS_ERROR in the
+#: batch and its baselines; of its ordinary (``cross``) and generalised (``cross-gls``)
+#: least-squares lines the one with the smaller bootstrap spread (:func:`_spread`: the
+#: relative variances of the mid-span and area statistics summed over the batch and its
+#: baselines, which is what the interval of D is made of). Otherwise the weights route
+#: (profile as a shared unknown, separated by the runs' load spread) when the loads vary;
+#: else the bridge part of the joint J⁰ (compliance removed; the profile then is not).
+#: Measured (carriage, largest error of D over the damaged states, cross / cross-gls /
+#: weights; ``scripts/route_study.py``, README "Route rule"): the spread picks the better
+#: of the two cross lines on 3, 4, 5 and 30 m spans (OLS: 3.9 / 0.6 / 0.3 / 0.2 points
+#: against GLS 95 / 5.7 / 1.8 / 12.7, weights 19 / 5.9 / 7.3 / 1.1) and on the noisy blind
+#: test (GLS: 0.96 against OLS 3.28); the 3 m span, whose on-bridge difference is small,
+#: has an error ratio of 0.45-0.55 (clean and noisy full-size spans: 0.01-0.2). A
 #: half-car standing for the carriage's bogie without the body force has 0.22-0.75.
 BEST_ROUTE_RULE = (
-    "cross if L - d >= L/2, complete model and error <= 0.5 "
-    "(cross-gls if error > 0.1 in the batch or a baseline), else weights, else bridge"
+    "cross (complete model, error <= 1): OLS or GLS, the smaller bootstrap spread; "
+    "else weights, else bridge"
 )
-MAX_CROSS_ERROR = 0.5
+MAX_CROSS_ERROR = 1.0
+#: Without bootstrap replicates, GLS is taken when the cross error exceeds this.
 GLS_ABOVE = 0.1
 
 
@@ -142,20 +145,34 @@ def eq24(healthy: float | np.ndarray, damaged: float | np.ndarray):
     return 100.0 * (1.0 - np.asarray(healthy) / np.asarray(damaged))
 
 
+def _spread(group: Sequence[InfluenceLine], route: str) -> float:
+    """Sum over the lines of ``group`` of the relative bootstrap variances of the
+    mid-span and area statistics of ``route`` (NaN without replicates)."""
+    total = 0.0
+    for g in group:
+        line = g.lines[route]
+        if len(line.boot_mid) < 2 or not (line.mid > 0 and line.area > 0):
+            return float("nan")
+        total += np.var(line.boot_mid) / line.mid**2 + np.var(line.boot_area) / line.area**2
+    return float(total)
+
+
 def best_route(il: InfluenceLine, baselines: Sequence[InfluenceLine] = ()) -> str:
     """The route of :data:`BEST_ROUTE_RULE` for this line (and its baselines)."""
-    L, d = il.bridge_length_m, il.spacing_m
     group = [il, *baselines]
     errors = [g.cross_error_ratio for g in group]
-    has = {r: all(r in g.lines for g in group) for r in ("cross", "cross-gls")}
+    cross = [r for r in ("cross", "cross-gls") if all(r in g.lines for g in group)]
     if (
-        (has["cross"] or has["cross-gls"])
-        and L - d >= 0.5 * L
+        cross
         and all(g.complete_model for g in group)
         and all(np.isfinite(e) and e <= MAX_CROSS_ERROR for e in errors)
     ):
-        gls = max(errors) > GLS_ABOVE
-        return "cross-gls" if has["cross-gls"] and (gls or not has["cross"]) else "cross"
+        if len(cross) == 1:
+            return cross[0]
+        spread = {r: _spread(group, r) for r in cross}
+        if all(np.isfinite(v) for v in spread.values()):
+            return min(cross, key=spread.get)
+        return "cross-gls" if max(errors) > GLS_ABOVE else "cross"
     if "weights" in il.lines:
         return "weights"
     return "bridge"

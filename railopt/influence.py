@@ -91,6 +91,10 @@ MIN_LOAD_SPREAD = 0.01
 MIN_COMPLIANCE_R2 = 0.7
 #: Number of bootstrap replicates over runs.
 N_BOOT = 100
+#: Fewest runs a batch needs for its bootstrap intervals: resampling one or two runs
+#: gives one or three distinct replicates, an interval of (nearly) zero width that
+#: would claim a certainty a single crossing does not have.
+MIN_BOOT_RUNS = 3
 ROUTES = ("raw", "cross", "cross-gls", "weights", "profile")
 #: Cut-off wavelength, as a fraction of the span, of the low-pass under the mid-span
 #: reading of the best-estimate lines.
@@ -1514,7 +1518,8 @@ def mr_il(
     margin_m : float, optional
         Off-bridge track used on each side, m (default L).
     n_boot : int
-        Bootstrap replicates over runs (0: none).
+        Bootstrap replicates over runs (0: none; none either below
+        :data:`MIN_BOOT_RUNS` runs).
     seed : int
         Seed of the bootstrap.
     site_id : str, optional
@@ -1579,7 +1584,8 @@ def mr_il(
     unit = 1e-3  # m: APs and deflections are of this order
     scale_j = unit / wbar  # J (m/N) = θ × scale_j
     n_runs = len(refs)
-    idx = _boot_indices(n_runs, n_boot, seed) if n_boot else np.zeros((0, n_runs), int)
+    boot = n_boot and n_runs >= MIN_BOOT_RUNS
+    idx = _boot_indices(n_runs, n_boot, seed) if boot else np.zeros((0, n_runs), int)
     lines, lams, secs = {}, {}, {}
 
     def filt(v):

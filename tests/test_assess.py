@@ -392,3 +392,24 @@ def test_axles_further_apart_than_the_span_is_an_error(tmp_path, capsys):
     assert len(err) == 2
     for ln in err:
         assert "17.00 m apart, longer than the 10.2 m span" in ln
+
+
+def test_single_run_batches_have_no_interval(tmp_path, capsys):
+    """One crossing per batch: D is given, but no bootstrap interval (resampling one run
+    gives a zero-width interval, a certainty one crossing does not have): null in
+    assessment.json and said so on stdout."""
+    paths = []
+    for name in ("healthy", "later"):
+        dst = tmp_path / name
+        shutil.copytree(SAMPLES / name, dst, ignore=shutil.ignore_patterns("truth*"))
+        edit_json(dst / "batch.json", lambda b: b.update(runs=b["runs"][:1]))
+        paths.append(str(dst))
+    out = tmp_path / "a"
+    status = main(["assess", *paths, "--out", str(out), "--globals", "off", "--refine", "off"])
+    assert status == 0
+    rows = json.loads((out / "assessment.json").read_text())["batches"]
+    assert [r["runs"] for r in rows] == [1, 1]
+    for r in rows:
+        assert np.isfinite(r["D1_percent"]) and r["D1_ci95"] is None and r["D2_ci95"] is None
+    later = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(paths[1])]
+    assert len(later) == 1 and "no interval" in later[0] and "[" not in later[0]

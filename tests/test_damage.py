@@ -93,7 +93,7 @@ def test_baseline_of_another_site_or_span_is_refused():
         damage(a, [c])
 
 
-def test_best_route_rule_uses_bridge_part_when_axles_span_most_of_the_bridge():
+def test_best_route_rule_uses_bridge_part_without_a_cross_line():
     il = mr_il(synthetic_batch(n_runs=2, L=20.0, d=17.0, pre=40), 20.0, n_boot=0, routes=("raw",))
     assert best_route(il) == "bridge"
     assert np.isfinite(damage(il, [il]).D1_percent)
@@ -149,3 +149,21 @@ def test_common_mode_error_switches_to_gls_cross_route():
     assert res.D2_percent == pytest.approx(10, abs=1.0)
     assert res.by_route["weights"][0] == pytest.approx(10, abs=1.0)
     assert abs(res.by_route["cross"][1] - 10) > 3 * abs(res.D2_percent - 10)
+
+
+@pytest.mark.parametrize("span", [4.0, 6.0])
+def test_short_span_keeps_the_profile_free_route(span):
+    """A culvert shorter than twice the bogie's axle spacing (L − d < L/2): the cross
+    MR-IL still exists and is free of the 1 mm profile, which the weights and bridge
+    lines are not; the rule keeps it and D is the loss of EI. (On simulated 3-5 m spans
+    the earlier rule, which required L − d ≥ L/2, fell to the weights route: 6-19
+    points off, against 0.3-3.9 by the cross route.)"""
+    kw = dict(n_runs=6, L=span, profile_rms=1e-3, noise=2e-6)
+    EI_s = 1.0e9
+    h = synthetic_batch(EI=EI_s, seed=1, **kw)
+    d = synthetic_batch(EI=EI_s * 0.9, seed=2, **kw)
+    ih, idd = (mr_il(b, span, site_id="s", n_boot=40) for b in (h, d))
+    res = damage(idd, [ih])
+    assert res.route in ("cross", "cross-gls")
+    assert res.D1_percent == pytest.approx(10, abs=1.0)
+    assert res.D2_percent == pytest.approx(10, abs=1.0)
