@@ -270,3 +270,23 @@ def test_cli_bad_scenario_exit_status(tmp_path, capsys):
     assert main(["simulate", str(p), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("railopt: error:") and "bad.toml" in err and "\n" not in err
+
+
+def test_one_process_simulates_each_scenario_afresh(tmp_path):
+    """Two scenarios with the same (profile, state) keys simulated one after the other in
+    this process: the second must not reuse the first's structure solver, which was
+    keyed by (profile, state) only, so that a stiffer deck ran on the matrices of the
+    scenario before it."""
+    from railopt.simulate import scenarios
+
+    short = small_blind(tmp_path)
+    stiff = small_blind(tmp_path, name="stiff.toml")
+    stiff.write_text(stiff.read_text().replace("[bridge]\n", "[bridge]\nEI = 9.0e9\n"))
+    scenarios._SOLVERS.clear()  # the reference: the stiff deck in a process of its own
+    alone = simulate_scenario(stiff, tmp_path / "a", runs=1, workers=1, progress=False)
+    scenarios._SOLVERS.clear()
+    simulate_scenario(short, tmp_path / "b", runs=1, workers=1, progress=False)
+    after = simulate_scenario(stiff, tmp_path / "c", runs=1, workers=1, progress=False)
+    for pa, pc in zip(alone, after, strict=True):
+        a, c = read_truth_ap(pa, "run_000"), read_truth_ap(pc, "run_000")
+        np.testing.assert_array_equal(a["axle1_m"], c["axle1_m"])

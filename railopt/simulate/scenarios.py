@@ -461,6 +461,10 @@ def _draw_local(model: str, mean: dict, veh_cfg: dict, rng) -> dict:
 
 # --- worker side -------------------------------------------------------------------------
 
+#: Structure solvers of the scenario being simulated, by (StructureSpec.key, dt): a
+#: worker reuses one for all the runs of a structure. The key names a structure only
+#: within one scenario, so the in-process path clears it per scenario (pool workers are
+#: fresh processes per call).
 _SOLVERS: OrderedDict = OrderedDict()
 
 
@@ -640,8 +644,15 @@ def simulate_scenario(
             write_json(paths[b] / "truth.json", batch_truth(plan, bp, mril_cache))
 
     if n_workers <= 1:
-        for task in tasks:
-            collect(_run_task(task))
+        # The solver cache is keyed by (profile, state) within one scenario: a cache left
+        # by another scenario simulated earlier in this process would hand its structure
+        # to this one (it did: a test's culvert with a 120 m approach reused for 25 m).
+        _SOLVERS.clear()
+        try:
+            for task in tasks:
+                collect(_run_task(task))
+        finally:
+            _SOLVERS.clear()
     else:
         with process_pool(n_workers) as pool:  # one BLAS thread per worker
             for fut in as_completed([pool.submit(_run_task, t) for t in tasks]):
