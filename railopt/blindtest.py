@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .batch import read_batch, read_truth, write_json
-from .report import markdown_table, write_assessment
+from .report import fixed, markdown_table, write_assessment
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROBLEM = ROOT / "problems" / "blind-test.toml"
@@ -123,7 +123,7 @@ def table5(scores: list[Score]) -> str:
     """The analogue of the paper's Table 5 as Markdown."""
 
     def ci(c):
-        return f"{c[0]:.1f} – {c[1]:.1f}" if c and all(map(math.isfinite, c)) else "–"
+        return f"{fixed(c[0], 1)} – {fixed(c[1], 1)}" if c and all(map(math.isfinite, c)) else "–"
 
     rows = []
     for s in sorted(scores, key=lambda s: (s.model, s.profile_id, s.damage_percent, s.batch)):

@@ -14,6 +14,7 @@ from pathlib import Path
 from .blindtest import MODELS as BLIND_TEST_MODELS
 from .errors import InputError, RailoptError
 from .properties import HALFCAR_MASSES
+from .report import fixed
 
 
 def _out_dir(path: str, force: bool) -> Path:
@@ -176,8 +177,8 @@ def cmd_assess(args) -> int:
         else:
             d = b.damage
             print(
-                f"{b.path}: D1 {d.D1_percent:.2f} %{_interval(d.D1_ci95)}, "
-                f"D2 {d.D2_percent:.2f} %{_interval(d.D2_ci95)}{_no_interval(d)}"
+                f"{b.path}: D1 {fixed(d.D1_percent)} %{_interval(d.D1_ci95)}, "
+                f"D2 {fixed(d.D2_percent)} %{_interval(d.D2_ci95)}{_no_interval(d)}"
             )
     print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
     for b in result.unconverged:
@@ -187,7 +188,7 @@ def cmd_assess(args) -> int:
 
 def _interval(ci) -> str:
     """`` [lo, hi]`` of a 95 % interval, or nothing where there is none."""
-    return f" [{ci[0]:.2f}, {ci[1]:.2f}]" if all(map(math.isfinite, ci)) else ""
+    return f" [{fixed(ci[0])}, {fixed(ci[1])}]" if all(map(math.isfinite, ci)) else ""
 
 
 def _no_interval(d) -> str:

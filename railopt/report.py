@@ -167,6 +167,13 @@ def fig_refinement(entries: Sequence[tuple], path: Path) -> Path:
     return path
 
 
+def fixed(v: float, digits: int = 2) -> str:
+    """``v`` with ``digits`` decimals, a value that rounds to zero without a sign (a
+    healthy baseline's D against itself is ±1e-14, not "-0.00")."""
+    text = f"{v:.{digits}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0 else text
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
     """A Markdown table; floats with 2 decimals, None as '–'."""
 
@@ -174,7 +181,7 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
         if v is None:
             return "–"
         if isinstance(v, float):
-            return f"{v:.2f}"
+            return fixed(v)
         return str(v)
 
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -313,9 +320,9 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
                 r["healthy"],
                 r["runs"],
                 r.get("D1_percent"),
-                f"{ci1[0]:.2f} – {ci1[1]:.2f}" if ci1 else None,
+                f"{fixed(ci1[0])} – {fixed(ci1[1])}" if ci1 else None,
                 r.get("D2_percent"),
-                f"{ci2[0]:.2f} – {ci2[1]:.2f}" if ci2 else None,
+                f"{fixed(ci2[0])} – {fixed(ci2[1])}" if ci2 else None,
                 r.get("D1_paper_percent"),
                 r.get("D2_paper_percent"),
                 r.get("track_sd_d1_mm"),

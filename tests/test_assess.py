@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SAMPLES, edit_json, rewrite_csv, scale_columns
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from railopt.cli import main
 
@@ -413,3 +415,16 @@ def test_single_run_batches_have_no_interval(tmp_path, capsys):
         assert np.isfinite(r["D1_percent"]) and r["D1_ci95"] is None and r["D2_ci95"] is None
     later = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(paths[1])]
     assert len(later) == 1 and "no interval" in later[0] and "[" not in later[0]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-1e3, 1e3, allow_nan=False), st.integers(0, 3))
+def test_reported_numbers_have_no_negative_zero(v, digits):
+    """Tables and stdout show a healthy baseline's ±1e-14 as 0.00, never -0.00; any
+    other value is Python's own rounding."""
+    from railopt.report import fixed
+
+    text = fixed(v, digits)
+    assert float(text) == pytest.approx(float(f"{v:.{digits}f}"), abs=0)
+    assert not (text.startswith("-") and float(text) == 0)
+    assert text.lstrip("-") == f"{v:.{digits}f}".lstrip("-")
