@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 from .batch import read_batch, read_truth, write_json
-from .report import fixed, markdown_table, write_assessment
+from .report import interval, markdown_table, write_assessment
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PROBLEM = ROOT / "problems" / "blind-test.toml"
@@ -122,9 +121,6 @@ def score(result, model: str) -> list[Score]:
 def table5(scores: list[Score]) -> str:
     """The analogue of the paper's Table 5 as Markdown."""
 
-    def ci(c):
-        return f"{fixed(c[0], 1)} – {fixed(c[1], 1)}" if c and all(map(math.isfinite, c)) else "–"
-
     rows = []
     for s in sorted(scores, key=lambda s: (s.model, s.profile_id, s.damage_percent, s.batch)):
         rows.append(
@@ -135,11 +131,11 @@ def table5(scores: list[Score]) -> str:
                 s.damage_percent,
                 s.d1_true,
                 s.D1,
-                ci(s.D1_ci95),
+                interval(s.D1_ci95, 1),
                 s.err1,
                 s.d2_true,
                 s.D2,
-                ci(s.D2_ci95),
+                interval(s.D2_ci95, 1),
                 s.err2,
                 s.D1_paper,
                 s.D2_paper,

@@ -463,6 +463,13 @@ def _knots(h, lo, hi):
     return np.arange(int(np.ceil(lo / h - 1e-9)), int(np.floor(hi / h + 1e-9)) + 1)
 
 
+def _cross_knots(h, d, L, margin=CROSS_MARGIN_M):
+    """Scan knots of the cross MR-IL g on d − margin .. L + margin, or None where the
+    axles are never both near the deck (fewer than 5 knots: no cross line exists)."""
+    kg = _knots(h, d - margin, L + margin)
+    return kg if len(kg) >= 5 else None
+
+
 def _select(k_rows: np.ndarray, knots: np.ndarray) -> sp.csr_matrix:
     """S with S[i, j] = 1 where scan ``k_rows[i]`` is knot ``knots[j]``."""
     pos = k_rows - knots[0]
@@ -750,8 +757,8 @@ def _build_cross(
     """
     h, c = _check(refs)
     d = refs[0].spacing_m
-    kg = _knots(h, d - margin, L + margin)
-    if len(kg) < 5:
+    kg = _cross_knots(h, d, L, margin)
+    if kg is None:
         raise InputError("the axle spacing leaves no cross MR-IL on this span")
     p = len(kg)
     dyn = compliance is not None and all(r.has_dynamic_loads for r in refs)
@@ -1664,8 +1671,11 @@ def mr_il(
     lams["track_compliance"], lams["track_compliance_r2"] = c_track, r2_track
     lams["dynamic_loads"] = float(use_dyn)
     cross_compliance = c_track if use_dyn else None
+    # No cross line where the axles are never both near the deck (d ≥ L + 2 margins):
+    # the route rule then falls back to the weights route.
+    has_cross = _cross_knots(h, d, L) is not None
     for route in ("cross", "cross-gls"):
-        if route not in routes:
+        if route not in routes or not has_cross:
             continue
         if route == "cross-gls":
             # Each bogie's rows whitened by its own off-bridge error spectrum; without
@@ -1696,21 +1706,9 @@ def mr_il(
             lams["cross_sigma2"] = sigma2 * unit**2
         else:
             refs_c = tuple(r for _, group in groups for r in group)
-            try:
-                probc, kg = _build_cross(
-                    refs_c,
-                    L,
-                    wbar,
-                    unit,
-                    j0,
-                    kj,
-                    compliance=cross_compliance,
-                    dynamic_j0=dynamic_j0,
-                )
-            except InputError:
-                # The axles are never both near the deck (d ≥ L + 2 margins): no cross
-                # MR-IL exists; the route rule then falls back to the weights route.
-                continue
+            probc, kg = _build_cross(
+                refs_c, L, wbar, unit, j0, kj, compliance=cross_compliance, dynamic_j0=dynamic_j0
+            )
         xg = kg * h
         x_mid = 0.5 * (L + d)
 

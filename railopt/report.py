@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -174,6 +175,13 @@ def fixed(v: float, digits: int = 2) -> str:
     return text[1:] if text.startswith("-") and float(text) == 0 else text
 
 
+def interval(ci, digits: int = 2) -> str | None:
+    """``lo – hi`` of a 95 % interval for a table, or None where there is none."""
+    if not ci or not all(map(math.isfinite, ci)):
+        return None
+    return f"{fixed(ci[0], digits)} – {fixed(ci[1], digits)}"
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
     """A Markdown table; floats with 2 decimals, None as '–'."""
 
@@ -320,9 +328,9 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
                 r["healthy"],
                 r["runs"],
                 r.get("D1_percent"),
-                f"{fixed(ci1[0])} – {fixed(ci1[1])}" if ci1 else None,
+                interval(ci1),
                 r.get("D2_percent"),
-                f"{fixed(ci2[0])} – {fixed(ci2[1])}" if ci2 else None,
+                interval(ci2),
                 r.get("D1_paper_percent"),
                 r.get("D2_paper_percent"),
                 r.get("track_sd_d1_mm"),

@@ -508,7 +508,7 @@ def _lowpass_decimate(y, fs, f_cut, fs_new):
     return y[..., ::q], q / fs
 
 
-def check_axle_agreement(path, correlations, rms_m=None) -> None:
+def check_axle_agreement(path, correlations, rms_m) -> None:
     """Raise :class:`CalibrationError` when a bogie's two axles do not see the same rail.
 
     Parameters
@@ -517,13 +517,12 @@ def check_axle_agreement(path, correlations, rms_m=None) -> None:
     correlations : array (n_runs,)
         Delay-aligned correlation of the off-bridge APs of axles 1 and 2 per run
         (:func:`railopt.calibration.speed.run_speeds`, ``"axles"``).
-    rms_m : array (n_runs,), optional
+    rms_m : array (n_runs,)
         RMS of axle 1's band-passed off-bridge AP per run, m: below
         :data:`MIN_TRACK_RMS_M` the track is too smooth to align or calibrate on (an
         error of its own, whatever the correlation).
     """
-    med = float(np.median(correlations))
-    rms = float(np.median(rms_m)) if rms_m is not None else float("inf")
+    rms = float(np.median(rms_m))
     # First: on a featureless track the alignment (and so the speeds) is noise, even
     # where it happens to correlate well.
     if rms < MIN_TRACK_RMS_M:
@@ -533,6 +532,7 @@ def check_axle_agreement(path, correlations, rms_m=None) -> None:
             f"{MIN_TRACK_RMS_M * 1e6:g} µm needed): the self-calibration of Section 4 "
             "finds the speeds and masses from the track's irregularities"
         )
+    med = float(np.median(correlations))
     if med >= MIN_AXLE_CORRELATION:
         return
     raise CalibrationError(

@@ -207,7 +207,7 @@ def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, De
     return out
 
 
-def axle_correlations(batch, props, analysis: str = "carriage") -> tuple[np.ndarray, np.ndarray]:
+def axle_agreement(batch, props, analysis: str = "carriage") -> tuple[np.ndarray, np.ndarray]:
     """Delay-aligned correlation of the off-bridge APs of axles 1 and 2 and the RMS of
     axle 1's band-passed AP (m), per run (the ``"axles"`` estimate of :func:`run_speeds`),
     for the units-and-signs check

@@ -464,7 +464,8 @@ def _draw_local(model: str, mean: dict, veh_cfg: dict, rng) -> dict:
 #: Structure solvers of the scenario being simulated, by (StructureSpec.key, dt): a
 #: worker reuses one for all the runs of a structure. The key names a structure only
 #: within one scenario, so the in-process path clears it per scenario (pool workers are
-#: fresh processes per call).
+#: fresh processes per call): otherwise a scenario simulated after another in the same
+#: process ran on the other's matrices (a stiffer deck on a softer one's).
 _SOLVERS: OrderedDict = OrderedDict()
 
 
@@ -644,10 +645,7 @@ def simulate_scenario(
             write_json(paths[b] / "truth.json", batch_truth(plan, bp, mril_cache))
 
     if n_workers <= 1:
-        # The solver cache is keyed by (profile, state) within one scenario: a cache left
-        # by another scenario simulated earlier in this process would hand its structure
-        # to this one (it did: a test's culvert with a 120 m approach reused for 25 m).
-        _SOLVERS.clear()
+        _SOLVERS.clear()  # its keys name structures of this scenario only (see _SOLVERS)
         try:
             for task in tasks:
                 collect(_run_task(task))
