@@ -18,7 +18,7 @@ from .errors import RailoptError
 from .parallel import default_workers, process_pool
 from .profiles import BatchProfiles, profile_batch
 from .properties import Properties
-from .track import TrackCondition, track_condition
+from .track import TrackCondition, TrackTooShort, track_condition
 
 
 @dataclass(frozen=True, eq=False)
@@ -31,9 +31,10 @@ class BatchAnalysis:
     calibration: object | None
     profiles: BatchProfiles
     influence: object
-    track: TrackCondition
+    track: TrackCondition | None
     seconds: float
     refinement: object | None = None
+    track_note: str | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,9 +159,14 @@ def analyse_batch(
     )
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
-    tc = track_condition(profiles)
+    # The track condition is a by-product: a stretch too short for its band loses it
+    # (said in the outputs), not the damage assessment.
+    try:
+        tc, note = track_condition(profiles), None
+    except TrackTooShort as exc:
+        tc, note = None, str(exc)
     seconds = time.perf_counter() - t0
-    return BatchAnalysis(path, batch, props, calib, profiles, il, tc, seconds, refined)
+    return BatchAnalysis(path, batch, props, calib, profiles, il, tc, seconds, refined, note)
 
 
 #: Batches of one vehicle whose off-bridge data calibrate its global properties jointly
@@ -376,7 +382,10 @@ def assessment_json(result: Assessment) -> dict:
         if b.damage is not None:
             row["route"] = b.damage.route
         if b.analysis is not None:
-            row["track_sd_d1_mm"] = b.analysis.track.sd_d1_mm
+            tc = b.analysis.track
+            row["track_sd_d1_mm"] = None if tc is None else tc.sd_d1_mm
+            if b.analysis.track_note:
+                row["track_note"] = b.analysis.track_note
             cal = b.analysis.calibration
             if cal is not None:
                 row["calibration"] = {

@@ -180,6 +180,8 @@ def cmd_assess(args) -> int:
                 f"{b.path}: D1 {fixed(d.D1_percent)} %{_interval(d.D1_ci95)}, "
                 f"D2 {fixed(d.D2_percent)} %{_interval(d.D2_ci95)}{_no_interval(d)}"
             )
+            if b.analysis.track_note:
+                print(f"railopt: note: {b.path}: {b.analysis.track_note}", file=sys.stderr)
     print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
     for b in result.unconverged:
         _warn_unconverged(b.path)

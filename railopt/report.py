@@ -201,6 +201,26 @@ def _slug(path: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(path).name or path)
 
 
+def fig_track(entries: Sequence[tuple], path: Path) -> Path:
+    """Off-bridge batch-mean AP in the EN 13848 D1 band (3-25 m), one line per batch.
+
+    ``entries``: ``(name, grid m, mean AP in the band m, its sd mm)``.
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, x, y, sd in entries:
+        ax.plot(x, np.asarray(y) * 1e3, lw=0.8, label=f"{name} (SD {fixed(sd)} mm)")
+    ax.set_xlabel("position relative to the bridge start (m)")
+    ax.set_ylabel("AP, 3-25 m band (mm, down +)")
+    ax.invert_yaxis()
+    ax.set_title("Track condition before the bridge (batch mean)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
     """``out/assessment.json``, the figures and ``out/report.md`` of an assessment.
 
@@ -280,6 +300,18 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
                 ),
             )
         )
+        tracks = [
+            (_slug(b.path), t.grid, t.mean_ap_d1, t.sd_d1_mm)
+            for b in done
+            if (t := b.analysis.track) is not None
+        ]
+        if tracks:
+            figs.append(
+                (
+                    "Track condition: off-bridge batch-mean AP in the 3-25 m band (EN 13848 D1)",
+                    fig_track(tracks, fig_dir / "track_condition.png"),
+                )
+            )
         first = done[0].analysis
         prof = first.profiles.runs[0]
         L = first.batch.site.bridge_length_m

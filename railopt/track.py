@@ -8,10 +8,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .apparent_profile import bandpass
+from .errors import InputError
 from .profiles import BatchProfiles
 
 #: Longitudinal level band D1 of EN 13848: wavelengths 3 m to 25 m.
 D1_BAND_M = (3.0, 25.0)
+
+
+class TrackTooShort(InputError):
+    """Too little common off-bridge track for the D1 band (the assessment goes on without it)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,15 +42,25 @@ class TrackCondition:
 def track_condition(profiles: BatchProfiles, band=D1_BAND_M) -> TrackCondition:
     """Standard deviation of the off-bridge batch-mean AP in the 3-25 m band.
 
-    Uses the stretch before the bridge where every run and axle has data.
+    Uses the stretch before the bridge where every run and axle has data; it must hold
+    two of the band's longest wavelengths.
+
+    Raises
+    ------
+    TrackTooShort
+        When that stretch is shorter than ``2 * band[1]``.
     """
     stack = profiles.stack  # (runs, axles, K)
     off = profiles.grid < 0
     ok = off & np.all(np.isfinite(stack), axis=(0, 1))
-    if ok.sum() * (profiles.grid[1] - profiles.grid[0]) < 2 * band[1]:
-        raise ValueError("too little common off-bridge track for the track condition")
-    idx = np.flatnonzero(ok)  # contiguous: every run covers one interval of the grid
     dx = float(profiles.grid[1] - profiles.grid[0])
+    length = ok.sum() * dx
+    if length < 2 * band[1]:
+        raise TrackTooShort(
+            f"no track condition: only {length:.1f} m of off-bridge track common to every "
+            f"run and axle, {2 * band[1]:g} m needed for the {band[0]:g}-{band[1]:g} m band"
+        )
+    idx = np.flatnonzero(ok)  # contiguous: every run covers one interval of the grid
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         per_run = stack[:, :, idx]

@@ -28,7 +28,8 @@ optional and defaults as shown in :data:`DEFAULTS`):
 - ``[gps]`` ``sd`` (relative speed error), ``large_probability``, ``large_range``
   (relative size of an occasional large error).
 - ``[noise]`` ``relative_rms`` (white noise, fraction of each channel's RMS),
-  ``acc_bias_mps2`` (constant accelerometer bias).
+  ``acc_bias_mps2`` (constant accelerometer bias), ``rate_bias_radps`` (constant
+  pitch-rate gyro bias, rad/s).
 
 Each batch folder (``profile-1_state-3``, or ``speed-10_damage-5`` with a speed axis)
 holds ``batch.json`` (reference globals), the run files, ``truth.json`` and
@@ -92,7 +93,7 @@ DEFAULTS = {
         "same_fleet": False,
     },
     "gps": {"sd": 0.0, "large_probability": 0.0, "large_range": [0.05, 0.10]},
-    "noise": {"relative_rms": 0.0, "acc_bias_mps2": 0.0},
+    "noise": {"relative_rms": 0.0, "acc_bias_mps2": 0.0, "rate_bias_radps": 0.0},
 }
 #: Geometry is known exactly (FORMAT.md); every other global property gets the noise.
 EXACT = {"L_b", "L_v", "D"}
@@ -244,6 +245,7 @@ def _validate(cfg: dict, path: Path) -> None:
         raise InputError(f"{path}: gps.large_range must be [low, high] with 0 <= low <= high < 1")
     positive("noise.relative_rms", cfg["noise"]["relative_rms"], allow_zero=True)
     positive("noise.acc_bias_mps2", cfg["noise"]["acc_bias_mps2"], allow_zero=True)
+    positive("noise.rate_bias_radps", cfg["noise"]["rate_bias_radps"], allow_zero=True)
 
 
 def _rng(seed: int, *key: int) -> np.random.Generator:
@@ -496,8 +498,8 @@ def _run_task(task):
 
 
 def _noisy(signals: dict, noise: dict, rng) -> dict:
-    rel, bias = noise["relative_rms"], noise["acc_bias_mps2"]
-    if rel == 0 and bias == 0:
+    rel, bias, rate_bias = noise["relative_rms"], noise["acc_bias_mps2"], noise["rate_bias_radps"]
+    if rel == 0 and bias == 0 and rate_bias == 0:
         return signals
     out = {}
     for name, x in signals.items():
@@ -505,6 +507,8 @@ def _noisy(signals: dict, noise: dict, rng) -> dict:
         y = x + rel * rms * rng.standard_normal(len(x))
         if name.endswith("_acc"):
             y = y + bias
+        elif name.endswith("_pitch_rate"):
+            y = y + rate_bias
         out[name] = y
     return out
 
