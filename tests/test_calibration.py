@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from railopt.batch import read_batch, write_batch
 from railopt.calibration import (
@@ -21,7 +23,8 @@ from railopt.calibration import (
     calibrate,
     write_calibration,
 )
-from railopt.calibration.speed import delay_speed
+from railopt.calibration.problem import MIN_CALIBRATION_M
+from railopt.calibration.speed import best_speed, delay_speed
 from railopt.newmark import forward_signals
 from railopt.vehicles import parameter_sets
 
@@ -123,6 +126,39 @@ def test_delay_speed_recovers_known_delay():
     est = delay_speed(lead, trail, dt, base, t_end=5.5, v_guess=v * 1.07)
     assert abs(est.speed_mps / v - 1) < 2e-4
     assert est.correlation > 0.99
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    v=st.floats(12.0, 34.0),
+    extra_m=st.floats(0.0, 30.0),
+    gps_error=st.floats(-0.08, 0.08),
+)
+@example(seed=4, v=33.0, extra_m=0.0, gps_error=0.0)  # before: 19.2 m/s at correlation 1.000
+@example(seed=23, v=27.0, extra_m=10.0, gps_error=0.0)  # before: 40.7 m/s at 0.84
+def test_speed_from_a_record_too_short_for_the_bogie_baseline(seed, v, extra_m, gps_error):
+    """Records from the shortest the calibration accepts (40 m after the first 0.5 s, 3 m
+    before the bridge) to 30 m more: axle 3, 19 m behind axle 1, shares little or none
+    of axle 1's track within them. The speed
+    trusted for the run (:func:`best_speed`) holds the truth inside the box the
+    calibration searches, or there is none (GPS then). Before, the bogie-to-bogie
+    delay over the few metres left was trusted on its correlation (15 of 720 such
+    records: e.g. 19.2 m/s at 1.000 for a run at 33 m/s; on simulated batches with 55 m
+    of approach, 15.5 m/s at 1.000 for one at 27 m/s)."""
+    rng = np.random.default_rng(seed)
+    dt, offsets = 1e-3, (0.0, 2.56, 19.0)
+    prof = random_profile(rng, 300)
+    t_end = (MIN_CALIBRATION_M + 3.0 + extra_m) / v + 0.5
+    t = np.arange(int(t_end / dt) + 1) * dt
+    ap = [prof(50 + v * t - o) for o in offsets]
+    gps = v * (1 + gps_error)
+    est = {
+        name: delay_speed(ap[0], ap[h], dt, offsets[h], t_end, gps)
+        for name, h in (("axles", 1), ("bogies", 2))
+    }
+    best = best_speed(est, gps)
+    assert best is None or abs(best.speed_mps - v) <= max(0.01 * v, 3 * best.sd_mps)
 
 
 def test_problem_jacobian_matches_finite_differences(synth):

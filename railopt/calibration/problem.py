@@ -70,7 +70,7 @@ from ..batch import CARRIAGE, LOCAL_KEYS, Batch
 from ..errors import InputError
 from ..newmark import sdof_filters
 from ..properties import default_properties
-from .speed import run_speeds
+from .speed import MIN_CORRELATION, MIN_WINDOW_M, best_speed, run_speeds
 
 
 class CalibrationError(InputError):
@@ -522,6 +522,14 @@ def check_axle_agreement(path, correlations, rms_m) -> None:
         :data:`MIN_TRACK_RMS_M` the track is too smooth to align or calibrate on (an
         error of its own, whatever the correlation).
     """
+    rms_m, correlations = np.asarray(rms_m, float), np.asarray(correlations, float)
+    aligned = np.isfinite(rms_m)  # a run too short to align its axles has no estimate
+    if not aligned.any():
+        raise CalibrationError(
+            f"{path}: too little off-bridge track to align the two axles of bogie 1 in any "
+            f"run (at least {MIN_WINDOW_M:g} m after the first 0.5 s of the record needed)"
+        )
+    rms_m, correlations = rms_m[aligned], correlations[aligned]
     rms = float(np.median(rms_m))
     # First: on a featureless track the alignment (and so the speeds) is noise, even
     # where it happens to correlate well.
@@ -590,12 +598,15 @@ def build_problem(
         est = run_speeds(
             batch, props, i, "carriage" if batch.vehicle.model == CARRIAGE else analysis
         )
-        best = est.get("bogies", est["axles"])
-        dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
+        best = best_speed(est, gps[i])
+        if best is None:  # no alignment to trust: the GPS reading, with a wide sd below
+            dspeed[i], dsd[i], corr[i] = gps[i], np.nan, 0.0
+        else:
+            dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
         axle_corr[i], axle_rms[i] = est["axles"].correlation, est["axles"].rms_m
     check_axle_agreement(batch.path, axle_corr, axle_rms)
     # A delay estimate with a poor alignment is not trusted: fall back to GPS, wide sd.
-    bad = corr < 0.8
+    bad = corr < MIN_CORRELATION
     v_prior = np.where(bad, gps, dspeed) if speeds_prior is None else np.asarray(speeds_prior)
     v_sd = np.maximum(np.where(bad, 0.05 * gps, dsd), opt.speed_prior_sd_min * v_prior)
     bound = np.maximum(opt.speed_bound, 3 * v_sd / v_prior)

@@ -16,7 +16,7 @@ a cubic spline of the delayed signal.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.interpolate import make_interp_spline
@@ -29,6 +29,30 @@ from scipy.signal import butter, sosfiltfilt
 #: independent sample batches the 1-8 m band gives the speed to ~0.005 %, 2-15 m is biased
 #: by ~0.2 % and 1.5-30 m by up to 1.2 % (``scripts/compare_solvers.py`` reports it).
 ALIGN_BAND_M = (1.0, 8.0)
+#: Least length of track the two aligned records must share, m (two of the band's
+#: longest wavelengths). Below it a bogie-to-bogie alignment on 55 m of approach gave
+#: 15.5 m/s with a correlation of 1.000 (over 0.4 m) for a run at 27.0 m/s, and over 8 m
+#: 3.4 % off at 0.85.
+MIN_WINDOW_M = 2 * ALIGN_BAND_M[1]
+#: Least correlation of a trusted alignment.
+MIN_CORRELATION = 0.8
+#: Largest relative difference between the bogie-to-bogie speed and the axle-to-axle one
+#: (or, without the latter, the GPS reading) for the former to be trusted. A correlation
+#: alone is weak evidence over a short window: the 1-8 m band of a real track is dominated
+#: by its longest waves, a few of which fit in 10-20 m, and a wrong delay can correlate
+#: above 0.8 there (33.9 m/s at 0.85 for a run at 22 m/s). The axle-to-axle speed is
+#: biased by the reference properties' errors (+2.7 to +3.2 % on the blind test, whose
+#: globals are 5 % off; 0.2-0.3 % on the samples); a GPS reading can be 10 % off.
+AGREEMENT = {"axles": 0.05, "gps": 0.12}
+#: Least relative sd of the axle-to-axle speed used on its own (that bias); the
+#: calibration searches 3 sd around the speed it is given.
+AXLE_SD_FLOOR = 0.02
+#: A bogie-to-bogie estimate aligned over less track than this, m, ...
+SHORT_WINDOW_M = 30.0
+#: ... has at least this relative sd: the filter edges of the two records bias it, and
+#: its curvature sd does not show that (1.4 % off at a sd of 0.25 %, 18 m of shared
+#: track at 18 m/s). Approaches of 100 m or more leave windows of 70 m and more.
+SHORT_WINDOW_SD = 0.01
 
 
 @dataclass(frozen=True)
@@ -48,6 +72,8 @@ class DelaySpeed:
     rms_m : float
         RMS of the leading axle's band-passed AP over the aligned window, m (how much
         track there is to align on).
+    window_m : float
+        Length of track the aligned window covers, m.
     """
 
     speed_mps: float
@@ -55,6 +81,8 @@ class DelaySpeed:
     correlation: float
     baseline_m: float
     rms_m: float = float("nan")
+
+    window_m: float = float("nan")
 
 
 def _bandpass(y, fs, v, band_m=ALIGN_BAND_M):
@@ -115,9 +143,14 @@ def delay_speed(
         # trailing axle at time s saw the lead's profile at s - tau: s in [t_start+tau, t_end]
         return (t >= t_start + tau) & (t <= t_end)
 
+    # A correlation over a few metres of track means nothing (a short smooth piece of any
+    # two signals correlates): the aligned window must hold two of the band's longest
+    # wavelengths. Where no delay leaves that much, there is no estimate.
+    n_min = max(10, int(np.ceil(MIN_WINDOW_M / v_guess / dt)))
+
     def misfit(tau):
         ok = window(tau)
-        if ok.sum() < 10:
+        if ok.sum() < n_min:
             return np.inf, 0.0
         pred = spl(t[ok] - tau)
         obs = b[ok]
@@ -125,8 +158,12 @@ def delay_speed(
         return float(np.mean((obs - pred) ** 2)), corr
 
     taus = np.arange(baseline_m / (2 * v_guess), baseline_m / (0.5 * v_guess), dt / 2)
-    taus = taus[taus < t_end - t_start - 1.0] if np.any(taus < t_end - t_start - 1.0) else taus
-    corrs = _coarse_correlations(spl, t, b, taus, t_start, t_end)
+    # Only delays that leave the least window (a preference for longer windows would cut
+    # off the true delay of a short record: 9 % off at 32 m/s on 60 m).
+    taus = taus[taus <= t_end - t_start - n_min * dt]
+    if not len(taus):
+        return DelaySpeed(np.nan, np.nan, 0.0, baseline_m)
+    corrs = _coarse_correlations(spl, t, b, taus, t_start, t_end, n_min)
     k = int(np.argmax(corrs))
     lo, hi = taus[max(k - 2, 0)], taus[min(k + 2, len(taus) - 1)]
     res = minimize_scalar(
@@ -141,13 +178,15 @@ def delay_speed(
     var_tau = mse / max(slope @ slope * n_eff / ok.sum(), 1e-300)
     v = baseline_m / tau
     rms = float(np.sqrt(np.mean(a[window(0.0)] ** 2)))
-    return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m, rms)
+    return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m, rms, ok.sum() * dt * v)
 
 
-def _coarse_correlations(spl, t, b, taus, t_start: float, t_end: float) -> np.ndarray:
+def _coarse_correlations(
+    spl, t, b, taus, t_start: float, t_end: float, n_min: int = 10
+) -> np.ndarray:
     """Normalised correlation of ``spl(t − tau)`` with ``b`` over the window of each tau
-    (``t_start + tau ≤ t ≤ t_end``; 0 for fewer than 10 samples), for ``taus`` half a
-    sample apart.
+    (``t_start + tau ≤ t ≤ t_end``; 0 for fewer than ``n_min`` samples), for ``taus``
+    half a sample apart.
 
     The spline is evaluated only twice, at ``t − taus[0]`` and ``t − taus[1]``: the grid
     of tau ``taus[2m + p]`` is that of ``taus[p]`` shifted by m samples. The values are
@@ -163,7 +202,7 @@ def _coarse_correlations(spl, t, b, taus, t_start: float, t_end: float) -> np.nd
     grids = [spl(base - taus[p]) for p in range(min(2, len(taus)))]
     for j in range(len(taus)):
         lo = int(i0[j])
-        if i1 - lo < 10:
+        if i1 - lo < n_min:
             continue
         m, p = divmod(j, 2)
         pred = grids[p][lo - m : i1 - m]
@@ -205,6 +244,37 @@ def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, De
             run.speed_gps_mps,
         )
     return out
+
+
+def best_speed(est: dict[str, DelaySpeed], gps_mps: float) -> DelaySpeed | None:
+    """The speed estimate of a run to trust, or None (then the GPS reading is all there is).
+
+    The bogie-to-bogie estimate where it aligns and agrees with the axle-to-axle one
+    (:data:`AGREEMENT`), its sd at least :data:`SHORT_WINDOW_SD` where it was aligned
+    over less than :data:`SHORT_WINDOW_M`; else the axle-to-axle one where it aligns,
+    its sd at least :data:`AXLE_SD_FLOOR`.
+
+    Parameters
+    ----------
+    est : dict
+        :func:`run_speeds` of the run.
+    gps_mps : float
+        The run's GPS speed, m/s.
+    """
+    axles, bogies = est["axles"], est.get("bogies")
+    axles_ok = axles.correlation >= MIN_CORRELATION
+    if bogies is not None and bogies.correlation >= MIN_CORRELATION:
+        ref, tol = (axles.speed_mps, "axles") if axles_ok else (gps_mps, "gps")
+        if abs(bogies.speed_mps / ref - 1) <= AGREEMENT[tol]:
+            floor = SHORT_WINDOW_SD if bogies.window_m < SHORT_WINDOW_M else 0.0
+            return _with_sd_floor(bogies, floor)
+    return _with_sd_floor(axles, AXLE_SD_FLOOR) if axles_ok else None
+
+
+def _with_sd_floor(est: DelaySpeed, floor: float) -> DelaySpeed:
+    if est.sd_mps >= floor * est.speed_mps:
+        return est
+    return replace(est, sd_mps=floor * est.speed_mps)
 
 
 def axle_agreement(batch, props, analysis: str = "carriage") -> tuple[np.ndarray, np.ndarray]:
