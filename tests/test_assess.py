@@ -428,3 +428,30 @@ def test_reported_numbers_have_no_negative_zero(v, digits):
     assert float(text) == pytest.approx(float(f"{v:.{digits}f}"), abs=0)
     assert not (text.startswith("-") and float(text) == 0)
     assert text.lstrip("-") == f"{v:.{digits}f}".lstrip("-")
+
+
+def test_short_approach_loses_only_the_track_condition(tmp_path, capsys):
+    """48 m of approach at 6-7 m/s: enough for the calibration (40 m after the first 0.5 s
+    and 3 m before the bridge), not for two 25 m waves of the track condition's band. The
+    damage is assessed (status 0, within a point of the truth); the track SD is null with
+    a note in assessment.json and on stderr. It stopped with a ValueError traceback."""
+    paths = _simulated(
+        tmp_path,
+        "short",
+        f'extends = "{ROOT / "problems" / "blind-test.toml"}"\n'
+        "[scenario]\nruns = 3\nsample_rate_hz = 500.0\nsubsteps = 4\n"
+        "[site]\napproach_m = 48.0\n[bridge]\ndamage_percent = [0.0, 10.0]\n"
+        "[profile]\ncount = 1\n[vehicle]\nspeed_range_mps = [6.0, 7.0]\n",
+    )
+    out = tmp_path / "a"
+    status = main(["assess", *paths, "--out", str(out), "--globals", "off", "--refine", "off"])
+    assert status == 0
+    rows = json.loads((out / "assessment.json").read_text())["batches"]
+    notes = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("railopt: note")]
+    assert len(notes) == 2
+    for r in rows:
+        assert r["track_sd_d1_mm"] is None
+        assert "m of off-bridge track common to every run and axle, 50 m needed" in r["track_note"]
+    truth = json.loads((Path(paths[1]) / "truth.json").read_text())
+    assert abs(rows[1]["D1_percent"] - truth["d1_true"]) < 1.0
+    assert abs(rows[1]["D2_percent"] - truth["d2_true"]) < 1.0
