@@ -290,3 +290,19 @@ def test_one_process_simulates_each_scenario_afresh(tmp_path):
     for pa, pc in zip(alone, after, strict=True):
         a, c = read_truth_ap(pa, "run_000"), read_truth_ap(pc, "run_000")
         np.testing.assert_array_equal(a["axle1_m"], c["axle1_m"])
+
+
+def test_sensor_biases_go_to_their_own_channels():
+    """``acc_bias_mps2`` shifts the accelerations only, ``rate_bias_radps`` the pitch
+    rates only; without noise the signals are returned untouched."""
+    from railopt.simulate.scenarios import _noisy
+
+    t = np.linspace(0, 1, 1001)
+    sig = {"bogie1_acc": np.sin(9 * t), "bogie1_pitch_rate": 0.01 * np.cos(7 * t)}
+    quiet = {"relative_rms": 0.0, "acc_bias_mps2": 0.0, "rate_bias_radps": 0.0}
+    assert _noisy(sig, quiet, np.random.default_rng(0)) is sig
+    out = _noisy(
+        sig, {**quiet, "acc_bias_mps2": 0.01, "rate_bias_radps": 1e-3}, np.random.default_rng(0)
+    )
+    assert np.allclose(out["bogie1_acc"] - sig["bogie1_acc"], 0.01, rtol=0, atol=1e-15)
+    assert np.allclose(out["bogie1_pitch_rate"] - sig["bogie1_pitch_rate"], 1e-3, atol=1e-15)
