@@ -37,7 +37,7 @@ def _progress(desc: str):
 def cmd_profile(args) -> int:
     from .batch import read_batch
     from .calibration.problem import check_axle_agreement
-    from .calibration.speed import axle_agreement
+    from .calibration.speed import axle_agreement, gps_speed_hint
     from .profiles import profile_batch, write_profiles
     from .properties import default_properties, read_properties
 
@@ -46,7 +46,11 @@ def cmd_profile(args) -> int:
         read_properties(args.properties, batch) if args.properties else default_properties(batch)
     )
     # the calibration's units-and-signs check, before anything is written
-    check_axle_agreement(batch.path, *axle_agreement(batch, props, args.model))
+    check_axle_agreement(
+        batch.path,
+        *axle_agreement(batch, props, args.model),
+        hint=lambda: gps_speed_hint(batch, props, args.model),
+    )
     out = _out_dir(args.out, args.force)
     profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
     write_profiles(out, profiles)

@@ -335,6 +335,36 @@ def test_wrong_units_or_pitch_sign_is_an_error(tmp_path, capsys, factors, ratio)
         assert "units" in ln and f"correlation of their APs {ratio}" in ln
 
 
+@pytest.mark.parametrize(
+    "factor, said",
+    [(3.6, "look like km/h"), (1 / 0.44704, "look like mph"), (5.0, "times too high")],
+)
+def test_gps_speeds_in_other_units_are_said_so(tmp_path, capsys, factor, said):
+    """GPS speeds in km/h or mph put the true speed outside the 0.5-2x window the
+    alignment searches: the axles then disagree, and the message names the GPS speeds
+    and their likely unit, not the bogie signals (which it blamed before), status 2;
+    ``profile`` says the same."""
+    paths = []
+    for name in ("healthy", "later"):
+        dst = tmp_path / name
+        shutil.copytree(SAMPLES / name, dst)
+        edit_json(
+            dst / "batch.json",
+            lambda b: [r.update(speed_gps_mps=r["speed_gps_mps"] * factor) for r in b["runs"]],
+        )
+        paths.append(str(dst))
+    status = main(["assess", *paths, "--out", str(tmp_path / "out"), "--method", "lsq"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("railopt:")]
+    assert status == 2 and len(err) == 2
+    for ln, p in zip(err, paths, strict=True):
+        assert ln.startswith(f"railopt: error: {p}: the GPS speeds do not fit the records")
+        assert "speed_gps_mps must be in m/s and they " in ln and said in ln
+        assert "units of the bogie" not in ln
+    assert main(["profile", paths[0], "--out", str(tmp_path / "p")]) == 2
+    (ln,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("railopt:")]
+    assert said in ln
+
+
 @pytest.mark.slow
 def test_every_channel_inverted_is_an_error(tmp_path, capsys):
     """Every channel inverted (up positive): the axles still agree, but the deck comes

@@ -196,7 +196,7 @@ def test_mril_beam_plan_and_truth():
 def test_noisy_problem_extends_the_blind_test():
     base = load_scenario(PROBLEMS / "blind-test.toml")
     noisy = load_scenario(PROBLEMS / "blind-test-noisy.toml")
-    assert noisy["noise"] == {"relative_rms": 0.03, "acc_bias_mps2": 0.01}
+    assert noisy["noise"] == {"relative_rms": 0.03, "acc_bias_mps2": 0.01, "rate_bias_radps": 0.0}
     assert {k: v for k, v in noisy.items() if k != "noise"} == {
         k: v for k, v in base.items() if k != "noise"
     }

@@ -70,7 +70,14 @@ from ..batch import CARRIAGE, LOCAL_KEYS, Batch
 from ..errors import InputError
 from ..newmark import sdof_filters
 from ..properties import default_properties
-from .speed import MIN_CORRELATION, MIN_WINDOW_M, best_speed, run_speeds
+from .speed import (
+    AGREEMENT,
+    MIN_CORRELATION,
+    MIN_WINDOW_M,
+    best_speed,
+    gps_speed_hint,
+    run_speeds,
+)
 
 
 class CalibrationError(InputError):
@@ -508,7 +515,7 @@ def _lowpass_decimate(y, fs, f_cut, fs_new):
     return y[..., ::q], q / fs
 
 
-def check_axle_agreement(path, correlations, rms_m) -> None:
+def check_axle_agreement(path, correlations, rms_m, hint=None) -> None:
     """Raise :class:`CalibrationError` when a bogie's two axles do not see the same rail.
 
     Parameters
@@ -521,6 +528,10 @@ def check_axle_agreement(path, correlations, rms_m) -> None:
         RMS of axle 1's band-passed off-bridge AP per run, m: below
         :data:`MIN_TRACK_RMS_M` the track is too smooth to align or calibrate on (an
         error of its own, whatever the correlation).
+    hint : callable, optional
+        Called when the axles disagree; a message it returns (e.g.
+        :func:`railopt.calibration.speed.gps_speed_hint`) replaces the one about the
+        bogie signals' units.
     """
     rms_m, correlations = np.asarray(rms_m, float), np.asarray(correlations, float)
     aligned = np.isfinite(rms_m)  # a run too short to align its axles has no estimate
@@ -543,12 +554,30 @@ def check_axle_agreement(path, correlations, rms_m) -> None:
     med = float(np.median(correlations))
     if med >= MIN_AXLE_CORRELATION:
         return
+    cause = hint() if hint is not None else None
+    if cause:
+        raise CalibrationError(f"{path}: {cause}")
     raise CalibrationError(
         f"{path}: the two axles of bogie 1 do not see the same track off the bridge "
         f"(median correlation of their APs {med:.2f}, at least {MIN_AXLE_CORRELATION:g} "
         "expected): check the units of the bogie signals (m/s², rad/s) and their signs "
         "(down positive; pitch positive when the leading end moves down)"
     )
+
+
+def _check_length(batch: Batch, x_start, opt: ProblemOptions) -> float:
+    """The common off-bridge stretch's start (m, < 0) from each run's first usable
+    position ``x_start``; :class:`CalibrationError` when it leaves less than
+    :data:`MIN_CALIBRATION_M` before the margin."""
+    k = int(np.argmax(x_start))
+    length = -opt.margin_m - float(x_start[k])
+    if length < MIN_CALIBRATION_M:
+        raise CalibrationError(
+            f"{batch.path}: only {max(length, 0):.1f} m of off-bridge track common to all runs "
+            f"(run {batch.runs[k].file} is the shortest); calibration needs at least "
+            f"{MIN_CALIBRATION_M:g} m"
+        )
+    return float(x_start[k])
 
 
 def build_problem(
@@ -588,23 +617,29 @@ def build_problem(
 
     # --- speeds: delay-based estimates, the prior centre
     gps = np.array([r.speed_gps_mps for r in batch.runs])
+    t_entry = np.array([r.bridge_entry_time_s for r in batch.runs])
+    # Records too short even at the fastest speed a GPS reading allows are refused before
+    # the speeds are estimated: on a few metres the alignment is noise, and its low
+    # correlation would be blamed on the units of the signals.
+    _check_length(batch, (1 + AGREEMENT["gps"]) * gps * (opt.t_skip_s - t_entry), opt)
     dspeed = np.empty(n)
     dsd = np.empty(n)
     corr = np.empty(n)
     axle_corr = np.empty(n)
     axle_rms = np.empty(n)
+    # speed is the run's, whatever the analysis model: use every bogie the batch has
+    speed_model = "carriage" if batch.vehicle.model == CARRIAGE else analysis
     for i in range(n):
-        # speed is the run's, whatever the analysis model: use every bogie the batch has
-        est = run_speeds(
-            batch, props, i, "carriage" if batch.vehicle.model == CARRIAGE else analysis
-        )
+        est = run_speeds(batch, props, i, speed_model)
         best = best_speed(est, gps[i])
         if best is None:  # no alignment to trust: the GPS reading, with a wide sd below
             dspeed[i], dsd[i], corr[i] = gps[i], np.nan, 0.0
         else:
             dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
         axle_corr[i], axle_rms[i] = est["axles"].correlation, est["axles"].rms_m
-    check_axle_agreement(batch.path, axle_corr, axle_rms)
+    check_axle_agreement(
+        batch.path, axle_corr, axle_rms, hint=lambda: gps_speed_hint(batch, props, speed_model)
+    )
     # A delay estimate with a poor alignment is not trusted: fall back to GPS, wide sd.
     bad = corr < MIN_CORRELATION
     v_prior = np.where(bad, gps, dspeed) if speeds_prior is None else np.asarray(speeds_prior)
@@ -620,17 +655,8 @@ def build_problem(
     # --- grid: every axle of every run inside [t_skip, its own bridge entry - margin]
     sys0 = props.vehicle(0, analysis).system()
     offsets = np.asarray(sys0.axle_offsets_m, float)
-    t_entry = np.array([r.bridge_entry_time_s for r in batch.runs])
-    x_lo = float(np.max(v_lo * (opt.t_skip_s - t_entry)))  # axle 1 at t_skip, slowest
+    x_lo = _check_length(batch, v_lo * (opt.t_skip_s - t_entry), opt)  # axle 1 at t_skip
     x_hi = -opt.margin_m
-    length = x_hi - x_lo
-    if length < MIN_CALIBRATION_M:
-        worst = batch.runs[int(np.argmax(v_lo * (opt.t_skip_s - t_entry)))].file
-        raise CalibrationError(
-            f"{batch.path}: only {max(length, 0):.1f} m of off-bridge track common to all runs "
-            f"(run {worst} is the shortest); calibration needs at least "
-            f"{MIN_CALIBRATION_M:g} m"
-        )
     grid = np.arange(np.ceil(x_lo / dx), np.floor(x_hi / dx) + 1) * dx
 
     # --- per run: base and body forcing

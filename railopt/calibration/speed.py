@@ -224,12 +224,8 @@ def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, De
         Run index.
     analysis : {"carriage", "halfcar"}
     """
-    from ..apparent_profile import apparent_profile
-
     run = batch.runs[i]
-    sysm = props.vehicle(i, analysis).system()
-    ap = apparent_profile(sysm, {c: run.signals[c] for c in sysm.channels}, batch.dt)
-    offs = np.asarray(sysm.axle_offsets_m)
+    ap, offs = _run_ap(batch, props, i, analysis)
     out = {}
     pairs = {"axles": 1}
     if len(offs) > 2:
@@ -244,6 +240,62 @@ def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, De
             run.speed_gps_mps,
         )
     return out
+
+
+def _run_ap(batch, props, i: int, analysis: str):
+    """APs in time of run ``i`` (reference properties) and the axle offsets, m."""
+    from ..apparent_profile import apparent_profile
+
+    sysm = props.vehicle(i, analysis).system()
+    signals = {c: batch.runs[i].signals[c] for c in sysm.channels}
+    return apparent_profile(sysm, signals, batch.dt), np.asarray(sysm.axle_offsets_m)
+
+
+#: Units a GPS speed may have been written in by mistake, with their factor to m/s.
+SPEED_UNITS = {"km/h": 1 / 3.6, "mph": 0.44704, "knots": 0.514444}
+
+
+def gps_speed_hint(batch, props, analysis: str = "carriage", runs: int = 3) -> str | None:
+    """Why a bogie's two axles do not align, when the GPS speeds are the cause; else None.
+
+    The alignment searches 0.5-2× the GPS speed: a speed in km/h puts the true one
+    outside. The axles of the first ``runs`` runs are aligned again around the GPS
+    speed read in each of :data:`SPEED_UNITS` and around 1/4 and 4 times it.
+    """
+    n = min(runs, len(batch.runs))
+    aps = [_run_ap(batch, props, i, analysis) for i in range(n)]
+    for f in [*SPEED_UNITS.values(), 0.25, 4.0]:
+        est = []
+        for i, (ap, offs) in enumerate(aps):
+            run = batch.runs[i]
+            e = delay_speed(
+                ap[0],
+                ap[1],
+                batch.dt,
+                float(offs[1] - offs[0]),
+                run.bridge_entry_time_s,
+                f * run.speed_gps_mps,
+            )
+            est.append((e, run))
+        if np.median([e.correlation for e, _ in est]) < 0.9:
+            continue
+        e, run = max(est, key=lambda er: er[0].correlation)
+        ratio = e.speed_mps / run.speed_gps_mps  # the GPS reading times this is in m/s
+        # the unit is the one the found speed fits, not the window that found it
+        unit = min(SPEED_UNITS, key=lambda u: abs(ratio / SPEED_UNITS[u] - 1))
+        unit = unit if abs(ratio / SPEED_UNITS[unit] - 1) < 0.15 else None
+        if unit:
+            said = f"they look like {unit}"
+        elif ratio < 1:
+            said = f"they are {1 / ratio:.2f} times too high"
+        else:
+            said = f"they are {ratio:.2f} times too low"
+        return (
+            f"the GPS speeds do not fit the records: the two axles of bogie 1 align at "
+            f"{e.speed_mps:.1f} m/s in {run.file}, whose speed_gps_mps is "
+            f"{run.speed_gps_mps:g}; speed_gps_mps must be in m/s and {said}"
+        )
+    return None
 
 
 def best_speed(est: dict[str, DelaySpeed], gps_mps: float) -> DelaySpeed | None:
