@@ -9,6 +9,14 @@ from pathlib import Path
 import numpy as np
 
 
+def _save(fig, path: Path) -> Path:
+    """Lay out, write (120 dpi) and close a figure; its path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _plt().close(fig)
+    return path
+
+
 def _plt():
     import matplotlib
 
@@ -35,10 +43,7 @@ def fig_mean_il(entries: Sequence[tuple], path: Path, title="Mean fundamental MR
     ax.invert_yaxis()  # deflection is positive downward
     ax.set_title(title)
     ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def fig_box_mid_span(entries: Sequence[tuple], path: Path, title="Mid-span MR-IL per batch"):
@@ -54,10 +59,7 @@ def fig_box_mid_span(entries: Sequence[tuple], path: Path, title="Mid-span MR-IL
     )
     ax.set_ylabel("mid-span J⁰ (mm/MN)")
     ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def fig_properties(
@@ -87,10 +89,7 @@ def fig_properties(
     axes[0].legend(fontsize=7)
     axes[0].set_title(title)
     axes[-1].set_xlabel("run")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def fig_ap_bridge(
@@ -122,10 +121,7 @@ def fig_ap_bridge(
     ax.invert_yaxis()
     ax.set_title(title)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def fig_convergence(histories: dict, path: Path, title="Solver convergence") -> Path:
@@ -140,10 +136,7 @@ def fig_convergence(histories: dict, path: Path, title="Solver convergence") -> 
     ax.set_ylabel("objective")
     ax.set_title(title)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def fig_refinement(entries: Sequence[tuple], path: Path) -> Path:
@@ -162,10 +155,7 @@ def fig_refinement(entries: Sequence[tuple], path: Path) -> Path:
     ax.set_ylabel("R² of c·ΔQ off the bridge")
     ax.set_title("Within-bogie agreement (railopt.refine)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def fixed(v: float, digits: int = 2) -> str:
@@ -215,10 +205,7 @@ def fig_track(entries: Sequence[tuple], path: Path) -> Path:
     ax.invert_yaxis()
     ax.set_title("Track condition before the bridge (batch mean)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
