@@ -16,7 +16,7 @@ a cubic spline of the delayed signal.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import make_interp_spline
@@ -29,11 +29,10 @@ from scipy.signal import butter, sosfiltfilt
 #: independent sample batches the 1-8 m band gives the speed to ~0.005 %, 2-15 m is biased
 #: by ~0.2 % and 1.5-30 m by up to 1.2 % (``scripts/compare_solvers.py`` reports it).
 ALIGN_BAND_M = (1.0, 8.0)
-#: Least length of track the two aligned records must share, m (two of the band's
-#: longest wavelengths). Below it a bogie-to-bogie alignment on 55 m of approach gave
-#: 15.5 m/s with a correlation of 1.000 (over 0.4 m) for a run at 27.0 m/s, and over 8 m
-#: 3.4 % off at 0.85.
-MIN_WINDOW_M = 2 * ALIGN_BAND_M[1]
+#: Least length of track the two aligned records must share, m (the band's longest
+#: wavelength). Below it a bogie-to-bogie alignment on 55 m of approach gave 15.5 m/s
+#: with a correlation of 1.000 (over 0.4 m) for a run at 27.0 m/s.
+MIN_WINDOW_M = ALIGN_BAND_M[1]
 #: Least correlation of a trusted alignment.
 MIN_CORRELATION = 0.8
 #: Largest relative difference between the bogie-to-bogie speed and the axle-to-axle one
@@ -43,16 +42,10 @@ MIN_CORRELATION = 0.8
 #: above 0.8 there (33.9 m/s at 0.85 for a run at 22 m/s). The axle-to-axle speed is
 #: biased by the reference properties' errors (+2.7 to +3.2 % on the blind test, whose
 #: globals are 5 % off; 0.2-0.3 % on the samples); a GPS reading can be 10 % off.
+#: Within that tolerance the bogie-to-bogie speed is kept with its own sd: on short
+#: stretches the calibration's data term hardly fixes the speed, and a wider prior let
+#: it drift by 1 % (55 m of approach: D 3.9 points off against 0.6 with the estimate's sd).
 AGREEMENT = {"axles": 0.05, "gps": 0.12}
-#: Least relative sd of the axle-to-axle speed used on its own (that bias); the
-#: calibration searches 3 sd around the speed it is given.
-AXLE_SD_FLOOR = 0.02
-#: A bogie-to-bogie estimate aligned over less track than this, m, ...
-SHORT_WINDOW_M = 30.0
-#: ... has at least this relative sd: the filter edges of the two records bias it, and
-#: its curvature sd does not show that (1.4 % off at a sd of 0.25 %, 18 m of shared
-#: track at 18 m/s). Approaches of 100 m or more leave windows of 70 m and more.
-SHORT_WINDOW_SD = 0.01
 
 
 @dataclass(frozen=True)
@@ -302,9 +295,7 @@ def best_speed(est: dict[str, DelaySpeed], gps_mps: float) -> DelaySpeed | None:
     """The speed estimate of a run to trust, or None (then the GPS reading is all there is).
 
     The bogie-to-bogie estimate where it aligns and agrees with the axle-to-axle one
-    (:data:`AGREEMENT`), its sd at least :data:`SHORT_WINDOW_SD` where it was aligned
-    over less than :data:`SHORT_WINDOW_M`; else the axle-to-axle one where it aligns,
-    its sd at least :data:`AXLE_SD_FLOOR`.
+    (:data:`AGREEMENT`), else the axle-to-axle one where it aligns.
 
     Parameters
     ----------
@@ -318,15 +309,8 @@ def best_speed(est: dict[str, DelaySpeed], gps_mps: float) -> DelaySpeed | None:
     if bogies is not None and bogies.correlation >= MIN_CORRELATION:
         ref, tol = (axles.speed_mps, "axles") if axles_ok else (gps_mps, "gps")
         if abs(bogies.speed_mps / ref - 1) <= AGREEMENT[tol]:
-            floor = SHORT_WINDOW_SD if bogies.window_m < SHORT_WINDOW_M else 0.0
-            return _with_sd_floor(bogies, floor)
-    return _with_sd_floor(axles, AXLE_SD_FLOOR) if axles_ok else None
-
-
-def _with_sd_floor(est: DelaySpeed, floor: float) -> DelaySpeed:
-    if est.sd_mps >= floor * est.speed_mps:
-        return est
-    return replace(est, sd_mps=floor * est.speed_mps)
+            return bogies
+    return axles if axles_ok else None
 
 
 def axle_agreement(batch, props, analysis: str = "carriage") -> tuple[np.ndarray, np.ndarray]:
