@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .vehicles import LOCAL
+
 
 def _save(fig, path: Path) -> Path:
     """Lay out, write (120 dpi) and close a figure; its path."""
@@ -71,11 +73,12 @@ def fig_properties(
 ) -> Path:
     """Calibrated m_v, I_v and speed per run (Figure 10), with truth and start if known.
 
-    Each dict maps ``m_v``, ``I_v``, ``speed_mps`` to per-run arrays.
+    Each dict maps ``m_v``, ``I_v`` (``m_s``, ``I_s`` for a 2-axle vehicle),
+    ``speed_mps`` to per-run arrays.
     """
     plt = _plt()
-    keys = [k for k in ("m_v", "I_v", "speed_mps") if k in estimated]
-    units = {"m_v": "kg", "I_v": "kg m²", "speed_mps": "m/s"}
+    units = {"m_v": "kg", "I_v": "kg m²", "m_s": "kg", "I_s": "kg m²", "speed_mps": "m/s"}
+    keys = [k for k in units if k in estimated]
     fig, axes = plt.subplots(len(keys), 1, figsize=(7, 2.3 * len(keys)), sharex=True)
     axes = np.atleast_1d(axes)
     for ax, k in zip(axes, keys, strict=True):
@@ -315,21 +318,17 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
         for b in done:
             if b.analysis.calibration is None:
                 continue
-            props = b.analysis.properties
-            est = {
-                "m_v": [r.local.get("m_v") for r in props.runs],
-                "I_v": [r.local.get("I_v") for r in props.runs],
-                "speed_mps": [r.speed_mps for r in props.runs],
-            }
-            start = {
-                "m_v": [b.analysis.batch.vehicle.local_mean.get("m_v")] * len(props.runs),
-                "I_v": [b.analysis.batch.vehicle.local_mean.get("I_v")] * len(props.runs),
-                "speed_mps": [r.speed_gps_mps for r in b.analysis.batch.runs],
-            }
+            props, batch = b.analysis.properties, b.analysis.batch
+            keys = (*LOCAL[batch.vehicle.model], "speed_mps")  # m_v, I_v or m_s, I_s
+            est = {k: [r.local.get(k) for r in props.runs] for k in keys[:2]}
+            est["speed_mps"] = [r.speed_mps for r in props.runs]
+            start = {k: [batch.vehicle.local_mean.get(k)] * len(props.runs) for k in keys[:2]}
+            start["speed_mps"] = [r.speed_gps_mps for r in batch.runs]
             truth = (truths or {}).get(b.path)
             true = None
             if truth and "runs" in truth:
-                true = {k: [r[k] for r in truth["runs"]] for k in ("m_v", "I_v", "speed_mps")}
+                true = {k: [r.get(k) for r in truth["runs"]] for k in keys}
+                true = {k: v for k, v in true.items() if None not in v}
             name = f"properties_{_slug(b.path)}.png"
             figs.append(
                 (

@@ -485,3 +485,23 @@ def test_short_approach_loses_only_the_track_condition(tmp_path, capsys):
     truth = json.loads((Path(paths[1]) / "truth.json").read_text())
     assert abs(rows[1]["D1_percent"] - truth["d1_true"]) < 1.0
     assert abs(rows[1]["D2_percent"] - truth["d2_true"]) < 1.0
+
+
+def test_blind_test_of_a_two_axle_vehicle_writes_its_report(tmp_path, capsys):
+    """A ``halfcar-2axle`` fleet (the wagon of problems/vehicles.toml): the report's
+    properties figure takes that vehicle's local masses (m_s, I_s), where it asked for
+    m_v and stopped with a KeyError traceback; status 0, one figure per batch."""
+    problem = tmp_path / "wagon.toml"
+    problem.write_text(
+        f'extends = "{ROOT / "problems" / "blind-test.toml"}"\n'
+        "[scenario]\nruns = 3\n[bridge]\ndamage_percent = [0.0, 8.0]\n[profile]\ncount = 1\n"
+        "[vehicle]\nparameters = 'wagon-2axle'\nmass_sd = 0.05\ninertia_sd = 0.03\n"
+    )
+    out = tmp_path / "bt"
+    args = ["blind-test", "--problem", str(problem), "--out", str(out), "--models", "halfcar"]
+    assert main(args) == 0
+    figs = sorted((out / "halfcar" / "figures").glob("properties_*.png"))
+    assert len(figs) == 2 and all(f.stat().st_size > 1000 for f in figs)
+    rows = json.loads((out / "halfcar" / "assessment.json").read_text())["batches"]
+    assert [r["healthy"] for r in rows].count(True) == 1
+    assert all(np.isfinite(r["D1_percent"]) for r in rows)
