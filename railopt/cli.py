@@ -14,7 +14,7 @@ from pathlib import Path
 from .blindtest import MODELS as BLIND_TEST_MODELS
 from .errors import InputError, RailoptError
 from .properties import HALFCAR_MASSES
-from .report import fixed
+from .report import fixed, interval
 
 
 def _out_dir(path: str, force: bool) -> Path:
@@ -194,7 +194,8 @@ def cmd_assess(args) -> int:
 
 def _interval(ci) -> str:
     """`` [lo, hi]`` of a 95 % interval, or nothing where there is none."""
-    return f" [{fixed(ci[0])}, {fixed(ci[1])}]" if all(map(math.isfinite, ci)) else ""
+    text = interval(ci, sep=", ")
+    return f" [{text}]" if text else ""
 
 
 def _no_interval(d) -> str:

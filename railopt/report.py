@@ -168,11 +168,11 @@ def fixed(v: float, digits: int = 2) -> str:
     return text[1:] if text.startswith("-") and float(text) == 0 else text
 
 
-def interval(ci, digits: int = 2) -> str | None:
+def interval(ci, digits: int = 2, sep: str = " – ") -> str | None:
     """``lo – hi`` of a 95 % interval for a table, or None where there is none."""
     if not ci or not all(map(math.isfinite, ci)):
         return None
-    return f"{fixed(ci[0], digits)} – {fixed(ci[1], digits)}"
+    return f"{fixed(ci[0], digits)}{sep}{fixed(ci[1], digits)}"
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:

@@ -72,6 +72,7 @@ from ..newmark import sdof_filters
 from ..properties import default_properties
 from .speed import (
     AGREEMENT,
+    MIN_AXLE_CORRELATION,
     MIN_CORRELATION,
     MIN_WINDOW_M,
     best_speed,
@@ -89,14 +90,6 @@ class CalibrationError(InputError):
 #: masses are only determined with at least about two of them in the record.
 MIN_CALIBRATION_M = 40.0
 
-#: Least median (over the runs) of the delay-aligned correlation between the off-bridge
-#: APs of a bogie's two axles, computed with the reference properties. Both axles roll
-#: over the same rail, so it is 0.98-1.00 on every batch we have (four simulator
-#: configurations with and without noise, the independent samples); bogie signals in
-#: other units or with the other sign convention break the agreement (accelerations in
-#: g: 0.81; pitch rates in deg/s: 0.77; pitch sign flipped: 0.35) and would otherwise
-#: give wrong numbers without a word.
-MIN_AXLE_CORRELATION = 0.9
 #: Least RMS of the off-bridge AP at 1-8 m wavelengths for the calibration to have
 #: track to work on, m. Measured 190-340 µm on every batch we have (five configurations,
 #: the independent samples); 0.0 on the bare beam of Section 5, where the low agreement of
@@ -171,6 +164,8 @@ class CalibrationProblem:
     lower, upper : ndarray (n, 3)  box for the solvers (physical units)
     sigma : float  data noise scale, m
     gps, delay_speed, delay_sd : ndarray (n,)
+        m/s; on runs without a trusted alignment (``info["delay_failed"]``) the GPS
+        reading and 5 % of it.
     """
 
     files: tuple[str, ...]
@@ -632,18 +627,17 @@ def build_problem(
     for i in range(n):
         est = run_speeds(batch, props, i, speed_model)
         best = best_speed(est, gps[i])
-        if best is None:  # no alignment to trust: the GPS reading, with a wide sd below
-            dspeed[i], dsd[i], corr[i] = gps[i], np.nan, 0.0
+        if best is None:  # no alignment to trust: the GPS reading, with a wide sd
+            dspeed[i], dsd[i], corr[i] = gps[i], 0.05 * gps[i], 0.0
         else:
             dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
         axle_corr[i], axle_rms[i] = est["axles"].correlation, est["axles"].rms_m
     check_axle_agreement(
         batch.path, axle_corr, axle_rms, hint=lambda: gps_speed_hint(batch, props, speed_model)
     )
-    # A delay estimate with a poor alignment is not trusted: fall back to GPS, wide sd.
-    bad = corr < MIN_CORRELATION
-    v_prior = np.where(bad, gps, dspeed) if speeds_prior is None else np.asarray(speeds_prior)
-    v_sd = np.maximum(np.where(bad, 0.05 * gps, dsd), opt.speed_prior_sd_min * v_prior)
+    bad = corr < MIN_CORRELATION  # the runs on their GPS reading
+    v_prior = dspeed if speeds_prior is None else np.asarray(speeds_prior)
+    v_sd = np.maximum(dsd, opt.speed_prior_sd_min * v_prior)
     bound = np.maximum(opt.speed_bound, 3 * v_sd / v_prior)
     v_lo, v_hi = v_prior * (1 - bound), v_prior * (1 + bound)
 

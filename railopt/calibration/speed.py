@@ -35,6 +35,14 @@ ALIGN_BAND_M = (1.0, 8.0)
 MIN_WINDOW_M = ALIGN_BAND_M[1]
 #: Least correlation of a trusted alignment.
 MIN_CORRELATION = 0.8
+#: Least median (over the runs) of the delay-aligned correlation between the off-bridge
+#: APs of a bogie's two axles, computed with the reference properties. Both axles roll
+#: over the same rail, so it is 0.98-1.00 on every batch we have (four simulator
+#: configurations with and without noise, the independent samples); bogie signals in
+#: other units or with the other sign convention break the agreement (accelerations in
+#: g: 0.81; pitch rates in deg/s: 0.77; pitch sign flipped: 0.35) and would otherwise
+#: give wrong numbers without a word.
+MIN_AXLE_CORRELATION = 0.9
 #: Largest relative difference between the bogie-to-bogie speed and the axle-to-axle one
 #: (or, without the latter, the GPS reading) for the former to be trusted. A correlation
 #: alone is weak evidence over a short window: the 1-8 m band of a real track is dominated
@@ -65,8 +73,6 @@ class DelaySpeed:
     rms_m : float
         RMS of the leading axle's band-passed AP over the aligned window, m (how much
         track there is to align on).
-    window_m : float
-        Length of track the aligned window covers, m.
     """
 
     speed_mps: float
@@ -74,8 +80,6 @@ class DelaySpeed:
     correlation: float
     baseline_m: float
     rms_m: float = float("nan")
-
-    window_m: float = float("nan")
 
 
 def _bandpass(y, fs, v, band_m=ALIGN_BAND_M):
@@ -137,8 +141,8 @@ def delay_speed(
         return (t >= t_start + tau) & (t <= t_end)
 
     # A correlation over a few metres of track means nothing (a short smooth piece of any
-    # two signals correlates): the aligned window must hold two of the band's longest
-    # wavelengths. Where no delay leaves that much, there is no estimate.
+    # two signals correlates): the aligned window must hold MIN_WINDOW_M of track. Where
+    # no delay leaves that much, there is no estimate.
     n_min = max(10, int(np.ceil(MIN_WINDOW_M / v_guess / dt)))
 
     def misfit(tau):
@@ -171,7 +175,7 @@ def delay_speed(
     var_tau = mse / max(slope @ slope * n_eff / ok.sum(), 1e-300)
     v = baseline_m / tau
     rms = float(np.sqrt(np.mean(a[window(0.0)] ** 2)))
-    return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m, rms, ok.sum() * dt * v)
+    return DelaySpeed(v, v * np.sqrt(var_tau) / tau, corr, baseline_m, rms)
 
 
 def _coarse_correlations(
@@ -270,7 +274,7 @@ def gps_speed_hint(batch, props, analysis: str = "carriage", runs: int = 3) -> s
                 f * run.speed_gps_mps,
             )
             est.append((e, run))
-        if np.median([e.correlation for e, _ in est]) < 0.9:
+        if np.median([e.correlation for e, _ in est]) < MIN_AXLE_CORRELATION:
             continue
         e, run = max(est, key=lambda er: er[0].correlation)
         ratio = e.speed_mps / run.speed_gps_mps  # the GPS reading times this is in m/s
