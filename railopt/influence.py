@@ -69,6 +69,11 @@ from .profiles import BatchProfiles, RunProfile
 
 #: Target scan spacing of the MR-IL grid, m (the actual one divides the axle spacing).
 DX_TARGET_M = 0.05
+#: Most scans over a span: a longer span gets a coarser grid. The lines' unknowns, and
+#: the per-run normal equations the bootstrap keeps, grow with the scans; at 0.05 m a
+#: 60 m span had more than the 1000 unknowns for which they are kept (spans up to 30 m
+#: keep 0.05 m).
+MAX_SPAN_SCANS = 600
 #: Degree of the per-run nuisance polynomial in x (the AP's detrending leaves a
 #: quadratic in time per axle, so differences of axles leave a quadratic in x).
 NUISANCE_DEGREE = 2
@@ -171,12 +176,18 @@ def scan_grid(spacing_m: float, dx: float = DX_TARGET_M) -> tuple[float, int]:
     return spacing_m / c, c
 
 
+def scan_target(bridge_length_m: float) -> float:
+    """Target scan spacing for a span, m: :data:`DX_TARGET_M`, or coarser where the span
+    would have more than :data:`MAX_SPAN_SCANS` scans."""
+    return max(DX_TARGET_M, float(bridge_length_m) / MAX_SPAN_SCANS)
+
+
 def moving_reference(
     profiles: BatchProfiles,
     bridge_length_m: float,
     bogie: int = 1,
     margin_m: float | None = None,
-    dx: float = DX_TARGET_M,
+    dx: float | None = None,
     spacing_m: float | None = None,
 ) -> tuple[MovingReference, ...]:
     """Moving-reference APs of the axles of a bogie across the bridge, per run.
@@ -193,8 +204,8 @@ def moving_reference(
     margin_m : float, optional
         Off-bridge track kept before and after (the nuisance terms are fixed there);
         default the span length.
-    dx : float
-        Target scan spacing, m.
+    dx : float, optional
+        Target scan spacing, m; default :func:`scan_target` of the span.
     spacing_m : float, optional
         Axle spacing that sets the scan grid (another bogie's, so that both share one
         grid); the runs' own spacing must agree with it to 1e-6.
@@ -206,7 +217,7 @@ def moving_reference(
         raise InputError("the batch has no runs")
     margin = L if margin_m is None else float(margin_m)
     d = axle_spacing(profiles.runs[0], bogie) if spacing_m is None else float(spacing_m)
-    h, c = scan_grid(d, dx)
+    h, c = scan_grid(d, scan_target(L) if dx is None else dx)
     k = np.arange(int(np.floor((-margin - d) / h)), int(np.ceil((L + d + margin) / h)) + 1)
     a, b = 2 * (bogie - 1), 2 * (bogie - 1) + 1
     out = []
@@ -214,6 +225,16 @@ def moving_reference(
         da = axle_spacing(run, bogie)
         if abs(da - d) > 1e-6 * max(d, 1.0):
             raise InputError(f"{run.file}: axle spacing {da:.4f} m differs from {d:.4f} m")
+        # A record that stops with an axle still on the deck leaves the line's far end
+        # to the smoothness prior alone: a number, but not the bridge's.
+        for axle in (a, b):
+            reach = float(np.max(run.x[axle]))
+            if reach < L:
+                raise InputError(
+                    f"{run.file}: the record ends with axle {axle + 1} {reach:.1f} m onto "
+                    f"the {L:g} m bridge; every axle must have left it (check "
+                    "site.bridge_length_m and bridge_entry_time_s)"
+                )
         xs = k * h
         ra = np.interp(xs, run.x[a], run.ap_time[a], left=np.nan, right=np.nan)
         rb = np.interp(xs, run.x[b], run.ap_time[b], left=np.nan, right=np.nan)

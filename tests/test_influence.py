@@ -211,6 +211,21 @@ def test_compliance_term_separated():
     assert np.max(abs(il.cross - g_true)) < 0.02 * g_true.max()
 
 
+def test_long_span_mril_against_closed_form():
+    """A 60 m span (coarser scans, :func:`scan_target`): the lines still match the beam,
+    with their bootstrap. At 0.05 m scans its cross line had more unknowns than the
+    per-run normal equations are kept for, and the bootstrap stopped with a shape error."""
+    L, EI = 60.0, 5e9 * 4**3
+    P = synthetic_batch(n_runs=4, L=L, EI=EI, pre=120.0, post=65.0, seed=2)
+    il = mr_il(P, L, routes=("raw", "cross"), n_boot=8)
+    assert il.lines["paper"].mid == pytest.approx(L**3 / (48 * EI), rel=0.01)
+    assert il.lines["paper"].area == pytest.approx(L**4 / (90 * EI), rel=0.01)
+    g_true = beam_G(il.cross_x, il.cross_x - 2.56, L, EI)
+    assert np.max(abs(il.cross - g_true)) < 0.01 * g_true.max()
+    boot = il.lines["cross"].boot_mid
+    assert boot.shape == (8,) and np.all(np.isfinite(boot))
+
+
 @settings(max_examples=4, deadline=None)
 @given(st.floats(1.5, 4.0), st.integers(0, 1000))
 def test_cross_mril_scales_with_flexibility(d, seed):
@@ -249,6 +264,15 @@ def test_bad_inputs_are_one_line_errors():
     empty = BatchProfiles(P.grid, (), "halfcar")
     with pytest.raises(InputError, match="no runs"):
         mr_il(empty, 15.0)
+
+
+@pytest.mark.parametrize(("post", "L", "axle"), [(-5.0, 15.0, 1), (1.0, 15.0, 2), (30.0, 60.0, 1)])
+def test_record_that_ends_on_the_bridge_is_refused(post, L, axle):
+    # The record stops with axle 1 (or only axle 2, 2.56 m behind it) still on the deck,
+    # or the span given is longer than what the record crosses: no line, but the reason.
+    P = synthetic_batch(n_runs=2, L=15.0, post=post)
+    with pytest.raises(InputError, match=f"run_000.csv: the record ends with axle {axle} "):
+        mr_il(P, L)
 
 
 def _two_bogies(a: BatchProfiles, b: BatchProfiles) -> BatchProfiles:
