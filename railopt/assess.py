@@ -353,6 +353,33 @@ def assess(
     return Assessment(model, method, tuple(out))
 
 
+def baseline_disagreements(result: Assessment) -> list[str]:
+    """Healthy baselines that the others of their site (on the same track) do not bear out.
+
+    Each healthy batch is assessed against its site's baselines, itself included; where
+    the site has more than one, its own D1 or D2 should hold 0 in its 95 % interval. One
+    that does not (a damaged batch marked healthy, a season apart, another track state)
+    moves every batch of the site: one line per such baseline.
+    """
+    lines = []
+    for b in result.batches:
+        d = b.damage
+        if d is None or b.healthy is not True or d.n_baseline_runs <= d.n_runs:
+            continue
+        for name, value, (lo, hi) in (
+            ("D1", d.D1_percent, d.D1_ci95),
+            ("D2", d.D2_percent, d.D2_ci95),
+        ):
+            if lo > 0 or hi < 0:
+                lines.append(
+                    f"{b.path}: a healthy baseline that reads {name} {value:.2f} % "
+                    f"[{lo:.2f}, {hi:.2f}] against the baselines of site {b.site_id!r} "
+                    "(itself included): they disagree; check which are truly healthy"
+                )
+                break
+    return lines
+
+
 def assessment_json(result: Assessment) -> dict:
     """The fixed ``assessment.json`` schema (issue 6)."""
     rows = []

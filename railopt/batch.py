@@ -36,6 +36,10 @@ LOCAL_KEYS = {CARRIAGE: ("m_v", "I_v"), HALFCAR: ("m_s", "I_s")}
 MIN_OFF_BRIDGE_M = 20.0
 #: Relative tolerance on the uniformity of ``time_s`` (CSV files round the times).
 TIME_RTOL = 1e-3
+#: Largest magnitude a bogie signal can physically have: accelerations (m/s², ~50 g; the
+#: records we have peak at 2.7, wheel-flat impacts on a bogie frame at tens) and pitch
+#: rates (rad/s; 0.06 here). Beyond is a glitch or another unit, never a measurement.
+SIGNAL_LIMITS = {"acc": 500.0, "pitch_rate": 10.0}
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,7 +131,7 @@ def _load_json(path: Path) -> dict:
     if not path.is_file():
         raise BatchError(path, "file not found")
     try:
-        with path.open("r", encoding="utf-8") as f:
+        with path.open("r", encoding="utf-8-sig") as f:  # a byte-order mark is no error
             data = json.load(f)
     except json.JSONDecodeError as exc:
         raise BatchError(path, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
@@ -140,10 +144,21 @@ def _load_json(path: Path) -> dict:
 
 def _read_text(path: Path) -> str:
     try:
+        with path.open("rb") as f:
+            gz = f.read(2) == b"\x1f\x8b"
+    except OSError as exc:
+        raise BatchError(path, f"cannot be read ({type(exc).__name__}: {exc})") from None
+    if gz != path.name.endswith(".gz"):
+        what = "is gzip-compressed" if gz else "is not gzip-compressed"
+        right = ".csv.gz" if gz else ".csv"
+        raise BatchError(
+            path, f"{what}: its name (and its entry in batch.json) must end in {right}"
+        )
+    try:
         if path.name.endswith(".gz"):
-            with gzip.open(path, "rt", encoding="utf-8") as f:
+            with gzip.open(path, "rt", encoding="utf-8-sig") as f:
                 return f.read()
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")  # Windows tools write a byte-order mark
     except (OSError, EOFError, zlib.error, UnicodeDecodeError) as exc:
         raise BatchError(path, f"cannot be read ({type(exc).__name__}: {exc})") from None
 
@@ -160,10 +175,10 @@ def read_table(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
     lines = text.splitlines()
     if not lines or not lines[0].strip():
         raise BatchError(path, "empty file (no header row)")
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip().strip('"').strip() for h in lines[0].split(",")]
     missing = [c for c in required if c not in header]
     if missing:
-        raise BatchError(path, f"missing column(s) {', '.join(missing)}")
+        raise BatchError(path, f"missing column(s) {', '.join(missing)}{_header_hint(header)}")
     body = [ln for ln in lines[1:] if ln.strip()]
     if not body:
         raise BatchError(path, "header but no data rows")
@@ -184,6 +199,36 @@ def read_table(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
             path, f"column {required[col]} row {row + 2}: value is not finite ({data[row, col]})"
         )
     return {c: data[:, i].copy() for i, c in enumerate(required)}
+
+
+def _header_hint(header: list[str]) -> str:
+    """What the header looks like, when that says why a column is missing."""
+    for sep in (";", "\t", "|"):
+        if len(header) == 1 and sep in header[0]:
+            return f" (columns must be separated by commas; this header uses {sep!r})"
+    lower = {h.lower(): h for h in header}
+    near = [lower[c.lower()] for c in CARRIAGE_COLUMNS + ("time_s",) if c.lower() in lower]
+    near = [h for h in near if h not in CARRIAGE_COLUMNS + ("time_s",)]
+    if near:
+        return f" (the header has {', '.join(near)}: column names are case-sensitive)"
+    return ""
+
+
+def _check_signals(path: Path, table: Mapping[str, np.ndarray]) -> None:
+    """A channel that never changes (a dead or unplugged sensor) or that goes beyond any
+    physical bogie motion (:data:`SIGNAL_LIMITS`) is an error, not a record."""
+    for name, v in table.items():
+        if np.ptp(v) == 0.0:
+            raise BatchError(path, f"column {name} is constant ({v[0]:g}): a dead sensor?")
+        limit = SIGNAL_LIMITS["acc" if name.endswith("_acc") else "pitch_rate"]
+        k = int(np.argmax(np.abs(v)))
+        if abs(v[k]) > limit:
+            unit = "m/s²" if name.endswith("_acc") else "rad/s"
+            raise BatchError(
+                path,
+                f"column {name} row {k + 2}: {v[k]:g} {unit} is beyond any bogie's motion "
+                f"(±{limit:g} {unit}): a glitch, or another unit",
+            )
 
 
 def _check_time(path: Path, t: np.ndarray, fs: float) -> None:
@@ -286,6 +331,10 @@ def read_batch(path, *, min_off_bridge_m: float = MIN_OFF_BRIDGE_M) -> Batch:
         if fname in seen:
             raise BatchError(meta_path, f"{where}: file {fname} listed twice")
         seen.add(fname)
+        if Path(fname).name != fname or fname in ("", ".", ".."):
+            raise BatchError(
+                meta_path, f"{where}: file {fname!r} must be a file name in the batch folder"
+            )
         if not (fname.endswith(".csv") or fname.endswith(".csv.gz")):
             raise BatchError(meta_path, f"{where}: file {fname} must end in .csv or .csv.gz")
         speed = _positive_number(rm.get("speed_gps_mps"), f"{where}.speed_gps_mps", meta_path)
@@ -296,6 +345,7 @@ def read_batch(path, *, min_off_bridge_m: float = MIN_OFF_BRIDGE_M) -> Batch:
         table = read_table(run_path, ("time_s",) + columns)
         t = table.pop("time_s")
         _check_time(run_path, t, fs)
+        _check_signals(run_path, table)
         if not (0.0 < t_e < t[-1]):
             raise BatchError(
                 run_path,

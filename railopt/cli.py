@@ -17,14 +17,16 @@ from .properties import HALFCAR_MASSES
 from .report import fixed, interval
 
 
-def _out_dir(path: str, force: bool) -> Path:
-    """An output folder that is new, empty, or that ``--force`` allows to reuse."""
+def _out_dir(path: str, force: bool, create: bool = True) -> Path:
+    """An output folder that is new, empty, or that ``--force`` allows to reuse; made
+    now, or (``create=False``) checked now and made by the caller once it has results."""
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise InputError(f"{out}: folder exists and is not empty (use --force to write into it)")
-    out.mkdir(parents=True, exist_ok=True)
+    if create:
+        out.mkdir(parents=True, exist_ok=True)
     return out
 
 
@@ -35,9 +37,9 @@ def _progress(desc: str):
 
 
 def cmd_profile(args) -> int:
-    from .batch import read_batch
-    from .calibration.problem import check_axle_agreement
-    from .calibration.speed import axle_agreement, gps_speed_hint
+    from .batch import CARRIAGE, read_batch
+    from .calibration.problem import CalibrationError, check_axle_agreement
+    from .calibration.speed import axle_agreement, geometry_hint, gps_speed_hint, run_speeds
     from .profiles import profile_batch, write_profiles
     from .properties import default_properties, read_properties
 
@@ -51,6 +53,10 @@ def cmd_profile(args) -> int:
         *axle_agreement(batch, props, args.model),
         hint=lambda: gps_speed_hint(batch, props, args.model),
     )
+    if batch.vehicle.model == CARRIAGE:
+        ests = [run_speeds(batch, props, i) for i in range(len(batch.runs))]
+        if why := geometry_hint(batch, props, ests):
+            raise CalibrationError(f"{batch.path}: {why}")
     out = _out_dir(args.out, args.force)
     profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
     write_profiles(out, profiles)
@@ -159,7 +165,7 @@ def _batch_progress(desc: str):
 
 
 def cmd_assess(args) -> int:
-    from .assess import assess
+    from .assess import assess, baseline_disagreements
     from .batch import read_batch
     from .report import write_assessment
 
@@ -187,6 +193,8 @@ def cmd_assess(args) -> int:
             if b.analysis.track_note:
                 print(f"railopt: note: {b.path}: {b.analysis.track_note}", file=sys.stderr)
     print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
+    for line in baseline_disagreements(result):
+        print(f"railopt: warning: {line}", file=sys.stderr)
     for b in result.unconverged:
         _warn_unconverged(b.path)
     return _status(bool(result.failed), bool(result.unconverged))
@@ -267,8 +275,9 @@ def cmd_calibrate(args) -> int:
     from .calibration import calibrate, write_calibration
 
     batch = read_batch(args.batch)
-    out = _out_dir(args.out, args.force)
+    out = _out_dir(args.out, args.force, create=False)  # no folder for a batch refused
     result = calibrate(batch, method=args.method, analysis=args.model, progress=True)
+    out.mkdir(parents=True, exist_ok=True)
     write_calibration(out, batch, result, analysis=args.model)
     state = "converged" if result.converged else "DID NOT CONVERGE (best estimate written)"
     print(f"{args.method}: objective {result.objective:.4g} in {result.seconds:.1f} s, {state}")

@@ -505,3 +505,46 @@ def test_blind_test_of_a_two_axle_vehicle_writes_its_report(tmp_path, capsys):
     rows = json.loads((out / "halfcar" / "assessment.json").read_text())["batches"]
     assert [r["healthy"] for r in rows].count(True) == 1
     assert all(np.isfinite(r["D1_percent"]) for r in rows)
+
+
+@pytest.mark.parametrize(
+    "key, value, said",
+    [
+        ("L_v", 1.0, "bogie 2 follows bogie 1 at 18.9 m in run_004.csv.gz"),
+        ("L_v", 19.0, "bogie 2 follows bogie 1 at 18.9 m in the records"),
+        ("L_b", 1.5, "the axles of bogie 1 are 2.54 m apart in the records"),
+    ],
+)
+def test_wrong_carriage_geometry_is_said_so(tmp_path, capsys, key, value, said):
+    """L_v or L_b not the records' (half the bogie spacing given as the whole, a typing
+    error): the axle-to-axle and bogie-to-bogie delays then give different speeds, and
+    the one GPS agrees with tells which spacing is wrong. Before, L_v = 1 m was assessed
+    with status 0 and D1 -57.8 % (truth 9.3). ``profile`` refuses it too."""
+    dst = tmp_path / "later"
+    shutil.copytree(SAMPLES / "later", dst)
+    edit_json(dst / "batch.json", lambda b: b["vehicle"]["global"].update({key: value}))
+    status = main(["calibrate", str(dst), "--out", str(tmp_path / "c"), "--method", "lsq"])
+    (ln,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("railopt:")]
+    assert status == 2 and ln.startswith(f"railopt: error: {dst}: {said}")
+    assert f"check vehicle.global.{key} " in ln
+    assert not (tmp_path / "c").exists()
+    assert main(["profile", str(dst), "--out", str(tmp_path / "p")]) == 2
+    (ln,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("railopt:")]
+    assert said in ln
+
+
+def test_healthy_baselines_that_disagree_are_said_so(tmp_path, capsys):
+    """The damaged sample batch marked healthy beside the healthy one: each then reads
+    about ±5 % against the two pooled, and the site's D would follow whichever is wrong.
+    The assessment stands (status 0), with one warning per baseline."""
+    paths = []
+    for name in ("healthy", "later"):
+        shutil.copytree(SAMPLES / name, tmp_path / name)
+        edit_json(tmp_path / name / "batch.json", lambda b: b["site"].update(healthy=True))
+        paths.append(str(tmp_path / name))
+    status = main(["assess", *paths, "--out", str(tmp_path / "out"), "--method", "lsq"])
+    err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("railopt:")]
+    assert status == 0 and len(err) == 2
+    for ln, p in zip(err, paths, strict=True):
+        assert ln.startswith(f"railopt: warning: {p}: a healthy baseline that reads D1 ")
+        assert "they disagree; check which are truly healthy" in ln

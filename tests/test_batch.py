@@ -234,3 +234,87 @@ def test_pitch_rates_in_degrees_are_an_error(capsys, tmp_path, sample_copy):
     deg = 180 / np.pi
     scale_columns(sample_copy, {"bogie1_pitch_rate": deg, "bogie2_pitch_rate": deg})
     expect_error(capsys, tmp_path, sample_copy, str(sample_copy), "units", "rad/s")
+
+
+def test_byte_order_marks_and_quoted_header_are_read(batch_dir):
+    """What Excel and other Windows tools write (a UTF-8 byte-order mark, quoted column
+    names, CRLF line ends) reads as the plain file does."""
+    before = read_batch(batch_dir).runs[1].signals["bogie2_pitch_rate"].copy()
+    meta = batch_dir / "batch.json"
+    meta.write_bytes(b"\xef\xbb\xbf" + meta.read_bytes())
+    run = batch_dir / "run_001.csv"
+    lines = run.read_text().splitlines()
+    lines[0] = ",".join(f'"{h}"' for h in lines[0].split(","))
+    run.write_bytes(b"\xef\xbb\xbf" + "\r\n".join(lines).encode() + b"\r\n")
+    after = read_batch(batch_dir).runs[1].signals["bogie2_pitch_rate"]
+    np.testing.assert_array_equal(before, after)
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda lines: [ln.replace(",", ";") for ln in lines], "this header uses ';'"),
+        (
+            lambda lines: [lines[0].replace("bogie1_acc", "Bogie1_Acc"), *lines[1:]],
+            "the header has Bogie1_Acc: column names are case-sensitive",
+        ),
+    ],
+)
+def test_missing_column_says_what_the_header_looks_like(capsys, tmp_path, batch_dir, edit, needle):
+    rewrite_csv(batch_dir / "run_001.csv", edit)
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "missing column", needle)
+
+
+@pytest.mark.parametrize("name", ["../run_001.csv", "sub/run_001.csv"])
+def test_run_file_outside_the_batch_folder(capsys, tmp_path, batch_dir, name):
+    """A run is a file of its batch's folder: a path elsewhere (another batch's run read
+    as this one's) is refused."""
+
+    def move(d):
+        d["runs"][1]["file"] = name
+
+    edit_json(batch_dir / "batch.json", move)
+    expect_error(capsys, tmp_path, batch_dir, "batch.json", "must be a file name in the batch")
+
+
+@pytest.mark.parametrize(
+    "value, needle",
+    [("1e30", "1e+30 m/s² is beyond any bogie's motion"), ("-750", "-750 m/s² is beyond")],
+)
+def test_a_glitch_beyond_any_bogie_motion(capsys, tmp_path, batch_dir, value, needle):
+    """One absurd sample (a logger glitch) was assessed with status 0 and D = 100 %."""
+
+    def spoil(lines):
+        header = lines[0].split(",")
+        cells = lines[40].split(",")
+        cells[header.index("bogie1_acc")] = value
+        return [*lines[:40], ",".join(cells), *lines[41:]]
+
+    rewrite_csv(batch_dir / "run_001.csv", spoil)
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "column bogie1_acc row 41", needle)
+
+
+def test_a_dead_channel(capsys, tmp_path, batch_dir):
+    """A gyro that reads 0 throughout was taken as a run without pitch."""
+
+    def kill(lines):
+        k = lines[0].split(",").index("bogie2_pitch_rate")
+        rows = [ln.split(",") for ln in lines[1:]]
+        for r in rows:
+            r[k] = "0.0"
+        return [lines[0], *(",".join(r) for r in rows)]
+
+    rewrite_csv(batch_dir / "run_001.csv", kill)
+    expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "bogie2_pitch_rate is constant (0)")
+
+
+@pytest.mark.parametrize("gz_named_csv", [True, False])
+def test_compression_that_the_name_does_not_say(capsys, tmp_path, batch_dir, gz_named_csv):
+    if gz_named_csv:  # a .csv that is gzip-compressed
+        p = batch_dir / "run_001.csv"
+        p.write_bytes(gzip.compress(p.read_bytes()))
+        expect_error(capsys, tmp_path, batch_dir, "run_001.csv", "is gzip-compressed", ".csv.gz")
+    else:  # a .csv.gz that is plain text
+        p = batch_dir / "run_000.csv.gz"
+        p.write_bytes(gzip.decompress(p.read_bytes()))
+        expect_error(capsys, tmp_path, batch_dir, "run_000.csv.gz", "is not gzip-compressed")

@@ -76,6 +76,7 @@ from .speed import (
     MIN_CORRELATION,
     MIN_WINDOW_M,
     best_speed,
+    geometry_hint,
     gps_speed_hint,
     run_speeds,
 )
@@ -555,8 +556,9 @@ def check_axle_agreement(path, correlations, rms_m, hint=None) -> None:
     raise CalibrationError(
         f"{path}: the two axles of bogie 1 do not see the same track off the bridge "
         f"(median correlation of their APs {med:.2f}, at least {MIN_AXLE_CORRELATION:g} "
-        "expected): check the units of the bogie signals (m/s², rad/s) and their signs "
-        "(down positive; pitch positive when the leading end moves down)"
+        "expected): check the units of the bogie signals (m/s², rad/s), their signs "
+        "(down positive; pitch positive when the leading end moves down) and "
+        "vehicle.global.L_b (a bogie's centre to each of its axles)"
     )
 
 
@@ -624,8 +626,10 @@ def build_problem(
     axle_rms = np.empty(n)
     # speed is the run's, whatever the analysis model: use every bogie the batch has
     speed_model = "carriage" if batch.vehicle.model == CARRIAGE else analysis
+    ests = []
     for i in range(n):
         est = run_speeds(batch, props, i, speed_model)
+        ests.append(est)
         best = best_speed(est, gps[i])
         if best is None:  # no alignment to trust: the GPS reading, with a wide sd
             dspeed[i], dsd[i], corr[i] = gps[i], 0.05 * gps[i], 0.0
@@ -635,6 +639,8 @@ def build_problem(
     check_axle_agreement(
         batch.path, axle_corr, axle_rms, hint=lambda: gps_speed_hint(batch, props, speed_model)
     )
+    if speed_model == "carriage" and (why := geometry_hint(batch, props, ests)):
+        raise CalibrationError(f"{batch.path}: {why}")
     bad = corr < MIN_CORRELATION  # the runs on their GPS reading
     v_prior = dspeed if speeds_prior is None else np.asarray(speeds_prior)
     v_sd = np.maximum(dsd, opt.speed_prior_sd_min * v_prior)

@@ -278,6 +278,8 @@ def gps_speed_hint(batch, props, analysis: str = "carriage", runs: int = 3) -> s
             continue
         e, run = max(est, key=lambda er: er[0].correlation)
         ratio = e.speed_mps / run.speed_gps_mps  # the GPS reading times this is in m/s
+        if 0.5 <= ratio <= 2.0:
+            continue  # inside the window searched first: not the GPS speeds' fault
         # the unit is the one the found speed fits, not the window that found it
         unit = min(SPEED_UNITS, key=lambda u: abs(ratio / SPEED_UNITS[u] - 1))
         unit = unit if abs(ratio / SPEED_UNITS[unit] - 1) < 0.15 else None
@@ -315,6 +317,89 @@ def best_speed(est: dict[str, DelaySpeed], gps_mps: float) -> DelaySpeed | None:
         if abs(bogies.speed_mps / ref - 1) <= AGREEMENT[tol]:
             return bogies
     return axles if axles_ok else None
+
+
+def geometry_hint(batch, props, est: list[dict[str, DelaySpeed]]) -> str | None:
+    """Why a carriage's two speed estimates disagree, when its geometry is the cause;
+    else None.
+
+    The axle-to-axle delay gives the speed with ``2 L_b`` and the bogie-to-bogie one with
+    ``2 L_v``; on every batch we have they agree where the record holds both, and
+    :func:`best_speed` takes the latter. Where most runs do not:
+
+    * both pairs align but at speeds that differ: the one that agrees with the GPS
+      readings (:data:`AGREEMENT`) while the other does not has the right spacing, and
+      the other spacing follows from the ratio of the speeds;
+    * the bogies do not align at ``2 L_v``: bogie 2 is searched at 1-64 m behind bogie 1
+      (at the axles' speed) in the run with the most track before the bridge.
+
+    Parameters
+    ----------
+    batch : Batch
+        A carriage batch.
+    props : Properties
+        The reference properties (those of the estimates).
+    est : list of dict
+        :func:`run_speeds` of every run.
+    """
+    both = [
+        (i, e, batch.runs[i].speed_gps_mps)
+        for i, e in enumerate(est)
+        if np.isfinite(e.get("bogies", _NONE).speed_mps)
+    ]
+    if not both:
+        return None
+    if np.mean([best_speed(e, g) is e["bogies"] for _, e, g in both]) >= 0.5:
+        return None
+    sysm = props.vehicle(0, "carriage").system()
+    offs = np.asarray(sysm.axle_offsets_m, float)
+    axle_m, bogie_m = float(offs[1] - offs[0]), float(offs[2] - offs[0])
+    check_lb = "check vehicle.global.L_b (a bogie's centre to each of its axles, m)"
+    check_lv = "check vehicle.global.L_v (the body's centre of mass to each bogie centre, m)"
+    aligned = [
+        (e["bogies"].speed_mps, e["axles"].speed_mps, g)
+        for _, e, g in both
+        if min(e["bogies"].correlation, e["axles"].correlation) >= MIN_CORRELATION
+    ]
+    if len(aligned) >= 0.5 * len(both):
+        vb, va, g = np.array(aligned).T
+        ratio = float(np.median(vb / va))
+        off_b = abs(np.median(vb / g) - 1) > AGREEMENT["gps"]
+        off_a = abs(np.median(va / g) - 1) > AGREEMENT["gps"]
+        if off_a and not off_b:
+            return (
+                f"the axles of bogie 1 are {axle_m * ratio:.2f} m apart in the records (at "
+                f"the bogie-to-bogie speed, which agrees with GPS), not 2 L_b = {axle_m:g} m: "
+                + check_lb
+            )
+        if off_b and not off_a:
+            return (
+                f"bogie 2 follows bogie 1 at {bogie_m / ratio:.1f} m in the records (at the "
+                f"axle-to-axle speed, which agrees with GPS), not at 2 L_v = {bogie_m:g} m: "
+                + check_lv
+            )
+        return None
+    i = max((i for i, _, _ in both), key=lambda i: batch.runs[i].bridge_entry_time_s)
+    run, axles = batch.runs[i], est[i]["axles"]
+    v = axles.speed_mps if axles.correlation >= MIN_CORRELATION else run.speed_gps_mps
+    ap, _ = _run_ap(batch, props, i, "carriage")
+    found = []
+    for s in (2.0, 8.0, 32.0):  # each search covers s/2 ... 2 s
+        e = delay_speed(ap[0], ap[2], batch.dt, s, run.bridge_entry_time_s, v)
+        if np.isfinite(e.speed_mps):
+            found.append((e.correlation, s * v / e.speed_mps))
+    if not found:
+        return None
+    corr, spacing = max(found)
+    if corr < MIN_AXLE_CORRELATION or abs(spacing / bogie_m - 1) < 0.07:
+        return None
+    return (
+        f"bogie 2 follows bogie 1 at {spacing:.1f} m in {run.file} (correlation {corr:.2f}), "
+        f"not at 2 L_v = {bogie_m:g} m: " + check_lv
+    )
+
+
+_NONE = DelaySpeed(np.nan, np.nan, 0.0, 0.0)
 
 
 def axle_agreement(batch, props, analysis: str = "carriage") -> tuple[np.ndarray, np.ndarray]:
