@@ -353,13 +353,20 @@ def assess(
     return Assessment(model, method, tuple(out))
 
 
+#: Least |D| (points) of a healthy baseline against its site's baselines for a warning:
+#: a statistically clear but small difference is no reason to doubt one (two healthy
+#: batches at 16-22 and 30-36 m/s read ±0.16 points with intervals that exclude 0).
+BASELINE_DISAGREEMENT_POINTS = 1.0
+
+
 def baseline_disagreements(result: Assessment) -> list[str]:
     """Healthy baselines that the others of their site (on the same track) do not bear out.
 
     Each healthy batch is assessed against its site's baselines, itself included; where
     the site has more than one, its own D1 or D2 should hold 0 in its 95 % interval. One
-    that does not (a damaged batch marked healthy, a season apart, another track state)
-    moves every batch of the site: one line per such baseline.
+    that does not, by at least :data:`BASELINE_DISAGREEMENT_POINTS` (a damaged batch
+    marked healthy, a season apart, another track state), moves every batch of the site:
+    one line per such baseline.
     """
     lines = []
     for b in result.batches:
@@ -370,7 +377,7 @@ def baseline_disagreements(result: Assessment) -> list[str]:
             ("D1", d.D1_percent, d.D1_ci95),
             ("D2", d.D2_percent, d.D2_ci95),
         ):
-            if lo > 0 or hi < 0:
+            if (lo > 0 or hi < 0) and abs(value) >= BASELINE_DISAGREEMENT_POINTS:
                 lines.append(
                     f"{b.path}: a healthy baseline that reads {name} {value:.2f} % "
                     f"[{lo:.2f}, {hi:.2f}] against the baselines of site {b.site_id!r} "

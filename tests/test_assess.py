@@ -542,7 +542,9 @@ def test_healthy_baselines_that_disagree_are_said_so(tmp_path, capsys):
         shutil.copytree(SAMPLES / name, tmp_path / name)
         edit_json(tmp_path / name / "batch.json", lambda b: b["site"].update(healthy=True))
         paths.append(str(tmp_path / name))
-    status = main(["assess", *paths, "--out", str(tmp_path / "out"), "--method", "lsq"])
+    out = str(tmp_path / "out")
+    argv = ["--out", out, "--method", "lsq", "--globals", "off", "--refine", "off"]
+    status = main(["assess", *paths, *argv])
     err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("railopt:")]
     assert status == 0 and len(err) == 2
     for ln, p in zip(err, paths, strict=True):
