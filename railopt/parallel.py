@@ -8,6 +8,8 @@ already use every core, and more threads would only compete for them.
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
@@ -23,6 +25,23 @@ def default_workers(n_tasks: int, workers: int | None = None) -> int:
     return max(1, min(workers or os.cpu_count() or 1, n_tasks))
 
 
+#: How often a worker looks whether the process that started it is still there, s.
+PARENT_POLL_S = 1.0
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Worker initializer: leave when the parent has gone. A parent stopped by SIGTERM or
+    SIGKILL cannot shut its pool down, and its workers would otherwise go on with their
+    tasks, one found holding a core and 19 GB an hour after its command was killed."""
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 @contextmanager
 def process_pool(n_workers: int) -> Iterator[ProcessPoolExecutor]:
     """A ``spawn`` process pool whose workers use one BLAS thread each.
@@ -33,7 +52,12 @@ def process_pool(n_workers: int) -> Iterator[ProcessPoolExecutor]:
     saved = {k: os.environ.get(k) for k in THREAD_VARS}
     os.environ.update({k: "1" for k in saved})
     try:
-        with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            n_workers,
+            mp_context=get_context("spawn"),
+            initializer=_exit_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             yield pool
     finally:
         for k, v in saved.items():
