@@ -26,8 +26,16 @@ def _out_dir(path: str, force: bool, create: bool = True) -> Path:
     if out.is_dir() and any(out.iterdir()) and not force:
         raise InputError(f"{out}: folder exists and is not empty (use --force to write into it)")
     if create:
-        out.mkdir(parents=True, exist_ok=True)
+        make_dir(out)
     return out
+
+
+def make_dir(out: Path) -> None:
+    """Create an output folder, or say in one line why it cannot be."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot create the output folder ({exc.strerror})") from None
 
 
 def _progress(desc: str):
@@ -277,7 +285,7 @@ def cmd_calibrate(args) -> int:
     batch = read_batch(args.batch)
     out = _out_dir(args.out, args.force, create=False)  # no folder for a batch refused
     result = calibrate(batch, method=args.method, analysis=args.model, progress=True)
-    out.mkdir(parents=True, exist_ok=True)
+    make_dir(out)
     write_calibration(out, batch, result, analysis=args.model)
     state = "converged" if result.converged else "DID NOT CONVERGE (best estimate written)"
     print(f"{args.method}: objective {result.objective:.4g} in {result.seconds:.1f} s, {state}")
@@ -296,6 +304,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("railopt: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # writing the outputs: a full disk, a read-only folder
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"railopt: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

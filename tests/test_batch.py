@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -318,3 +319,16 @@ def test_compression_that_the_name_does_not_say(capsys, tmp_path, batch_dir, gz_
         p = batch_dir / "run_000.csv.gz"
         p.write_bytes(gzip.decompress(p.read_bytes()))
         expect_error(capsys, tmp_path, batch_dir, "run_000.csv.gz", "is not gzip-compressed")
+
+
+@pytest.mark.parametrize("command", ["profile", "simulate"])
+def test_output_folder_that_cannot_be_made(capsys, tmp_path, batch_dir, command):
+    """An output folder under a file (or on a read-only or full disk): one line, exit 2,
+    not a traceback."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    problem = Path(__file__).resolve().parents[1] / "problems" / "mril-beam.toml"
+    src = str(batch_dir) if command == "profile" else str(problem)
+    status, err = run_cli(capsys, command, src, "--out", str(blocker / "out"))
+    assert status == 2 and len(err) == 1 and err[0].startswith("railopt: error: ")
+    assert str(blocker / "out") in err[0] or str(blocker) in err[0]
