@@ -177,6 +177,11 @@ def cmd_assess(args) -> int:
     from .batch import read_batch
     from .report import write_assessment
 
+    seen: dict[Path, str] = {}
+    for p in args.batches:  # one batch twice would count its runs twice in its baseline
+        if (key := Path(p).resolve()) in seen:
+            raise InputError(f"{p}: the same batch as {seen[key]}, given twice")
+        seen[key] = p
     batches = [(p, read_batch(p)) for p in args.batches]  # every input checked first
     out = _out_dir(args.out, args.force)
     result = assess(

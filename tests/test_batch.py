@@ -332,3 +332,11 @@ def test_output_folder_that_cannot_be_made(capsys, tmp_path, batch_dir, command)
     status, err = run_cli(capsys, command, src, "--out", str(blocker / "out"))
     assert status == 2 and len(err) == 1 and err[0].startswith("railopt: error: ")
     assert str(blocker / "out") in err[0] or str(blocker) in err[0]
+
+
+def test_the_same_batch_twice(capsys, tmp_path, batch_dir):
+    """Given twice, a batch would count its runs twice in its site's baseline."""
+    out = tmp_path / "out"
+    status, err = run_cli(capsys, "assess", str(batch_dir), f"{batch_dir}/", "--out", str(out))
+    assert status == 2 and len(err) == 1 and "given twice" in err[0]
+    assert not out.exists()
