@@ -39,7 +39,7 @@ TIME_RTOL = 1e-3
 #: Largest magnitude a bogie signal can physically have: accelerations (m/s², ~50 g; the
 #: records we have peak at 2.7, wheel-flat impacts on a bogie frame at tens) and pitch
 #: rates (rad/s; 0.06 here). Beyond is a glitch or another unit, never a measurement.
-SIGNAL_LIMITS = {"acc": 500.0, "pitch_rate": 10.0}
+SIGNAL_LIMITS = {"_acc": (500.0, "m/s²"), "_pitch_rate": (10.0, "rad/s")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,9 +206,9 @@ def _header_hint(header: list[str]) -> str:
     for sep in (";", "\t", "|"):
         if len(header) == 1 and sep in header[0]:
             return f" (columns must be separated by commas; this header uses {sep!r})"
+    names = ("time_s", *CARRIAGE_COLUMNS)
     lower = {h.lower(): h for h in header}
-    near = [lower[c.lower()] for c in CARRIAGE_COLUMNS + ("time_s",) if c.lower() in lower]
-    near = [h for h in near if h not in CARRIAGE_COLUMNS + ("time_s",)]
+    near = [lower[c.lower()] for c in names if c.lower() in lower and lower[c.lower()] != c]
     if near:
         return f" (the header has {', '.join(near)}: column names are case-sensitive)"
     return ""
@@ -220,10 +220,9 @@ def _check_signals(path: Path, table: Mapping[str, np.ndarray]) -> None:
     for name, v in table.items():
         if np.ptp(v) == 0.0:
             raise BatchError(path, f"column {name} is constant ({v[0]:g}): a dead sensor?")
-        limit = SIGNAL_LIMITS["acc" if name.endswith("_acc") else "pitch_rate"]
+        limit, unit = SIGNAL_LIMITS["_acc" if name.endswith("_acc") else "_pitch_rate"]
         k = int(np.argmax(np.abs(v)))
         if abs(v[k]) > limit:
-            unit = "m/s²" if name.endswith("_acc") else "rad/s"
             raise BatchError(
                 path,
                 f"column {name} row {k + 2}: {v[k]:g} {unit} is beyond any bogie's motion "

@@ -45,9 +45,8 @@ def _progress(desc: str):
 
 
 def cmd_profile(args) -> int:
-    from .batch import CARRIAGE, read_batch
-    from .calibration.problem import CalibrationError, check_axle_agreement
-    from .calibration.speed import axle_agreement, geometry_hint, gps_speed_hint, run_speeds
+    from .batch import read_batch
+    from .calibration.problem import checked_speeds
     from .profiles import profile_batch, write_profiles
     from .properties import default_properties, read_properties
 
@@ -55,16 +54,8 @@ def cmd_profile(args) -> int:
     props = (
         read_properties(args.properties, batch) if args.properties else default_properties(batch)
     )
-    # the calibration's units-and-signs check, before anything is written
-    check_axle_agreement(
-        batch.path,
-        *axle_agreement(batch, props, args.model),
-        hint=lambda: gps_speed_hint(batch, props, args.model),
-    )
-    if batch.vehicle.model == CARRIAGE:
-        ests = [run_speeds(batch, props, i) for i in range(len(batch.runs))]
-        if why := geometry_hint(batch, props, ests):
-            raise CalibrationError(f"{batch.path}: {why}")
+    # the calibration's checks of units, signs and geometry, before anything is written
+    checked_speeds(batch, props, args.model)
     out = _out_dir(args.out, args.force)
     profiles = profile_batch(batch, props, args.model, progress=_progress("profile"))
     write_profiles(out, profiles)

@@ -562,6 +562,32 @@ def check_axle_agreement(path, correlations, rms_m, hint=None) -> None:
     )
 
 
+def checked_speeds(batch: Batch, props, analysis: str = "carriage") -> list[dict]:
+    """Delay-based speed estimates of every run (:func:`run_speeds`), once the checks they
+    allow have passed: the units and signs of the bogie signals
+    (:func:`check_axle_agreement`, with :func:`gps_speed_hint`) and a carriage's geometry
+    (:func:`geometry_hint`). The speed is the run's, whatever the analysis model, so a
+    carriage batch is always read with every bogie it has.
+
+    Raises
+    ------
+    CalibrationError
+        One line naming the batch and what does not fit.
+    """
+    speed_model = "carriage" if batch.vehicle.model == CARRIAGE else analysis
+    ests = [run_speeds(batch, props, i, speed_model) for i in range(len(batch.runs))]
+    axles = [e["axles"] for e in ests]
+    check_axle_agreement(
+        batch.path,
+        [a.correlation for a in axles],
+        [a.rms_m for a in axles],
+        hint=lambda: gps_speed_hint(batch, props, speed_model),
+    )
+    if speed_model == "carriage" and (why := geometry_hint(batch, props, ests)):
+        raise CalibrationError(f"{batch.path}: {why}")
+    return ests
+
+
 def _check_length(batch: Batch, x_start, opt: ProblemOptions) -> float:
     """The common off-bridge stretch's start (m, < 0) from each run's first usable
     position ``x_start``; :class:`CalibrationError` when it leaves less than
@@ -622,25 +648,12 @@ def build_problem(
     dspeed = np.empty(n)
     dsd = np.empty(n)
     corr = np.empty(n)
-    axle_corr = np.empty(n)
-    axle_rms = np.empty(n)
-    # speed is the run's, whatever the analysis model: use every bogie the batch has
-    speed_model = "carriage" if batch.vehicle.model == CARRIAGE else analysis
-    ests = []
-    for i in range(n):
-        est = run_speeds(batch, props, i, speed_model)
-        ests.append(est)
+    for i, est in enumerate(checked_speeds(batch, props, analysis)):
         best = best_speed(est, gps[i])
         if best is None:  # no alignment to trust: the GPS reading, with a wide sd
             dspeed[i], dsd[i], corr[i] = gps[i], 0.05 * gps[i], 0.0
         else:
             dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
-        axle_corr[i], axle_rms[i] = est["axles"].correlation, est["axles"].rms_m
-    check_axle_agreement(
-        batch.path, axle_corr, axle_rms, hint=lambda: gps_speed_hint(batch, props, speed_model)
-    )
-    if speed_model == "carriage" and (why := geometry_hint(batch, props, ests)):
-        raise CalibrationError(f"{batch.path}: {why}")
     bad = corr < MIN_CORRELATION  # the runs on their GPS reading
     v_prior = dspeed if speeds_prior is None else np.asarray(speeds_prior)
     v_sd = np.maximum(dsd, opt.speed_prior_sd_min * v_prior)

@@ -345,7 +345,7 @@ def geometry_hint(batch, props, est: list[dict[str, DelaySpeed]]) -> str | None:
     both = [
         (i, e, batch.runs[i].speed_gps_mps)
         for i, e in enumerate(est)
-        if np.isfinite(e.get("bogies", _NONE).speed_mps)
+        if "bogies" in e and np.isfinite(e["bogies"].speed_mps)
     ]
     if not both:
         return None
@@ -397,15 +397,3 @@ def geometry_hint(batch, props, est: list[dict[str, DelaySpeed]]) -> str | None:
         f"bogie 2 follows bogie 1 at {spacing:.1f} m in {run.file} (correlation {corr:.2f}), "
         f"not at 2 L_v = {bogie_m:g} m: " + check_lv
     )
-
-
-_NONE = DelaySpeed(np.nan, np.nan, 0.0, 0.0)
-
-
-def axle_agreement(batch, props, analysis: str = "carriage") -> tuple[np.ndarray, np.ndarray]:
-    """Delay-aligned correlation of the off-bridge APs of axles 1 and 2 and the RMS of
-    axle 1's band-passed AP (m), per run (the ``"axles"`` estimate of :func:`run_speeds`),
-    for the units-and-signs check
-    :func:`railopt.calibration.problem.check_axle_agreement`."""
-    est = [run_speeds(batch, props, i, analysis)["axles"] for i in range(len(batch.runs))]
-    return np.array([e.correlation for e in est]), np.array([e.rms_m for e in est])
