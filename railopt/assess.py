@@ -9,6 +9,7 @@ batches (``site.healthy == true``) of the same ``site.id``.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -107,8 +108,10 @@ def batch_properties(
         batch, method=method, analysis=model, progress=progress, halfcar_masses=halfcar_masses
     )
     props = calib.properties
-    if calibrate_globals and model == "carriage":  # opt-in: batch-level k_p, k_s, ... fit
-        props = _globals.calibrate_globals(batch, props)[0]
+    phi_cov = None
+    if calibrate_globals and model == "carriage":  # this batch's unit: its own globals
+        props, info = _globals.calibrate_globals(batch, props)
+        phi_cov = info["phi_cov"][0]
     refined = None
     # Carriage model only: refined on the carriage's two bogies, the half-car with the
     # carriage's masses came out worse on the blind test (largest error 1.20 against 0.93
@@ -118,7 +121,7 @@ def batch_properties(
 
         refined = refine_bogie(batch, props, "carriage")
         props = refined.properties
-    return calib, props, refined
+    return calib, props, refined, phi_cov
 
 
 def analyse_batch(
@@ -130,6 +133,7 @@ def analyse_batch(
     calibrate_globals: bool = False,
     halfcar_masses: str = "site-mean",
     refine: bool = True,
+    unit_cov=None,
 ) -> BatchAnalysis:
     """Calibrate (carriage model), profile, MR-IL and track condition of one batch.
 
@@ -150,15 +154,24 @@ def analyse_batch(
     refine : bool
         Carriage model of a carriage batch: refine the calibrated properties on the
         within-bogie agreement off the bridge (:func:`railopt.refine.refine_bogie`).
+    unit_cov : (str, ndarray, int or None), optional
+        The batch's globals are its unit's (:func:`fleet_globals`): the unit, the joint
+        covariance of its fit and the batch's place in it.
     """
     from .influence import mr_il
 
     t0 = time.perf_counter()
-    calib, props, refined = batch_properties(
+    calib, props, refined, phi_cov = batch_properties(
         batch, model, method, progress is not None, calibrate_globals, halfcar_masses, refine
     )
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
+    unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
+    if joint is not None and model == "carriage" and "cross" in il.lines:
+        from .vehicle_uncertainty import VehicleUncertainty, sensitivities
+
+        grad = sensitivities(batch, props, il, model)
+        il = replace(il, vehicle=VehicleUncertainty(joint, unit, member, grad))
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
     try:
@@ -169,26 +182,43 @@ def analyse_batch(
     return BatchAnalysis(path, batch, props, calib, profiles, il, tc, seconds, refined, note)
 
 
-#: Batches of one vehicle whose off-bridge data calibrate its global properties jointly
+#: Batches of one unit whose off-bridge data calibrate its global properties jointly
 #: (healthy ones first). On the blind test four batches bring m_b from 6.3 % off (the
 #: reference) to 1.3 %, k_p from 10.8 % to 2.2 %, the others within 1.3 %
 #: (``calibrate_fleet_globals`` on its band, ~15 s).
 FLEET_BATCHES = 4
 
 
+@dataclass(frozen=True)
+class UnitGlobals:
+    """The globals of one named unit, fitted on several of its batches, and the joint
+    covariance of ln φ over them (:func:`railopt.calibration.globals.phi_block`;
+    ``members``: the batch paths of the fit, in its order)."""
+
+    unit: str
+    global_: dict
+    joint: object
+    members: tuple
+
+    def covariance(self, batch: Batch):
+        """``(unit, joint, index)`` for :class:`~railopt.vehicle_uncertainty.
+        VehicleUncertainty` of one of the unit's batches (index None: not in the fit; its
+        levels are then taken as the first member's)."""
+        path = str(batch.path)
+        return self.unit, self.joint, self.members.index(path) if path in self.members else None
+
+
 def fleet_globals(
     batches: Sequence[tuple[str, Batch]], method: str = "ipopt", n_batches: int = FLEET_BATCHES
 ) -> dict:
-    """Global properties of each vehicle, calibrated once on up to ``n_batches`` of its
-    batches.
+    """Global properties of each named unit, calibrated once on up to ``n_batches`` of
+    the batches it recorded.
 
-    The global properties (suspension, bogie) are those of the vehicle, the same in every
-    batch it recorded; their reference values in ``batch.json`` are a few percent off.
-    They are calibrated jointly with the local ones on the vehicle's healthy batches
-    first, then its others, by
-    :func:`railopt.calibration.globals.calibrate_fleet_globals`, and then used as the
-    reference of all its batches. Returns a map from the vehicle's reference key to the
-    calibrated globals.
+    Only batches with the same ``vehicle.unit_id`` share globals (FORMAT.md): a unit's are
+    calibrated jointly with the local ones on its healthy batches first, then its others,
+    by :func:`railopt.calibration.globals.calibrate_fleet_globals`. A unit with one batch,
+    and every batch without a ``unit_id``, is left to its own fit (``globals_mode="batch"``
+    for it). Returns ``{unit_id: UnitGlobals}``.
     """
     from .calibration import calibrate
     from .calibration.globals import calibrate_fleet_globals
@@ -196,17 +226,17 @@ def fleet_globals(
     out = {}
     groups: dict = {}
     for _, b in batches:
-        if b.vehicle.model == "carriage-4axle":
-            groups.setdefault(_vehicle_key(b), []).append(b)
-    for key, group in groups.items():
+        if b.vehicle.model == CARRIAGE and b.vehicle.unit_id is not None:
+            groups.setdefault(b.vehicle.unit_id, []).append(b)
+    for unit, group in groups.items():
+        if len(group) < 2:
+            continue
         chosen = sorted(group, key=lambda b: b.site.healthy is not True)[:n_batches]
         local = [calibrate(b, method=method).properties for b in chosen]
-        out[key] = calibrate_fleet_globals(chosen, local)[0][0].global_
+        props, info = calibrate_fleet_globals(chosen, local)
+        members = tuple(str(b.path) for b in chosen)
+        out[unit] = UnitGlobals(unit, dict(props[0].global_), info["phi_joint"], members)
     return out
-
-
-def _vehicle_key(batch: Batch) -> str:
-    return repr(sorted(batch.vehicle.global_.items()))
 
 
 def with_globals(batch: Batch, global_: dict) -> Batch:
@@ -218,20 +248,26 @@ def with_globals(batch: Batch, global_: dict) -> Batch:
 
 
 def with_fleet_globals(batches: Sequence[tuple[str, Batch]], fleet: dict) -> list:
-    """``(path, batch)`` pairs with each batch's vehicle given its fleet globals (those of
-    :func:`fleet_globals`; a vehicle not in ``fleet`` keeps its reference)."""
+    """``(path, batch)`` pairs with each batch of a unit in ``fleet`` given that unit's
+    globals (those of :func:`fleet_globals`); the others unchanged."""
     return [
-        (p, with_globals(b, fleet[_vehicle_key(b)]) if _vehicle_key(b) in fleet else b)
+        (p, with_globals(b, fleet[b.vehicle.unit_id].global_) if b.vehicle.unit_id in fleet else b)
         for p, b in batches
     ]
 
 
 def fleet_globals_or_empty(batches: Sequence[tuple[str, Batch]], method: str = "ipopt") -> dict:
-    """:func:`fleet_globals`, or ``{}`` (the reference globals kept) when its calibration
-    fails: what :func:`assess` uses in ``globals_mode="fleet"``."""
+    """:func:`fleet_globals`, or ``{}`` when its joint calibration fails: every batch
+    then gets its own fit (``globals_mode="batch"``), which names the batch that cannot
+    be calibrated. Said on stderr."""
     try:
         return fleet_globals(batches, method)
-    except RailoptError:
+    except RailoptError as exc:
+        print(
+            f"railopt: the units' joint calibration failed ({exc}); each batch is "
+            "calibrated on its own",
+            file=sys.stderr,
+        )
         return {}
 
 
@@ -253,7 +289,7 @@ def assess(
     model: str = "carriage",
     method: str = "ipopt",
     progress: Callable | None = None,
-    globals_mode: str = "fleet",
+    globals_mode: str = "unit",
     *,
     fleet: dict | None = None,
     workers: int | None = None,
@@ -269,13 +305,14 @@ def assess(
     progress : callable, optional
         Wraps the iterable of batches (a progress bar); with worker processes, the
         iterable of their results, in batch order.
-    globals_mode : {"fleet", "batch", "off"}
-        Carriage model: calibrate the vehicle's global properties once per vehicle
-        (``"fleet"``, :func:`fleet_globals`), jointly with the locals in every batch
-        (``"batch"``: the most accurate on the blind test, about 30 s more per batch), or
-        keep the reference values (``"off"``). See README, Status, for the measurements.
+    globals_mode : {"unit", "batch", "off"}
+        Carriage model: the vehicle's global properties calibrated once per named unit on
+        its batches (``"unit"``, :func:`fleet_globals`; a batch without ``unit_id``, or
+        the only one of its unit, gets its own fit), jointly with the locals in every
+        batch (``"batch"``), or kept at the reference values (``"off"``: taken as exact,
+        and the intervals then carry no vehicle uncertainty).
     fleet : dict, optional
-        With ``globals_mode="fleet"``: the fleet globals of these batches, already
+        With ``globals_mode="unit"``: the units' globals of these batches, already
         calibrated (:func:`fleet_globals_or_empty` of the same batches and method, e.g.
         shared by the assessments of several analysis models); computed here if not given.
     workers : int, optional
@@ -294,28 +331,35 @@ def assess(
         A batch whose site has no healthy baseline, or whose solver failed, carries an
         ``error`` and no indicators; the other batches are still assessed.
     """
-    if globals_mode not in ("fleet", "batch", "off"):
-        raise ValueError(f"globals_mode must be fleet, batch or off, not {globals_mode!r}")
-    if globals_mode == "fleet":
-        if fleet is None:
-            fleet = fleet_globals_or_empty(batches, method)
-        batches = with_fleet_globals(batches, fleet)
+    if globals_mode not in ("unit", "batch", "off"):
+        raise ValueError(f"globals_mode must be unit, batch or off, not {globals_mode!r}")
+    fleet = {} if globals_mode != "unit" else fleet
+    if fleet is None:
+        fleet = fleet_globals_or_empty(batches, method)
+    batches = with_fleet_globals(batches, fleet)
     from .damage import damage
 
-    options = dict(
-        calibrate_globals=globals_mode == "batch", halfcar_masses=halfcar_masses, refine=refine
-    )
+    def options_of(batch):
+        unit = fleet.get(batch.vehicle.unit_id)
+        return dict(
+            calibrate_globals=globals_mode != "off" and unit is None,
+            halfcar_masses=halfcar_masses,
+            refine=refine,
+            unit_cov=None if unit is None else unit.covariance(batch),
+        )
+
     n_workers = default_workers(len(batches), workers)
     analyses: list[BatchAnalysis | BatchAssessment]
     if n_workers <= 1:
         it = progress(batches) if progress else batches
         analyses = [
-            _analyse_or_error(path, batch, model, method, progress, options) for path, batch in it
+            _analyse_or_error(path, batch, model, method, progress, options_of(batch))
+            for path, batch in it
         ]
     else:
         with process_pool(n_workers) as pool:
             futures = [  # no progress bar of their own in the workers
-                pool.submit(_analyse_or_error, path, batch, model, method, None, options)
+                pool.submit(_analyse_or_error, path, batch, model, method, None, options_of(batch))
                 for path, batch in batches
             ]
             try:
@@ -387,6 +431,11 @@ def baseline_disagreements(result: Assessment) -> list[str]:
     return lines
 
 
+#: Sd (points of ln(1 − D), %) of the vehicles' share of D above which assessment.json
+#: says so in words (``vehicle_note``) beside the widened interval.
+VEHICLE_NOTE_SD_PERCENT = 0.5
+
+
 def assessment_json(result: Assessment) -> dict:
     """The fixed ``assessment.json`` schema (issue 6)."""
     rows = []
@@ -415,6 +464,15 @@ def assessment_json(result: Assessment) -> dict:
                 row[k] = None if v is None else float(v)
         if b.damage is not None:
             row["route"] = b.damage.route
+            sd = b.damage.vehicle_sd_percent
+            row["vehicle_sd_percent"] = list(sd)
+            if sd[0] is not None and max(sd) > VEHICLE_NOTE_SD_PERCENT:
+                row["vehicle_note"] = (
+                    f"the vehicles' uncertainty alone moves D1 / D2 by ±{1.96 * sd[0]:.1f} / "
+                    f"±{1.96 * sd[1]:.1f} points (95 %): the batch and its baselines were not "
+                    "recorded by one named unit, and the axle loads of a unit are fixed only "
+                    "by the priors of its globals (docs/fleet.md); included in the intervals"
+                )
         if b.analysis is not None:
             tc = b.analysis.track
             row["track_sd_d1_mm"] = None if tc is None else tc.sd_d1_mm
@@ -429,6 +487,9 @@ def assessment_json(result: Assessment) -> dict:
                 }
             if b.analysis.refinement is not None:
                 row["refinement"] = b.analysis.refinement.to_json()
+            vu = b.analysis.influence.vehicle
+            if vu is not None:
+                row["vehicle"] = vu.to_json()
             lam = b.analysis.influence.lam
             if "track_compliance" in lam:
                 row["track_compliance_m_per_N"] = float(lam["track_compliance"])

@@ -92,6 +92,9 @@ class VehicleSpec:
     model: str
     global_: Mapping[str, float]
     local_mean: Mapping[str, float]
+    #: The unit of the class that recorded the batch (``vehicle.unit_id``), or None when
+    #: the batch does not say: only batches naming one unit may share its globals.
+    unit_id: str | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,6 +120,15 @@ def run_stem(file: str) -> str:
         if name.endswith(suffix):
             return name[: -len(suffix)]
     return name
+
+
+def _unit_id(value, path) -> str | None:
+    """``vehicle.unit_id``: a non-empty string or an integer, or absent."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (str, int)) or str(value).strip() == "":
+        raise BatchError(path, f"vehicle.unit_id must be a non-empty string, got {value!r}")
+    return str(value).strip()
 
 
 def _positive_number(value, where: str, path) -> float:
@@ -360,7 +372,7 @@ def read_batch(path, *, min_off_bridge_m: float = MIN_OFF_BRIDGE_M) -> Batch:
     return Batch(
         path=folder,
         sample_rate_hz=fs,
-        vehicle=VehicleSpec(model, glob, local),
+        vehicle=VehicleSpec(model, glob, local, _unit_id(veh.get("unit_id"), meta_path)),
         site=site_obj,
         runs=tuple(runs),
         meta=meta,

@@ -117,10 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--force", action="store_true", help="write into a non-empty folder")
     q.add_argument(
         "--globals",
-        choices=("fleet", "batch", "off"),
-        default="fleet",
-        help="calibrate the global vehicle properties once per vehicle (default), "
-        "in every batch (slower), or not at all",
+        choices=("unit", "batch", "off"),
+        default="unit",
+        help="calibrate the global vehicle properties once per named unit (vehicle.unit_id) "
+        "and in every other batch on its own (default), in every batch, or not at all "
+        "(the reference taken as exact)",
     )
     _halfcar_masses_option(q)
     q.add_argument(

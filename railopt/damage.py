@@ -38,6 +38,7 @@ import numpy as np
 
 from .errors import InputError, RailoptError
 from .influence import InfluenceLine
+from .vehicle_uncertainty import ratio_variance
 
 #: How ``route="auto"`` picks the best estimate. The profile-free cross MR-IL when the
 #: analysis model is the recording vehicle's (a half-car standing for a carriage's bogie
@@ -123,6 +124,9 @@ class DamageIndicators:
     n_baseline_runs: int = 0
     speed_slope_per_mps: tuple[float, float] = (0.0, 0.0)
     same_track_baselines: bool = False
+    #: Sd of ln(1 − D) from the vehicles of the batch and its baselines, % (D1, D2),
+    #: included in the intervals; None where no batch carried its vehicle uncertainty.
+    vehicle_sd_percent: tuple = (None, None)
 
     def to_json(self) -> dict:
         """The fields of ``assessment.json`` (issue 6) plus the per-route values."""
@@ -137,6 +141,7 @@ class DamageIndicators:
             "il_area": self.il_area,
             "route": self.route,
             "by_route": {k: list(v) for k, v in self.by_route.items()},
+            "vehicle_sd_percent": list(self.vehicle_sd_percent),
         }
 
 
@@ -317,7 +322,28 @@ def _indicator(il, baselines, route, what, adjust=False):
         ci = (float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5)))
     else:
         ci = (float("nan"), float("nan"))
-    return dval, ci, beta
+    var = ratio_variance(
+        il.vehicle, [b.vehicle for b in baselines], [b.n_runs for b in baselines], what
+    )
+    return dval, widened(dval, ci, var), beta, var
+
+
+def widened(d: float, ci, var_log: float | None):
+    """The run bootstrap's interval of D (%) with the vehicle's Var of ln(1 − D) added.
+
+    On ln(1 − D), where the vehicle's errors act as a factor on the line, each half-width
+    becomes √(half² + (1.96 σ)²) about the estimate (independent parts in quadrature).
+    """
+    if var_log is None or not var_log > 0 or not np.all(np.isfinite(ci)):
+        return ci
+    q = 1.0 - np.array([d, *ci]) / 100.0
+    if not np.all(q > 0):
+        return ci
+    lq = np.log(q)
+    z = 1.959964 * np.sqrt(var_log)
+    hi_q = lq[0] + np.hypot(lq[1] - lq[0], z)  # the lower D bound
+    lo_q = lq[0] - np.hypot(lq[0] - lq[2], z)
+    return (float(100 * (1 - np.exp(hi_q))), float(100 * (1 - np.exp(lo_q))))
 
 
 def damage(
@@ -390,10 +416,10 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    d1, c1, b1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
-    d2, c2, b2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
-    p1, pc1, _ = _indicator(il, baseline_ils, "paper", "mid")
-    p2, pc2, _ = _indicator(il, baseline_ils, "paper", "area")
+    d1, c1, b1, v1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
+    d2, c2, b2, v2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
+    p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
+    p2, pc2, *_ = _indicator(il, baseline_ils, "paper", "area")
     by_route = {}
     for r in il.lines:
         if all(r in b.lines for b in baseline_ils):
@@ -419,4 +445,5 @@ def damage(
         n_baseline_runs=int(sum(b.n_runs for b in baseline_ils)),
         speed_slope_per_mps=(b1, b2),
         same_track_baselines=track_matched,
+        vehicle_sd_percent=tuple(None if v is None else 100 * float(np.sqrt(v)) for v in (v1, v2)),
     )

@@ -608,6 +608,9 @@ class InfluenceLine:
     analysis: str = "carriage"
     common_mode: CommonMode | None = None
     complete_model: bool = True
+    #: The recording vehicle's uncertainty and the line's sensitivity to it
+    #: (:class:`railopt.vehicle_uncertainty.VehicleUncertainty`), or None.
+    vehicle: object | None = None
 
     @property
     def j0_mean(self) -> np.ndarray:
@@ -1687,8 +1690,12 @@ def mr_il(
     # loads' dynamic parts are used only where it is physical and explains the axles'
     # difference off the bridge (MIN_COMPLIANCE_R2: an analysis model without the carriage
     # body does not, nor does sensor noise that swamps the difference).
-    c_track, r2_track = track_compliance(offbridge_references(profiles, L), L)
-    use_dyn = dynamic_loads and c_track > 0 and r2_track >= MIN_COMPLIANCE_R2
+    if "track_compliance" in lam:  # given with λ: a line redone at other properties
+        c_track, r2_track = lam["track_compliance"], lam.get("track_compliance_r2", np.nan)
+        use_dyn = dynamic_loads and bool(lam.get("dynamic_loads", 0.0))
+    else:
+        c_track, r2_track = track_compliance(offbridge_references(profiles, L), L)
+        use_dyn = dynamic_loads and c_track > 0 and r2_track >= MIN_COMPLIANCE_R2
     lams["track_compliance"], lams["track_compliance_r2"] = c_track, r2_track
     lams["dynamic_loads"] = float(use_dyn)
     cross_compliance = c_track if use_dyn else None

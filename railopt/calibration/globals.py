@@ -49,6 +49,15 @@ GLOBAL_KEYS = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b", "m_w")
 #: (``scripts/error_budget.py``, README, Blind test).
 GLOBAL_BAND_FACTOR = 2.0
 
+#: Sd of ln(g_unit / g_ref): how far a unit of the class is from the reference globals
+#: (the prior of the fit and, for m_w, which no off-bridge record shows, its whole
+#: uncertainty). Set from the spread of the public samples' units (docs/fleet.md).
+UNIT_SD = 0.065
+
+#: The vehicle quantities whose uncertainty reaches D (docs/fleet.md): the globals, the
+#: wheelset mass (prior only) and the batch levels of the body's mass and inertia.
+PHI_KEYS = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b", "m_w", "m_v", "I_v")
+
 #: Relative step of the forward differences in ln g (the AP is smooth in g).
 _FD_STEP = 1e-4
 
@@ -143,7 +152,7 @@ def calibrate_fleet_globals(
     properties=None,
     *,
     keys: tuple[str, ...] = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b"),
-    prior_sd: float = 0.05,
+    prior_sd: float = UNIT_SD,
     bound: float = 0.25,
     analysis: str = "carriage",
     problem_options: ProblemOptions | None = None,
@@ -303,7 +312,10 @@ def calibrate_fleet_globals(
         cov = np.linalg.pinv(H)
         post = np.sqrt(np.clip(np.diag(cov)[:ng], 0, None))
     except np.linalg.LinAlgError:
+        cov = np.full((len(res.x), len(res.x)), np.nan)
         post = np.full(ng, np.nan)
+    joint = _phi_joint(cov, keys, prior_sd, parts, res.x, offs)
+    phi_cov = [phi_block(joint, j, j) for j in range(len(parts))]
     out = []
     for j, (batch, props0, problem, _) in enumerate(parts):
         theta = unpack(res.x, j)
@@ -327,8 +339,64 @@ def calibrate_fleet_globals(
         "posterior_sd_log": dict(zip(keys, post.tolist(), strict=True)),
         "prior_sd": prior_sd,
         "batches": len(parts),
+        "phi_keys": PHI_KEYS,
+        "phi_cov": phi_cov,
+        "phi_joint": joint,
     }
     return out, info
 
 
-__all__ = ["GLOBAL_KEYS", "calibrate_fleet_globals", "calibrate_globals", "rebuild"]
+def _phi_rows(keys, problem, x, off) -> np.ndarray:
+    """Rows mapping the fit's unknowns (ln g, θ/θ_ref per run) to ln φ of one batch
+    (:data:`PHI_KEYS`): the globals, and the batch levels (run means of ln m_v, ln I_v);
+    the wheelset mass, which the fit does not see, has none."""
+    n, free = problem.n_runs, problem.free
+    nf = int(free.sum())
+    B = np.zeros((len(PHI_KEYS), len(x)))
+    for i, k in enumerate(keys):
+        B[PHI_KEYS.index(k), i] = 1.0
+    z = x[off : off + n * nf].reshape(n, nf)
+    for col, name in enumerate(("m_v", "I_v")):
+        if not free[col]:
+            continue
+        c = int(free[:col].sum())
+        for r in range(n):
+            B[PHI_KEYS.index(name), off + r * nf + c] = 1.0 / (n * z[r, c])
+    return B
+
+
+def _phi_joint(cov, keys, prior_sd, parts, x, offs) -> np.ndarray:
+    """Joint covariance of ln φ over the batches of one fit: the shared globals (the
+    first seven of :data:`PHI_KEYS`) once, then each batch's two levels.
+
+    A global the fit does not see (m_w, or one held) keeps its prior, independent.
+    """
+    nb = len(parts)
+    rows = [_phi_rows(keys, parts[j][2], x, offs[j]) for j in range(nb)]
+    B = np.vstack([rows[0][:7]] + [r[7:] for r in rows])
+    out = B @ cov @ B.T
+    for i, k in enumerate(PHI_KEYS[:7]):
+        if k not in keys:
+            out[i, :] = out[:, i] = 0.0
+            out[i, i] = prior_sd**2
+    return out
+
+
+def phi_block(joint: np.ndarray, i: int, j: int) -> np.ndarray:
+    """Cov(ln φ of batch i, ln φ of batch j) from a joint covariance of :func:`_phi_joint`."""
+
+    def idx(k):
+        return np.r_[0:7, 7 + 2 * k, 8 + 2 * k]
+
+    return joint[np.ix_(idx(i), idx(j))]
+
+
+__all__ = [
+    "GLOBAL_KEYS",
+    "phi_block",
+    "PHI_KEYS",
+    "UNIT_SD",
+    "calibrate_fleet_globals",
+    "calibrate_globals",
+    "rebuild",
+]
