@@ -24,7 +24,10 @@ optional and defaults as shown in :data:`DEFAULTS`):
   geometry exact), ``mass_sd`` (relative sd of the body mass per run), ``inertia_sd``
   (relative sd of I/m about the mean ratio: I correlated with m) or ``inertia_ratio``
   (I = ratio × m), ``speed_range_mps`` (uniform per run) or ``speeds_mps`` (one batch
-  per speed), ``same_fleet`` (the same vehicles in every batch).
+  per speed), ``same_fleet`` (the same vehicles in every batch), ``units`` (``"one"``:
+  one unit of the class, its globals drawn once, records every batch; ``"per-batch"``:
+  each batch recorded by another unit, its globals drawn anew with
+  ``global_noise_sd``, as batches of a fleet come; written as ``vehicle.unit_id``).
 - ``[gps]`` ``sd`` (relative speed error), ``large_probability``, ``large_range``
   (relative size of an occasional large error).
 - ``[noise]`` ``relative_rms`` (white noise, fraction of each channel's RMS),
@@ -91,6 +94,7 @@ DEFAULTS = {
         "speed_range_mps": [30.0, 30.0],
         "speeds_mps": None,
         "same_fleet": False,
+        "units": "one",
     },
     "gps": {"sd": 0.0, "large_probability": 0.0, "large_range": [0.05, 0.10]},
     "noise": {"relative_rms": 0.0, "acc_bias_mps2": 0.0, "rate_bias_radps": 0.0},
@@ -287,6 +291,9 @@ class BatchPlan:
     damage_percent: float
     healthy: bool | None
     runs: tuple[RunPlan, ...]
+    #: The unit that records the batch and its actual globals (every key of the model).
+    unit_id: str = "unit-1"
+    actual: dict | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -319,18 +326,22 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
     model = vehicle.model
     gkeys, lkeys = GLOBAL_KEYS[model], LOCAL_KEYS[model]
     reference = {k: float(getattr(vehicle, k)) for k in gkeys}
-    g = _rng(seed, _GLOBAL)
-    eps = g.standard_normal(len(gkeys))
-    sd = veh_cfg["global_noise_sd"]
-    actual = {
-        k: reference[k] if k in EXACT else float(reference[k] * max(0.2, 1 + sd * e))
-        for k, e in zip(gkeys, eps, strict=True)
-    }
-    if model == CARRIAGE:
+    if veh_cfg["units"] not in ("one", "per-batch"):
+        raise InputError(f"{problem}: vehicle.units must be 'one' or 'per-batch'")
+
+    def unit_globals(unit: int) -> dict:
+        # unit 0 is the stream of the one-unit scenarios (their tables unchanged)
+        g = _rng(seed, _GLOBAL) if unit == 0 else _rng(seed, _GLOBAL, unit)
+        eps = g.standard_normal(len(gkeys))
+        sd = veh_cfg["global_noise_sd"]
+        actual = {
+            k: reference[k] if k in EXACT else float(reference[k] * max(0.2, 1 + sd * e))
+            for k, e in zip(gkeys, eps, strict=True)
+        }
         # The simulator's wheelsets are part of the global properties too.
-        actual_full = dict(actual)
-    else:
-        actual_full = dict(actual) | {"m_w": float(vehicle.m_w)}
+        return actual if model == CARRIAGE else actual | {"m_w": float(vehicle.m_w)}
+
+    actual_full = unit_globals(0)
     local_mean = {k: float(getattr(vehicle, k)) for k in lkeys}
     offsets = vehicle.system().axle_offsets_m
     length = float(offsets[-1])
@@ -387,6 +398,7 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
     speed_axis = [None] if speeds is None else [float(v) for v in speeds]
     with_profile = len(profiles) > 1 or speeds is None
     gps = cfg["gps"]
+    per_batch = veh_cfg["units"] == "per-batch"
     batches = []
     b = 0
     for p in range(len(profiles)):
@@ -428,6 +440,8 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
                         damage_percent=d,
                         healthy=True if d == 0 else None,
                         runs=tuple(plans),
+                        unit_id=f"unit-{b + 1}" if per_batch else "unit-1",
+                        actual=unit_globals(b + 1) if per_batch else actual_full,
                     )
                 )
                 b += 1
@@ -520,6 +534,7 @@ def _batch_meta(plan: Plan, bp: BatchPlan) -> dict:
         "sample_rate_hz": 1.0 / plan.dt_out,
         "vehicle": {
             "model": plan.model,
+            "unit_id": bp.unit_id,
             "global": dict(plan.reference),
             "local_mean": dict(plan.local_mean),
         },
@@ -561,7 +576,7 @@ def batch_truth(plan: Plan, bp: BatchPlan, mril_cache: dict | None = None) -> di
         "damage_percent": bp.damage_percent,
         "profile_id": bp.profile_id,
         "runs": [r.local | {"speed_mps": r.speed_mps} for r in bp.runs],
-        "global_actual": {k: plan.actual[k] for k in gkeys},
+        "global_actual": {k: bp.actual[k] for k in gkeys},
         "j0_mid": cur.mid("total"),
         "j0_area": cur.area("total"),
         "d1_true": 100 * (1 - ref.mid("deck") / cur.mid("deck")),
@@ -610,7 +625,7 @@ def simulate_scenario(
     for b, bp in enumerate(plan.batches):
         spec = plan.structures[(bp.profile_index, bp.state_index)]
         for i, r in enumerate(bp.runs):
-            props = dict(plan.actual) | r.local
+            props = dict(bp.actual) | r.local
             where = (paths[b], r.file, channels, plan.cfg["noise"], plan.seed)
             tasks.append(
                 (

@@ -1,0 +1,168 @@
+"""Batches of a fleet: each from another unit, whose globals differ from the reference.
+
+Checks against physics and the independent samples: scaling every mass, stiffness and
+damping of the vehicle leaves its accelerations unchanged, so the line moves as 1/(static
+axle load) along that direction; the variance algebra of the intervals; and D on the two
+independent samples, whose batches come from different units (short-culvert) or from one
+(sample-bridge, said with ``unit_id``), with intervals that hold the truth.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from conftest import SAMPLES
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from railopt.batch import read_batch
+from railopt.damage import widened
+from railopt.errors import BatchError
+from railopt.vehicle_uncertainty import PHI_KEYS, VehicleUncertainty, ratio_variance
+
+CULVERT = SAMPLES.parent / "short-culvert"
+
+
+def _truth(folder):
+    t = json.loads((folder / "truth.json").read_text())
+    return t["d1_true"], t["d2_true"]
+
+
+@pytest.fixture(scope="session")
+def culvert_assessment():
+    from railopt.assess import assess, assessment_json
+
+    pairs = [(str(CULVERT / b), read_batch(CULVERT / b)) for b in ("healthy", "later")]
+    return assessment_json(assess(pairs, workers=2))
+
+
+@pytest.fixture(scope="session")
+def one_unit_assessment(tmp_path_factory):
+    """sample-bridge's two batches, which one unit recorded, saying so (``unit_id``)."""
+    from railopt.assess import assess, assessment_json
+
+    root = tmp_path_factory.mktemp("one-unit")
+    pairs = []
+    for b in ("healthy", "later"):
+        shutil.copytree(SAMPLES / b, root / b)
+        meta = json.loads((root / b / "batch.json").read_text())
+        meta["vehicle"]["unit_id"] = "unit-7"
+        (root / b / "batch.json").write_text(json.dumps(meta))
+        pairs.append((str(root / b), read_batch(root / b)))
+    return assessment_json(assess(pairs, workers=2))
+
+
+@pytest.mark.slow
+def test_other_units_intervals_hold_the_truth_and_say_why(culvert_assessment):
+    """short-culvert: two units, no unit_id. The data cannot fix the units' load levels
+    (they come from the priors), so the interval must be wide enough to hold the truth,
+    and assessment.json says so."""
+    later = culvert_assessment["batches"][1]
+    d1, d2 = _truth(CULVERT / "later")
+    assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
+    assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
+    assert abs(later["D1_percent"] - d1) < 3.0 and abs(later["D2_percent"] - d2) < 3.0
+    assert "vehicle_note" in later and later["vehicle_sd_percent"][0] > 1.0
+    assert later["vehicle"]["unit"] is None
+
+
+@pytest.mark.slow
+def test_one_named_unit_cancels_its_load_level(one_unit_assessment):
+    """sample-bridge with unit_id: the unit's globals are fitted on both batches, so its
+    load level cancels in D: within 0.5 points of the truth with a narrow interval."""
+    later = one_unit_assessment["batches"][1]
+    d1, d2 = _truth(SAMPLES / "later")
+    assert abs(later["D1_percent"] - d1) < 0.5 and abs(later["D2_percent"] - d2) < 0.5
+    assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
+    assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
+    assert later["D1_ci95"][1] - later["D1_ci95"][0] < 3.0
+    assert later["vehicle"]["unit"] == "unit-7"
+
+
+@pytest.mark.slow
+def test_uniform_vehicle_scaling_moves_the_line_as_one_over_the_static_load():
+    """Scaling every mass, stiffness and damping by one factor leaves the bogie signals
+    unchanged, so the APs are too, and the line (deflection / static load) scales as the
+    inverse of the load's part that scales: Σ_k ∂ln s/∂ln φ_k over every key but m_w is
+    −(1 − m_w / P), and ∂ln s/∂ln m_w is −m_w / P, P = m_v/4 + m_b/2 + m_w per axle."""
+    from railopt.calibration import calibrate
+    from railopt.influence import mr_il
+    from railopt.profiles import profile_batch
+    from railopt.vehicle_uncertainty import sensitivities
+
+    batch = read_batch(SAMPLES / "healthy")
+    props = calibrate(batch, method="lsq").properties
+    il = mr_il(profile_batch(batch, props, "carriage"), batch.site.bridge_length_m, n_boot=0)
+    grad = sensitivities(batch, props, il)
+    g = props.global_
+    m_v = np.mean([r.local["m_v"] for r in props.runs])
+    share = g["m_w"] / (m_v / 4 + g["m_b"] / 2 + g["m_w"])
+    for what in ("mid", "area"):
+        gk = dict(zip(PHI_KEYS, grad[what], strict=True))
+        # 0.1: the track compliance is held while the dynamic loads it multiplies scale
+        assert sum(v for k, v in gk.items() if k != "m_w") == pytest.approx(-(1 - share), abs=0.1)
+        assert gk["m_w"] == pytest.approx(-share, abs=0.02)
+
+
+def _vu(cov, g, unit=None, member=None):
+    return VehicleUncertainty(cov, unit, member, {"mid": g, "area": g})
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    arrays(np.float64, (9, 9), elements=st.floats(-1, 1)),
+    arrays(np.float64, 9, elements=st.floats(-2, 2)),
+    arrays(np.float64, 9, elements=st.floats(-2, 2)),
+)
+def test_ratio_variance_algebra(a, g_d, g_h):
+    """Independent units add their variances; a batch against itself cancels; a batch
+    against a baseline of its own unit with the same sensitivities cancels the shared
+    globals."""
+    cov = a @ a.T * 1e-4
+    d, h = _vu(cov, g_d), _vu(cov, g_h)
+    expect = g_d @ cov @ g_d + g_h @ cov @ g_h
+    assert ratio_variance(d, [h], [10], "mid") == pytest.approx(expect, rel=1e-9, abs=1e-15)
+    assert ratio_variance(d, [d], [10], "mid") == pytest.approx(0.0, abs=1e-15)
+    # one unit, batches outside its fit: the globals (first seven) shared
+    du, hu = _vu(cov, g_d, "u"), _vu(cov, g_d, "u")
+    shared = g_d[:7] @ cov[:7, :7] @ g_d[:7]
+    assert ratio_variance(du, [hu], [10], "mid") == pytest.approx(
+        max(2 * (g_d @ cov @ g_d - shared), 0.0), rel=1e-9, abs=1e-12
+    )
+    assert ratio_variance(d, [None], [10], "mid") is None
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.floats(-20, 40),
+    st.floats(0.01, 5),
+    st.floats(0.01, 5),
+    st.floats(0, 0.01),
+)
+def test_widened_interval_holds_the_bootstrap_one(d, lo, hi, var):
+    """Adding the vehicle's variance never narrows an interval, and none leaves it as is."""
+    ci = (d - lo, d + hi)
+    w = widened(d, ci, var)
+    assert w[0] <= ci[0] + 1e-9 and w[1] >= ci[1] - 1e-9
+    assert widened(d, ci, None) == ci and widened(d, ci, 0.0) == ci
+
+
+def test_unit_id_is_read_and_checked(tmp_path):
+    """``vehicle.unit_id`` (FORMAT.md): read as a string; an empty or non-string one is a
+    one-line error naming batch.json."""
+    shutil.copytree(SAMPLES / "healthy", tmp_path / "b")
+    path = tmp_path / "b" / "batch.json"
+    meta = json.loads(path.read_text())
+    assert read_batch(tmp_path / "b").vehicle.unit_id is None
+    for value, ok in (("unit-3", "unit-3"), (12, "12"), ("", None), ([1], None), (True, None)):
+        meta["vehicle"]["unit_id"] = value
+        path.write_text(json.dumps(meta))
+        if ok is None:
+            with pytest.raises(BatchError, match="batch.json.*unit_id"):
+                read_batch(tmp_path / "b")
+        else:
+            assert read_batch(tmp_path / "b").vehicle.unit_id == ok
