@@ -144,7 +144,7 @@ def analyse_batch(
     batch : Batch
     model : {"carriage", "halfcar"}
         Analysis model; the half-car uses the site means (Section 6.2).
-    method : {"ipopt", "ce"}
+    method : {"ipopt", "ce", "lsq", ...}  (see :data:`railopt.calibration.METHODS`)
         Calibration solver for the carriage model.
     calibrate_globals : bool
         Fit the global properties in this batch too (``assess(globals_mode="batch")``).

@@ -97,7 +97,8 @@ class DamageIndicators:
     il_area : float
         Area under the mean raw J⁰ (the paper's IL*), m²/N.
     route : str
-        Route of the best estimates (``"cross"``, ``"bridge"`` or ``"profile"``).
+        Route of the best estimates (``"cross"``, ``"cross-gls"``, ``"weights"``,
+        ``"bridge"`` or ``"profile"``: :data:`BEST_ROUTE_RULE`).
     by_route : dict
         ``{route: (D1, D2)}`` for every route both lines have, %.
     n_runs, n_baseline_runs : int
@@ -362,7 +363,8 @@ def damage(
         MR-ILs of the healthy baseline batches of the same site; those on the batch's own
         track (:func:`same_track`) are used if any, pooled by run count.
     route : str
-        ``"auto"`` (:data:`BEST_ROUTE_RULE`), ``"cross"``, ``"bridge"`` or ``"profile"``.
+        ``"auto"`` (:data:`BEST_ROUTE_RULE`) or a route the lines have (``"cross"``,
+        ``"cross-gls"``, ``"weights"``, ``"bridge"``, ``"profile"``, ``"paper"``).
     speed_adjust : bool
         Compare the best estimates at one reference speed and with one track compliance
         shared by the batch and its baselines (module doc); the paper's indicators never

@@ -28,7 +28,7 @@ from railopt.calibration.speed import AGREEMENT, best_speed, delay_speed
 from railopt.newmark import forward_signals
 from railopt.vehicles import parameter_sets
 
-SAMPLES = "/work/shared/samples/sample-bridge"
+SAMPLES = str(Path(__file__).resolve().parent / "data" / "sample-bridge")
 
 
 def random_profile(rng, length_m, lam=(1.0, 40.0), rms=1e-3, n=120):

@@ -68,19 +68,19 @@ def test_no_profile_no_load():
 
 def test_refinement_raises_the_within_bogie_agreement():
     """On the independent sample (reference globals 5 % off), calibrated as ``assess``
-    does (fleet globals, then the runs), the refinement makes the track compliance explain
-    most of the off-bridge difference of each bogie's two axles (measured: R² 0.03 →
-    0.85), within its bounds. (From the reference globals it reaches only 0.16: it
-    refines a calibration, it does not replace the fleet's.)"""
-    from railopt.assess import fleet_globals_or_empty, with_fleet_globals
+    does (the batch's own globals, then the runs), the refinement makes the track
+    compliance explain most of the off-bridge difference of each bogie's two axles, within
+    its bounds. (From the reference globals it reaches only 0.16: it refines a
+    calibration, it does not replace the unit's.)"""
     from railopt.calibration import calibrate
+    from railopt.calibration.globals import calibrate_globals
 
-    pairs = [(n, read_batch(SAMPLES / n)) for n in ("healthy", "later")]
-    (_, batch), _ = with_fleet_globals(pairs, fleet_globals_or_empty(pairs, "lsq"))
-    res = refine_bogie(batch, calibrate(batch, method="lsq").properties)
+    batch = read_batch(SAMPLES / "healthy")
+    props = calibrate_globals(batch, calibrate(batch, method="lsq").properties)[0]
+    res = refine_bogie(batch, props)
     assert res.applied and res.r2_after > max(res.r2_before + 0.2, refine_mod.MIN_COMPLIANCE_R2)
     assert all(abs(np.log(f)) <= refine_mod.MAX_LOG_SCALE + 1e-9 for f in res.scales.values())
-    assert res.properties.global_["m_b"] == batch.vehicle.global_["m_b"]  # the gauge
+    assert res.properties.global_["m_b"] == props.global_["m_b"]  # the gauge
 
 
 def test_refinement_needs_off_bridge_track(monkeypatch):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -166,3 +167,26 @@ def test_unit_id_is_read_and_checked(tmp_path):
                 read_batch(tmp_path / "b")
         else:
             assert read_batch(tmp_path / "b").vehicle.unit_id == ok
+
+
+def test_a_failed_unit_fit_is_said_not_swallowed(monkeypatch, capsys):
+    """When a unit's joint calibration fails its batches fall back to their own fits, and
+    stderr says so (it used to go on with the reference globals without a word)."""
+    import railopt.calibration.globals as glob
+    from railopt.assess import fleet_globals_or_empty
+    from railopt.calibration.problem import CalibrationError
+
+    def fail(*a, **k):
+        raise CalibrationError("no off-bridge track to calibrate on")
+
+    monkeypatch.setattr(glob, "calibrate_fleet_globals", fail)
+    batch = read_batch(SAMPLES / "healthy")
+    batch = replace(batch, vehicle=replace(batch.vehicle, unit_id="u1"))
+    pairs = [("a", batch), ("b", batch)]
+    monkeypatch.setattr(
+        "railopt.calibration.calibrate", lambda b, **k: type("C", (), {"properties": None})()
+    )
+    assert fleet_globals_or_empty(pairs) == {}
+    err = capsys.readouterr().err
+    assert "joint calibration failed" in err and "no off-bridge track" in err
+    assert len(err.strip().splitlines()) == 1

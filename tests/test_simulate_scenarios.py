@@ -50,6 +50,8 @@ def test_layout_matches_the_samples(blind_batches):
     for path in blind_batches:
         meta = json.loads((path / "batch.json").read_text())
         truth = read_truth(path)
+        # the optional vehicle.unit_id (FORMAT.md), which the samples do not carry
+        assert meta["vehicle"].pop("unit_id").startswith("unit-")
         assert keys_tree(meta) == keys_tree(sample_meta)
         assert list(meta) == list(sample_meta)
         assert list(truth) == list(sample_truth)

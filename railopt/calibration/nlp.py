@@ -11,7 +11,7 @@ equations between samples (average acceleration), from rest. The objective is th
 ``½ Σ ((R_ih − R̄_h − Q c_ih)/σ)² + priors`` with ``Qᵀ R̄_h = 0`` (gauge); minimising over
 c and R̄ gives exactly the projected Eq 11 (the CE objective). The AP on the grid uses the
 same cubic B-spline of ``base`` (``casadi.bspline`` with the problem's coefficients) and
-the same linear interpolation of the body part; the interpolation taps that a run's
+the same cubic B-spline weights of the body part; the interpolation taps that a run's
 speed box can reach are enumerated once, so the expression is exact inside the box.
 
 Every variable is scaled to O(1); IPOPT gets exact first and second derivatives from
