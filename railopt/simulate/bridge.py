@@ -1,18 +1,24 @@
 """The bridge of the paper's Figure 3 and the assembled track–bridge structure.
 
 The deck is a simply supported Euler–Bernoulli beam of finite elements from x = 0 to
-x = span. The track runs on over it: on the deck the sub-ballast springs rest on the
-deck (through the deck's shape functions) instead of the ground. Behind each abutment
-the backfill is a further layer of soil springs (with a participating soil mass) under
-the sub-ballast, over ``soil.length`` metres. Damage is a global loss of flexural
-rigidity with a random scatter (5 % standard deviation in the paper) between elements.
+x = span, on rigid supports or on elastic bearings (a spring and damper to the ground at
+each end, :class:`BearingParams`). The track runs on over it: on the deck the
+sub-ballast springs rest on the deck (through the deck's shape functions) instead of the
+ground, and the track there may have properties of its own (``BridgeParams.deck_track``:
+another ballast bed on the deck). Behind each abutment the backfill is a further layer
+of soil springs (with a participating soil mass) under the sub-ballast, over
+``soil.length`` metres, uniform or graded linearly to ``soil.k_far`` at its far end (a
+transition zone). Damage is a global loss of flexural rigidity with a random scatter
+(5 % standard deviation in the paper) between elements.
 
 Without a track (``track=None``) the structure is the bare beam of Section 5: the
 wheels run on the deck itself and on rigid ground before and after it.
 
 The static "fundamental moving-reference influence line" (MR-IL) of Section 5, J⁰(x),
 is the deflection at x under a unit load at x: :func:`static_mril` gives it for the rail
-(total, what the wheels feel) and for the deck alone (the bridge's own part).
+(total, what the wheels feel) and for the deck's own flexure (the bridge's own part:
+the deck's deflection less the straight line between its two support displacements,
+which elastic bearings add and which does not change with the deck's EI).
 """
 
 from __future__ import annotations
@@ -24,17 +30,41 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from .fe import GROUND, Assembler, BeamLine, remap
-from .track import TrackFields, TrackParams, add_track
+from .track import TrackFields, TrackParams, TrackStretch, add_track
 
 
 @dataclass(frozen=True)
 class SoilParams:
-    """Backfill behind each abutment, per sleeper: spring N/m, damper N s/m, mass kg."""
+    """Backfill behind each abutment, per sleeper.
+
+    ``length`` m behind the abutment; spring ``k`` N/m, damper ``c`` N s/m and ``mass``
+    kg per sleeper. With ``k_far`` (N/m) the spring varies linearly from ``k`` at the
+    abutment to ``k_far`` at ``length`` behind it (a transition zone), the damper in
+    proportion (``c k(s) / k``); None keeps ``k`` and ``c`` throughout.
+    """
 
     length: float = 3.0
     k: float = 2 * 150e6
     c: float = 2 * 40e3
     mass: float = 2 * 400.0
+    k_far: float | None = None
+
+    def stiffness(self, s):
+        """Spring (N/m) and damper (N s/m) per sleeper at distances ``s`` (m) behind the
+        abutment: scalars ``k, c`` if uniform, else arrays like ``s``."""
+        if self.k_far is None:
+            return self.k, self.c
+        frac = np.clip(np.asarray(s, dtype=float) / self.length, 0.0, 1.0)
+        k = self.k + (self.k_far - self.k) * frac
+        return k, self.c * (k / self.k)
+
+
+@dataclass(frozen=True)
+class BearingParams:
+    """Elastic bearing under each end of the deck: spring ``k`` N/m, damper ``c`` N s/m."""
+
+    k: float
+    c: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -43,7 +73,11 @@ class BridgeParams:
 
     ``span`` m; ``EI`` healthy flexural rigidity N m²; ``mass`` kg/m (deck and
     superstructure, the track's own masses excluded); ``damping_ratio`` of the deck's
-    Rayleigh damping at its first two modes; ``element`` target element length m.
+    Rayleigh damping at its first two modes (those of the deck on rigid supports);
+    ``element`` target element length m; ``soil`` the backfill behind each abutment
+    (None: none); ``bearing`` the elastic bearings under the deck's ends (None: rigid
+    supports); ``deck_track`` the track's properties on the deck, ``0 <= x <= span``
+    (None: those of the track off it).
     """
 
     span: float
@@ -52,13 +86,15 @@ class BridgeParams:
     damping_ratio: float = 0.02
     element: float = 0.6
     soil: SoilParams | None = field(default_factory=SoilParams)
+    bearing: BearingParams | None = None
+    deck_track: TrackParams | None = None
 
     @property
     def n_elements(self) -> int:
         return max(2, int(round(self.span / self.element)))
 
     def first_frequency_hz(self) -> float:
-        """Closed-form first frequency of the uniform healthy deck, Hz."""
+        """Closed-form first frequency of the uniform healthy deck on rigid supports, Hz."""
         return np.pi / (2 * self.span**2) * np.sqrt(self.EI / self.mass)
 
 
@@ -115,8 +151,16 @@ def _add_deck(asm: Assembler, bridge: BridgeParams, deck_EI: np.ndarray) -> Beam
     n_el = len(deck_EI)
     le = bridge.span / n_el
     x = le * np.arange(n_el + 1)
-    # Simply supported: no vertical displacement at the supports (no DOF there).
-    w = np.concatenate([[GROUND], asm.new_dofs(x[1:-1]), [GROUND]])
+    if bridge.bearing is None:
+        # Simply supported: no vertical displacement at the supports (no DOF there).
+        w = np.concatenate([[GROUND], asm.new_dofs(x[1:-1]), [GROUND]])
+    else:
+        # Each end on a spring-damper to the ground.
+        w = asm.new_dofs(x)
+        ends = w[[0, -1]][:, None]
+        one = np.ones((2, 1))
+        ground = np.full((2, 1), GROUND)
+        asm.add_link(ends, one, ground, one, bridge.bearing.k, bridge.bearing.c)
     th = asm.new_dofs(x)
     dofs = np.stack([w, th], axis=1)
     w1 = np.pi**2 / bridge.span**2 * np.sqrt(bridge.EI / bridge.mass)
@@ -158,19 +202,10 @@ def build_structure(
             raise ValueError("a structure needs a track or a bridge")
         contact = deck
     else:
-        soil_idx = {}
-        soil = bridge.soil if bridge is not None else None
-        if soil is not None and soil.length > 0:
-            xs = fields.x_sleepers
-            behind = ((xs < 0) & (xs >= -soil.length)) | (
-                (xs > bridge.span) & (xs <= bridge.span + soil.length)
-            )
-            xsoil = xs[behind]
-            sdofs = asm.new_dofs(xsoil)
-            asm.add_mass(sdofs, soil.mass)
-            one = np.ones((len(xsoil), 1))
-            asm.add_link(sdofs[:, None], one, np.full((len(xsoil), 1), GROUND), one, soil.k, soil.c)
-            soil_idx = dict(zip(np.round(xsoil, 9), sdofs, strict=True))
+        soil_idx = _add_soil(asm, bridge, fields.x_sleepers) if bridge is not None else {}
+        stretch = None
+        if bridge is not None and bridge.deck_track is not None:
+            stretch = TrackStretch(0.0, bridge.span, bridge.deck_track)
 
         def support(x):
             n = len(x)
@@ -185,7 +220,7 @@ def build_structure(
                     idx[k, 0], w[k, 0] = soil_idx[xk], 1.0
             return idx, w
 
-        contact = add_track(asm, track, fields, support).rail
+        contact = add_track(asm, track, fields, support, stretch).rail
     M, C, K, perm, dof_x = asm.finish()
 
     def moved(line: BeamLine | None) -> BeamLine | None:
@@ -203,6 +238,29 @@ def build_structure(
         deck_EI=np.asarray(deck_EI, float) if deck_EI is not None else np.zeros(0),
         dof_x=dof_x,
     )
+
+
+def _add_soil(asm: Assembler, bridge: BridgeParams, xs: np.ndarray) -> dict:
+    """Soil masses and springs under the sleepers ``xs`` (m) behind either abutment.
+
+    Returns
+    -------
+    dict
+        Soil DOF of each such sleeper, by its position rounded to 1e-9 m.
+    """
+    soil = bridge.soil
+    if soil is None or soil.length <= 0:
+        return {}
+    behind = ((xs < 0) & (xs >= -soil.length)) | (
+        (xs > bridge.span) & (xs <= bridge.span + soil.length)
+    )
+    xsoil = xs[behind]
+    sdofs = asm.new_dofs(xsoil)
+    asm.add_mass(sdofs, soil.mass)
+    one = np.ones((len(xsoil), 1))
+    k, c = soil.stiffness(np.where(xsoil < 0, -xsoil, xsoil - bridge.span))
+    asm.add_link(sdofs[:, None], one, np.full((len(xsoil), 1), GROUND), one, k, c)
+    return dict(zip(np.round(xsoil, 9), sdofs, strict=True))
 
 
 def _load_vectors(line: BeamLine, x, n: int) -> np.ndarray:
@@ -227,7 +285,10 @@ class StaticMrIl:
     """Static fundamental MR-IL over the bridge: deflection at x under a unit load at x.
 
     ``x`` positions (m, 0 at the bridge start); ``total`` rail (or bare deck) deflection
-    and ``deck`` the deck's own deflection under the point, m/N.
+    under the point, m/N: what the wheels feel; ``deck`` the deck's own flexural
+    deflection there, m/N: its deflection less the straight line between its two
+    support displacements (zero on rigid supports; on elastic bearings their rigid-body
+    part, which does not change with the deck's EI).
     """
 
     x: np.ndarray
@@ -243,14 +304,45 @@ class StaticMrIl:
         return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(self.x)))
 
 
+def deck_flexure(structure: Structure, x, Q: np.ndarray) -> np.ndarray:
+    """The deck's flexural deflection at points ``x`` (m) for each column ``Q[:, k]``.
+
+    The deck's deflection at ``x[k]`` less the straight line between its two support
+    displacements (each zero on a rigid support), m per unit of ``Q``.
+    """
+    deck = structure.deck
+    x = np.asarray(x, dtype=float)
+    w = _point_values(deck, x, Q)
+    ends = deck.dofs[[0, -1], 0]
+    if np.all(ends == GROUND):
+        return w
+    Qx = np.vstack([Q, np.zeros((1, Q.shape[1]))])
+    w0, w1 = Qx[np.where(ends == GROUND, Q.shape[0], ends)]
+    a = (x - deck.x0) / (deck.x_end - deck.x0)
+    return w - ((1 - a) * w0 + a * w1)
+
+
 def static_mril(structure: Structure, n_points: int = 201) -> StaticMrIl:
-    """Static fundamental MR-IL of a structure over its bridge (unit-load analysis)."""
+    """Static fundamental MR-IL of a structure over its bridge (unit-load analysis).
+
+    Parameters
+    ----------
+    structure : Structure
+    n_points : int
+        Evenly spaced load positions over ``[0, span]``.
+
+    Returns
+    -------
+    StaticMrIl
+        ``total`` at the rail (what the wheels feel) and ``deck`` the deck's flexure
+        (:func:`deck_flexure`), m/N.
+    """
     x = np.linspace(0.0, structure.span, n_points)
     lu = splu(sp.csc_matrix(structure.K))
     F = _load_vectors(structure.contact, x, structure.n)
     Q = lu.solve(F)
     total = _point_values(structure.contact, x, Q)
-    deck = _point_values(structure.deck, x, Q) if structure.deck is not None else total
+    deck = deck_flexure(structure, x, Q) if structure.deck is not None else total
     return StaticMrIl(x, total, deck)
 
 

@@ -14,9 +14,19 @@ optional and defaults as shown in :data:`DEFAULTS`):
 - ``[bridge]`` ``span_m``, ``EI``, ``mass_per_m``, ``damping_ratio``, ``element_m``,
   ``scatter_sd`` (between deck elements, damaged states only), ``damage_percent`` (one
   bridge state per entry), ``state_names``; ``[bridge.soil]`` ``length_m``, ``k``, ``c``,
-  ``mass`` (per sleeper), or ``length_m = 0`` for none.
+  ``mass`` (per sleeper), or ``length_m = 0`` for none, and ``k_far`` (N/m; none: ``k``
+  throughout): a graded transition, the soil spring varying linearly from ``k`` at the
+  abutment to ``k_far`` at ``length_m`` behind it and its damper in proportion
+  (``c k(s) / k``); ``[bridge.bearing]`` ``k`` (N/m per support; none: rigid supports)
+  and ``c`` (N s/m): elastic bearings, each end of the deck on a spring-damper to the
+  ground.
 - ``[track]`` the fields of :class:`railopt.simulate.track.TrackParams`; without this
-  table the wheels run on the bare deck (Section 5 of the paper).
+  table the wheels run on the bare deck (Section 5 of the paper). ``[track.deck]``:
+  other values of any of those fields for the track on the deck (``0 <= x <= span``)
+  only, e.g. a thinner ballast bed on a culvert (``ballast_k``, ``subballast_k``,
+  ``ballast_mass``) or stiffer pads; ``sleeper_spacing``, ``elements_per_bay``,
+  ``gp_sd`` and ``gp_length`` run through and cannot differ there. On the deck the
+  ballast and sub-ballast stiffness keep the Gaussian-process factor of the track.
 - ``[profile]`` ``count`` (track realisations: irregularity and stiffness field),
   ``spectrum``, ``rms_m``, ``wavelength_min_m``, ``wavelength_max_m``.
 - ``[vehicle]`` ``parameters`` (a table of ``problems/vehicles.toml``),
@@ -36,9 +46,11 @@ optional and defaults as shown in :data:`DEFAULTS`):
 
 Each batch folder (``profile-1_state-3``, or ``speed-10_damage-5`` with a speed axis)
 holds ``batch.json`` (reference globals), the run files, ``truth.json`` and
-``truth_ap/``. Results are deterministic for a seed: every random draw comes from its own
-stream (``numpy.random.SeedSequence`` with a spawn key per purpose, batch and run), so the
-first runs of a batch do not depend on how many runs are asked for.
+``truth_ap/`` (``truth.json``'s ``d1_true``/``d2_true`` are on the deck's own flexural
+deflection: see :func:`batch_truth`). Results are deterministic for a seed: every random
+draw comes from its own stream (``numpy.random.SeedSequence`` with a spawn key per
+purpose, batch and run), so the first runs of a batch do not depend on how many runs are
+asked for. A key left at its default leaves the structure as it was without the key.
 """
 
 from __future__ import annotations
@@ -58,10 +70,17 @@ from ..batch import CARRIAGE, GLOBAL_KEYS, LOCAL_KEYS, write_batch, write_json, 
 from ..errors import InputError
 from ..parallel import default_workers, process_pool
 from ..vehicles import make_vehicle, parameter_sets
-from .bridge import BridgeParams, SoilParams, build_structure, deck_rigidity, static_mril
+from .bridge import (
+    BearingParams,
+    BridgeParams,
+    SoilParams,
+    build_structure,
+    deck_rigidity,
+    static_mril,
+)
 from .coupled import StructureSolver, simulate_run
 from .irregularity import SPECTRA, Profile, synthesize
-from .track import TrackFields, TrackParams, track_fields
+from .track import UNIFORM_FIELDS, TrackFields, TrackParams, track_fields
 
 DEFAULTS = {
     "scenario": {"seed": 1, "runs": 10, "sample_rate_hz": 1000.0, "substeps": 2},
@@ -75,7 +94,8 @@ DEFAULTS = {
         "scatter_sd": 0.05,
         "damage_percent": [0.0],
         "state_names": None,
-        "soil": {"length_m": 3.0, "k": 3.0e8, "c": 8.0e4, "mass": 800.0},
+        "soil": {"length_m": 3.0, "k": 3.0e8, "c": 8.0e4, "mass": 800.0, "k_far": None},
+        "bearing": {"k": None, "c": 0.0},
     },
     "track": None,
     "profile": {
@@ -151,20 +171,40 @@ def load_scenario(path) -> dict:
         if parent is None:
             break
         p = p.parent / str(parent)
-    defaults = copy.deepcopy(DEFAULTS)
-    track_fields_ = {f.name: f.default for f in fields(TrackParams)}
-    cfg = defaults
+    cfg = copy.deepcopy(DEFAULTS)
     for p, data in reversed(chain):
         data = dict(data)
         track = data.pop("track", None)
         cfg = _merge(cfg, data, p)
         if track is not None:
-            if not isinstance(track, dict):
-                raise InputError(f"{p}: track must be a table")
-            base = cfg["track"] if cfg["track"] is not None else track_fields_
-            cfg["track"] = _merge(base, track, p, "track.")
+            cfg["track"] = _merge_track(cfg["track"], track, p)
     _validate(cfg, path)
     return cfg
+
+
+def _merge_track(base: dict | None, track, path: Path) -> dict:
+    """``[track]`` (and its ``[track.deck]`` overrides) merged over ``base``: the track
+    so far, or the :class:`TrackParams` defaults with no deck overrides."""
+    if not isinstance(track, dict):
+        raise InputError(f"{path}: track must be a table")
+    if base is None:
+        base = {f.name: f.default for f in fields(TrackParams)} | {"deck": {}}
+    track = dict(track)
+    deck = track.pop("deck", None)
+    out = _merge(base, track, path, "track.")
+    if deck is not None:
+        if not isinstance(deck, dict):
+            raise InputError(f"{path}: track.deck must be a table")
+        for key in deck:
+            if key in UNIFORM_FIELDS:
+                raise InputError(
+                    f"{path}: track.deck.{key} cannot differ on the deck "
+                    "(the sleeper grid, rail mesh and stiffness field run through)"
+                )
+            if key == "deck" or key not in out:
+                raise InputError(f"{path}: unknown key 'track.deck.{key}'")
+        out["deck"] = out["deck"] | deck
+    return out
 
 
 def _validate(cfg: dict, path: Path) -> None:
@@ -191,6 +231,15 @@ def _validate(cfg: dict, path: Path) -> None:
         positive(f"bridge.{key}", br[key], allow_zero=True)
     for key in ("length_m", "k", "c", "mass"):
         positive(f"bridge.soil.{key}", br["soil"][key], allow_zero=True)
+    if br["soil"]["k_far"] is not None:
+        positive("bridge.soil.k_far", br["soil"]["k_far"])
+        positive("bridge.soil.k (graded to k_far)", br["soil"]["k"])
+    bearing = br["bearing"]
+    positive("bridge.bearing.c", bearing["c"], allow_zero=True)
+    if bearing["k"] is not None:
+        positive("bridge.bearing.k", bearing["k"])
+    elif bearing["c"] > 0:
+        raise InputError(f"{path}: bridge.bearing.c needs bridge.bearing.k (elastic bearings)")
     damage = br["damage_percent"]
     if not isinstance(damage, list) or not damage:
         raise InputError(f"{path}: bridge.damage_percent must be a non-empty list")
@@ -202,12 +251,14 @@ def _validate(cfg: dict, path: Path) -> None:
     if names is not None and (not isinstance(names, list) or len(names) != len(damage)):
         raise InputError(f"{path}: bridge.state_names must list one name per damage state")
     if cfg["track"] is not None:
-        for key, val in cfg["track"].items():
-            if key == "elements_per_bay":
-                if not isinstance(val, int) or val < 1:
-                    raise InputError(f"{path}: track.elements_per_bay must be a positive integer")
-            else:
-                positive(f"track.{key}", val, allow_zero=key.startswith("gp_"))
+        track = dict(cfg["track"])
+        for where, table in (("track.deck", track.pop("deck")), ("track", track)):
+            for key, val in table.items():
+                if key == "elements_per_bay":
+                    if not isinstance(val, int) or val < 1:
+                        raise InputError(f"{path}: {where}.{key} must be a positive integer")
+                else:
+                    positive(f"{where}.{key}", val, allow_zero=key.startswith("gp_"))
     prof = cfg["profile"]
     if not isinstance(prof["count"], int) or prof["count"] < 1:
         raise InputError(f"{path}: profile.count must be a positive integer")
@@ -350,16 +401,7 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
     x_min = -approach - length - margin
     x_max = span + tail + length + margin
 
-    soil_cfg = br["soil"]
-    soil = (
-        SoilParams(soil_cfg["length_m"], soil_cfg["k"], soil_cfg["c"], soil_cfg["mass"])
-        if soil_cfg["length_m"] > 0 and cfg["track"] is not None
-        else None
-    )
-    bridge = BridgeParams(
-        span, br["EI"], br["mass_per_m"], br["damping_ratio"], br["element_m"], soil
-    )
-    track = TrackParams(**cfg["track"]) if cfg["track"] is not None else None
+    bridge, track = _structure_params(cfg)
     prof_cfg = cfg["profile"]
     profiles, fields_ = [], []
     for p in range(prof_cfg["count"]):
@@ -461,6 +503,41 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
     )
 
 
+def _structure_params(cfg: dict) -> tuple[BridgeParams, TrackParams | None]:
+    """The bridge (deck, bearings, soil, the deck's track) and the track of a scenario."""
+    br, track_cfg = cfg["bridge"], cfg["track"]
+    soil_cfg, bearing_cfg = br["soil"], br["bearing"]
+    soil = None
+    if soil_cfg["length_m"] > 0 and track_cfg is not None:
+        soil = SoilParams(
+            soil_cfg["length_m"],
+            soil_cfg["k"],
+            soil_cfg["c"],
+            soil_cfg["mass"],
+            k_far=soil_cfg["k_far"],
+        )
+    bearing = None
+    if bearing_cfg["k"] is not None:
+        bearing = BearingParams(bearing_cfg["k"], bearing_cfg["c"])
+    track = deck_track = None
+    if track_cfg is not None:
+        params = {k: v for k, v in track_cfg.items() if k != "deck"}
+        track = TrackParams(**params)
+        if track_cfg["deck"]:
+            deck_track = TrackParams(**(params | track_cfg["deck"]))
+    bridge = BridgeParams(
+        float(br["span_m"]),
+        br["EI"],
+        br["mass_per_m"],
+        br["damping_ratio"],
+        br["element_m"],
+        soil,
+        bearing=bearing,
+        deck_track=deck_track,
+    )
+    return bridge, track
+
+
 def _draw_local(model: str, mean: dict, veh_cfg: dict, rng) -> dict:
     m_key, i_key = LOCAL_KEYS[model]
     m_mean, i_mean = mean[m_key], mean[i_key]
@@ -558,9 +635,14 @@ def batch_truth(plan: Plan, bp: BatchPlan, mril_cache: dict | None = None) -> di
     """``truth.json`` of a batch: FORMAT.md keys plus the static MR-IL figures.
 
     ``j0_mid``/``j0_area``: mid-span value (m/N) and area (m²/N) of the total static
-    fundamental MR-IL (rail deflection at x under a unit load at x, x over the bridge).
-    ``d1_true``/``d2_true``: Eq 24 on the deck's own deflection at x under that load,
-    against the healthy deck of the same site and profile (percent).
+    fundamental MR-IL (rail deflection at x under a unit load at x, x over the bridge:
+    what the rail feels, track and bearings included).
+    ``d1_true``/``d2_true``: Eq 24, ``100 (1 − healthy / damaged)``, on the deck's own
+    flexural deflection at x under that load (percent), against the healthy deck of the
+    same site and profile: the deck's deflection less the straight line between its two
+    support displacements (zero on rigid supports), so that the rigid-body part of
+    elastic bearings, which does not change with the deck's EI, is left out
+    (:func:`railopt.simulate.bridge.deck_flexure`).
     """
     cache = {} if mril_cache is None else mril_cache
 

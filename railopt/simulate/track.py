@@ -13,6 +13,10 @@ modelling and review of parameters", Struct. Infrastruct. Eng. 12(9), 1051–106
 
 Ballast and sub-ballast stiffness vary along the track as a Gaussian process (smooth,
 small changes; squared-exponential covariance), one realisation per track profile.
+
+A :class:`TrackStretch` gives other properties over a stretch of the track (the ballast
+bed on a bridge deck): its sleepers and rail elements take the stretch's values, and its
+ballast and sub-ballast stiffness the same Gaussian-process factor as elsewhere.
 """
 
 from __future__ import annotations
@@ -108,6 +112,44 @@ def track_fields(
     return TrackFields(xs, track.ballast_k * fb, track.subballast_k * fs)
 
 
+#: TrackParams fields that cannot differ along the track: the sleeper grid, the rail mesh
+#: and the stiffness field run through a :class:`TrackStretch`.
+UNIFORM_FIELDS = ("sleeper_spacing", "elements_per_bay", "gp_sd", "gp_length")
+
+
+@dataclass(frozen=True)
+class TrackStretch:
+    """Other track properties over ``x0 <= x <= x1`` (m), e.g. the track on a deck.
+
+    ``params`` holds the stretch's :class:`TrackParams`; its :data:`UNIFORM_FIELDS`
+    must equal the track's. A sleeper belongs to the stretch if its position does, a
+    rail element if its midpoint does.
+    """
+
+    x0: float
+    x1: float
+    params: TrackParams
+
+    def check(self, track: TrackParams) -> None:
+        """Raise ``ValueError`` if a field that must be uniform differs from ``track``'s."""
+        for name in UNIFORM_FIELDS:
+            if getattr(self.params, name) != getattr(track, name):
+                raise ValueError(f"track {name} cannot differ over a stretch of the track")
+
+    def values(self, track: TrackParams, name: str, x, base=None):
+        """Field ``name`` at positions ``x`` (m): the stretch's value on it, else the track's.
+
+        With ``base`` (an array of the field at ``x``, e.g. a Gaussian-process field),
+        the stretch scales ``base`` by the ratio of its value to the track's instead.
+        """
+        x = np.asarray(x, dtype=float)
+        on = (x >= self.x0) & (x <= self.x1)
+        new, old = getattr(self.params, name), getattr(track, name)
+        if base is None:
+            return np.where(on, new, old)
+        return np.where(on, base * (new / old), base)
+
+
 @dataclass(frozen=True, eq=False)
 class TrackDofs:
     """Where the track's DOFs are (pre-permutation indices)."""
@@ -117,7 +159,13 @@ class TrackDofs:
     ballast: np.ndarray
 
 
-def add_track(asm: Assembler, track: TrackParams, fields: TrackFields, support) -> TrackDofs:
+def add_track(
+    asm: Assembler,
+    track: TrackParams,
+    fields: TrackFields,
+    support,
+    stretch: TrackStretch | None = None,
+) -> TrackDofs:
     """Add the rail and its supports to an assembler.
 
     Parameters
@@ -125,10 +173,12 @@ def add_track(asm: Assembler, track: TrackParams, fields: TrackFields, support) 
     asm : Assembler
     track : TrackParams
     fields : TrackFields
-        Sleeper positions and their ballast / sub-ballast stiffness.
+        Sleeper positions and their ballast / sub-ballast stiffness (N/m).
     support : callable
         ``support(x_sleepers) -> (idx (n, p), w (n, p))``: the point each ballast mass's
         sub-ballast spring rests on (ground where ``idx`` is ``GROUND``).
+    stretch : TrackStretch, optional
+        Other track properties over a stretch (the deck); none: ``track`` throughout.
 
     Returns
     -------
@@ -140,20 +190,34 @@ def add_track(asm: Assembler, track: TrackParams, fields: TrackFields, support) 
     le = s / nsub
     n_nodes = (len(xs) - 1) * nsub + 1
     x_nodes = xs[0] + le * np.arange(n_nodes)
+    if stretch is None:
+
+        def at(name, x, base=None):
+            return getattr(track, name) if base is None else base
+    else:
+        stretch.check(track)
+
+        def at(name, x, base=None):
+            return stretch.values(track, name, x, base)
+
     w = asm.new_dofs(x_nodes)
     th = asm.new_dofs(x_nodes)
     dofs = np.stack([w, th], axis=1)
-    asm.add_beam(np.concatenate([dofs[:-1], dofs[1:]], axis=1), le, track.rail_EI, track.rail_mass)
+    x_el = x_nodes[:-1] + 0.5 * le
+    rail_EI, rail_mass = at("rail_EI", x_el), at("rail_mass", x_el)
+    asm.add_beam(np.concatenate([dofs[:-1], dofs[1:]], axis=1), le, rail_EI, rail_mass)
     sleeper = asm.new_dofs(xs)
     ballast = asm.new_dofs(xs)
-    asm.add_mass(sleeper, track.sleeper_mass)
-    asm.add_mass(ballast, track.ballast_mass)
+    asm.add_mass(sleeper, at("sleeper_mass", xs))
+    asm.add_mass(ballast, at("ballast_mass", xs))
     one = np.ones((len(xs), 1))
     rail_at_sleeper = w[::nsub][:, None]
-    asm.add_link(rail_at_sleeper, one, sleeper[:, None], one, track.pad_k, track.pad_c)
-    asm.add_link(sleeper[:, None], one, ballast[:, None], one, fields.ballast_k, track.ballast_c)
+    asm.add_link(rail_at_sleeper, one, sleeper[:, None], one, at("pad_k", xs), at("pad_c", xs))
+    k_b, c_b = at("ballast_k", xs, fields.ballast_k), at("ballast_c", xs)
+    asm.add_link(sleeper[:, None], one, ballast[:, None], one, k_b, c_b)
     sup_idx, sup_w = support(xs)
-    asm.add_link(ballast[:, None], one, sup_idx, sup_w, fields.subballast_k, track.subballast_c)
+    k_s, c_s = at("subballast_k", xs, fields.subballast_k), at("subballast_c", xs)
+    asm.add_link(ballast[:, None], one, sup_idx, sup_w, k_s, c_s)
     return TrackDofs(BeamLine(float(x_nodes[0]), le, dofs), sleeper, ballast)
 
 
