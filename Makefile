@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench lint clean
+.PHONY: run test bench lint validate clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,6 +20,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) scripts/bench.py --out bench/results.json
+
+validate: $(STAMP)
+	$(PY) scripts/validate.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check railopt tests scripts

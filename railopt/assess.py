@@ -109,7 +109,10 @@ def batch_properties(
     )
     props = calib.properties
     phi_cov = None
-    if calibrate_globals and model == "carriage":  # this batch's unit: its own globals
+    # This batch's unit, its own globals: the carriage's fit, which the half-car with the
+    # carriage calibration's masses takes as well (it stands for the carriage's bogie).
+    own_masses = model == "carriage" or halfcar_masses == "calibrated"
+    if calibrate_globals and batch.vehicle.model == CARRIAGE and own_masses:
         props, info = _globals.calibrate_globals(batch, props)
         phi_cov = info["phi_cov"][0]
     refined = None
@@ -167,10 +170,11 @@ def analyse_batch(
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
-    if joint is not None and model == "carriage" and "cross" in il.lines:
+    if joint is not None and (model == "carriage" or halfcar_masses == "calibrated"):
         from .vehicle_uncertainty import VehicleUncertainty, sensitivities
 
-        grad = sensitivities(batch, props, il, model)
+        route = "cross" if "cross" in il.lines else "bridge"
+        grad = sensitivities(batch, props, il, model, route)
         il = replace(il, vehicle=VehicleUncertainty(joint, unit, member, grad))
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,6 +119,23 @@ def score(result, model: str) -> list[Score]:
     return out
 
 
+def coverage(scores: list[Score]) -> tuple[int, int, float]:
+    """How many of the damaged states' D1 and D2 intervals hold the truth, of how many,
+    and their median width (points)."""
+    held, widths = [], []
+    for s in scores:
+        if not s.damage_percent > 0:
+            continue
+        for ci, true in ((s.D1_ci95, s.d1_true), (s.D2_ci95, s.d2_true)):
+            if ci is None or not all(map(math.isfinite, ci)):
+                held.append(False)
+                continue
+            held.append(ci[0] <= true <= ci[1])
+            widths.append(ci[1] - ci[0])
+    width = float(sorted(widths)[len(widths) // 2]) if widths else float("nan")
+    return sum(held), len(held), width
+
+
 def table5(scores: list[Score]) -> str:
     """The analogue of the paper's Table 5 as Markdown."""
 
@@ -159,6 +177,12 @@ def table5(scores: list[Score]) -> str:
     ]
     lines = [markdown_table(header, rows), ""]
     for m in sorted({s.model for s in scores}):
+        held, n, width = coverage([s for s in scores if s.model == m])
+        if n:
+            lines.append(
+                f"- {m}: the 95 % intervals hold the truth for {held} of {n} damaged "
+                f"indicators ({100 * held / n:.0f} %), median width {width:.2f} points"
+            )
         e = [abs(x) for s in scores if s.model == m for x in (s.err1, s.err2) if x is not None]
         if e:
             lines.append(
