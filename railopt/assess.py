@@ -12,6 +12,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 
 from .batch import CARRIAGE, Batch
@@ -109,12 +110,17 @@ def batch_properties(
     )
     props = calib.properties
     phi_cov = None
-    # This batch's unit, its own globals: the carriage's fit, which the half-car with the
-    # carriage calibration's masses takes as well (it stands for the carriage's bogie).
-    own_masses = model == "carriage" or halfcar_masses == "calibrated"
-    if calibrate_globals and batch.vehicle.model == CARRIAGE and own_masses:
-        props, info = _globals.calibrate_globals(batch, props)
-        phi_cov = info["phi_cov"][0]
+    # This batch's unit, its own globals: the carriage's fit, which the half-car takes as
+    # well (it stands for the carriage's bogie): with the carriage's masses, or with only
+    # its globals beside the site means (Section 6.2).
+    if calibrate_globals and batch.vehicle.model == CARRIAGE:
+        if model == "carriage" or halfcar_masses == "calibrated":
+            props, info = _globals.calibrate_globals(batch, props)
+            phi_cov = info["phi_cov"][0]
+        else:
+            own = calibrate(batch, method=method).properties
+            glob = _globals.calibrate_globals(batch, own)[0].global_
+            props = replace(props, global_=dict(glob))
     refined = None
     # Carriage model only: refined on the carriage's two bogies, the half-car with the
     # carriage's masses came out worse on the blind test (largest error 1.20 against 0.93
@@ -299,6 +305,7 @@ def assess(
     workers: int | None = None,
     halfcar_masses: str = "site-mean",
     refine: bool = True,
+    executor=None,
 ) -> Assessment:
     """Assess every batch against the healthy baselines of its site.
 
@@ -328,6 +335,9 @@ def assess(
     refine : bool
         Carriage model: the within-bogie refinement of every batch's properties
         (:func:`railopt.refine.refine_bogie`).
+    executor : object with ``submit``, optional
+        Runs the batches instead of the worker processes (``workers`` then unused), e.g.
+        a Dask cluster's (:func:`railopt.cluster.dask_pool`).
 
     Returns
     -------
@@ -354,14 +364,14 @@ def assess(
 
     n_workers = default_workers(len(batches), workers)
     analyses: list[BatchAnalysis | BatchAssessment]
-    if n_workers <= 1:
+    if executor is None and n_workers <= 1:
         it = progress(batches) if progress else batches
         analyses = [
             _analyse_or_error(path, batch, model, method, progress, options_of(batch))
             for path, batch in it
         ]
     else:
-        with process_pool(n_workers) as pool:
+        with nullcontext(executor) if executor is not None else process_pool(n_workers) as pool:
             futures = [  # no progress bar of their own in the workers
                 pool.submit(_analyse_or_error, path, batch, model, method, None, options_of(batch))
                 for path, batch in batches

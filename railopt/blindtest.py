@@ -200,12 +200,13 @@ def run_blind_test(
     method: str = "ipopt",
     models=MODELS,
     progress=None,
+    on_result=None,
 ) -> tuple[list, str]:
     """Simulate (cached), assess with every analysis of ``models`` (names of
     :data:`ANALYSES`), score; writes the reports under ``out/<name>``.
 
-    The fleet globals depend on the batches and the method only: calibrated once, for
-    every model.
+    The units' globals depend on the batches and the method only: calibrated once, for
+    every model. ``on_result(name, assessment)``, if given, sees each analysis' result.
     """
     from .assess import assess, fleet_globals_or_empty
 
@@ -223,6 +224,8 @@ def run_blind_test(
             fleet=fleet,
             halfcar_masses=halfcar_masses,
         )
+        if on_result is not None:
+            on_result(name, result)
         truths = {b.path: read_truth(b.path) for b in result.batches}
         write_assessment(out / name, result, truths)
         scores += score(result, name)

@@ -1,15 +1,15 @@
 """Regenerate the measurement pages of ``docs/`` from the samples and ``problems/``.
 
     python scripts/validate.py                      # every page (about an hour here)
-    python scripts/validate.py --pages samples      # the independent samples (~2 min)
+    python scripts/validate.py --pages fleet        # the independent samples (~3 min)
     python scripts/validate.py --pages blind-test,fleet-culvert-6m
 
 Pages:
 
-- ``samples``: D on the independent samples in ``tests/data`` (the two batches of
+- ``fleet``: D on the independent samples in ``tests/data`` (the two batches of
   ``short-culvert`` come from two units; those of ``sample-bridge`` from one, assessed as
   given and with that unit named), each global's fit against the truth, and the
-  sensitivities of the line to the vehicle (``docs/samples.md``).
+  sensitivities of the line to the vehicle (``docs/fleet.md``).
 - one page per scenario of :data:`SCENARIOS` (``docs/<name>.md``): the blind test on it
   with the default configuration, the Table 5 analogue and the intervals' coverage.
 - ``coverage``: the intervals' coverage over every scenario page present
@@ -56,6 +56,31 @@ SCENARIOS = {
 }
 
 
+FLEET_INTRO = """\
+Each batch is recorded by one unit of a fleet; its globals are a few per cent from the
+class reference in `batch.json` and from another unit's. What the records can fix:
+
+- the two axles of a bogie roll over one rail and every run of a batch over one track,
+  so the off-bridge APs fix the vehicle's *ratios* (body frequency k_s / m_v, the bogie's
+  k_p / m_b, damping ratios, the pitch inertias) to a per cent or two
+  (`railopt/calibration/globals.py` fits them per unit, jointly with each run's m_v, I_v
+  and speed);
+- they cannot fix the *level*: scaling every mass, stiffness and damping by one factor
+  leaves the bogie accelerations unchanged, while the static axle loads, which turn the
+  deck's deflection into a line, scale with it. The level rests on the priors alone (the
+  reference globals, each with sd `UNIT_SD`, and the site means of m_v, I_v): about
+  1.5-2 % per batch;
+- the wheelset mass m_w enters only the loads: nothing the bogies measure shows it.
+
+So D of a batch against a baseline from another unit carries an unknown ratio of load
+levels. `railopt/vehicle_uncertainty.py` propagates each batch's posterior covariance
+(the fit's Gauss-Newton covariance, m_w from its prior) through the line's sensitivities
+into the interval; batches that name one unit (`vehicle.unit_id`) share its fit, and the
+shared part cancels.
+
+"""
+
+
 def header(title: str, command: str, seconds: float) -> str:
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     return (
@@ -68,9 +93,11 @@ def _truth(path: Path) -> dict:
     return json.loads((path / "truth.json").read_text())
 
 
-def _sample_rows(pairs, label):
+def _sample_rows(pairs, label, sens):
     rows = []
     for b in assessment_json(assess(pairs, workers=2))["batches"]:
+        if b.get("vehicle"):
+            sens.append((f"{label}: {Path(b['path']).name}", b["vehicle"]))
         t = _truth(Path(b["path"]))
         if b.get("healthy"):
             continue
@@ -130,25 +157,37 @@ def _globals_rows():
     return rows
 
 
-def page_samples(out: Path) -> None:
+def _sensitivity_rows(sens):
+    """Per batch and property: the line's sensitivity, the posterior sd (%), their product."""
+    rows = []
+    for label, v in sens:
+        for k, g in v["sensitivity"]["mid"].items():
+            sd = v["sd_percent"][k]
+            rows.append([label, k, g, v["sensitivity"]["area"][k], sd, abs(g) * sd])
+    return rows
+
+
+def page_fleet(out: Path) -> None:
     t0 = time.perf_counter()
     tmp = ROOT / "out" / "validate"
     tmp.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, sens = [], []
     for site, label in (("short-culvert", "two units"), ("sample-bridge", "one unit, unnamed")):
         pairs = [(str(DATA / site / b), read_batch(DATA / site / b)) for b in ("healthy", "later")]
-        rows += _sample_rows(pairs, f"{site} ({label})")
+        rows += _sample_rows(pairs, f"{site} ({label})", sens)
     named = [_named(DATA / "sample-bridge" / b, "unit-7", tmp) for b in ("healthy", "later")]
-    rows += _sample_rows([(str(p), read_batch(p)) for p in named], "sample-bridge (unit named)")
+    pairs = [(str(p), read_batch(p)) for p in named]
+    rows += _sample_rows(pairs, "sample-bridge (unit named)", sens)
     head = ["sample", "batch", "d1_true", "D1", "D1 95 %", "d2_true", "D2", "D2 95 %",
             "vehicle sd %"]  # fmt: skip
     g_rows = _globals_rows()
     spread = np.sqrt(np.mean([(r[2] / 100) ** 2 for r in g_rows if r[1] not in ("L_b", "L_v")]))
-    text = header("The independent samples", "python scripts/validate.py --pages samples",
+    text = header("A fleet: batches from several units", "python scripts/validate.py --pages fleet",
                   time.perf_counter() - t0)  # fmt: skip
     text += (
-        "D against the truth (carriage, default configuration). 'vehicle sd' is the sd of "
-        "ln(1 − D) that the vehicles' uncertainty adds (in the interval).\n\n"
+        FLEET_INTRO + "## D on the independent samples\n\n"
+        "Carriage, default configuration. 'vehicle sd' is the sd of ln(1 − D), in %, that "
+        "the vehicles' uncertainty adds to the interval.\n\n"
         + markdown_table(head, rows)
         + "\n\n## Each batch's globals fitted on its own off-bridge records\n\n"
         "True and fitted deviation from the reference, and the fit's posterior sd (%). "
@@ -157,19 +196,38 @@ def page_samples(out: Path) -> None:
         + markdown_table(["batch", "global", "true %", "fitted %", "posterior sd %"], g_rows)
         + f"\n\nRMS deviation of the samples' units from the reference over every global: "
         f"{100 * spread:.1f} % (`UNIT_SD` = {100 * UNIT_SD:.1f} %, the prior of the fit).\n"
+        "\n## How each property moves the line\n\n"
+        "∂ ln(line)/∂ ln(property) of the mid-span and area statistics (finite differences "
+        "at 2 %, λ and the track compliance held), the property's posterior sd (%), and "
+        "|∂ ln mid| × sd (% of the line). Individual directions move the line far more than "
+        "their sum: the fit fixes the ratios (k_s / m_v, k_p / m_b, ...) and the covariance "
+        "carries those correlations; along the uniform scaling of the vehicle the line moves "
+        "as −(1 − m_w / P) (tests/test_fleet.py).\n\n"
+        + markdown_table(
+            ["batch", "property", "∂ mid", "∂ area", "sd %", "|∂ mid| sd"], _sensitivity_rows(sens)
+        )  # fmt: skip
+        + "\n"
     )
-    (out / "samples.md").write_text(text)
+    (out / "fleet.md").write_text(text)
 
 
 def page_scenario(out: Path, name: str) -> None:
     t0 = time.perf_counter()
     problem = ROOT / "problems" / SCENARIOS[name]
-    scores, text = run_blind_test(ROOT / "out" / "validate" / name, problem=problem,
-                                  models=("carriage",))  # fmt: skip
+    results = {}
+    scores, text = run_blind_test(
+        ROOT / "out" / "validate" / name,
+        problem=problem,
+        models=("carriage",),
+        on_result=lambda model, res: results.setdefault(model, res),
+    )
     held, n, width = coverage(scores)
     body = header(f"Blind test: {name}", f"python scripts/validate.py --pages {name}",
                   time.perf_counter() - t0)  # fmt: skip
     body += f"Scenario `problems/{SCENARIOS[name]}`, carriage, default configuration.\n\n"
+    text += "\n\n" + load_level_section(results["carriage"])
+    figure(scores, out / f"{name}.png", name)
+    body += f"![D against the truth](./{name}.png)\n\n"
     (out / f"{name}.md").write_text(body + text + "\n")
     errs = [abs(x) for s in scores for x in (s.err1, s.err2) if x is not None]
     (out / f"{name}.json").write_text(
@@ -177,6 +235,78 @@ def page_scenario(out: Path, name: str) -> None:
             {"held": held, "n": n, "median_width": width, "max_error": max(errs) if errs else None}
         )  # fmt: skip
     )
+
+
+def load_level(props, truth: dict) -> float:
+    """The batch's estimated mean static axle load over the true one (m_v/4 + m_b/2 + m_w)."""
+    g, ga = props.global_, truth["global_actual"]
+    m_v = np.mean([r.local["m_v"] for r in props.runs])
+    m_t = np.mean([r["m_v"] for r in truth["runs"]])
+    return float((m_v / 4 + g["m_b"] / 2 + g["m_w"]) / (m_t / 4 + ga["m_b"] / 2 + ga["m_w"]))
+
+
+def load_level_section(result) -> str:
+    """How much of each D error the batch's and its baseline's load levels explain:
+    ``D_pred = 1 − (1 − D_true) r_d / r_h`` with r the estimated / true axle load."""
+    ok = [b for b in result.batches if b.analysis is not None]
+    r = {b.path: load_level(b.analysis.properties, _truth(Path(b.path))) for b in ok}
+    rows, err, pred = [], [], []
+    for b in ok:
+        if b.damage is None or b.healthy:
+            continue
+        t = _truth(Path(b.path))
+        base = [h.path for h in ok if h.site_id == b.site_id and h.healthy]
+        same = [h for h in base if _truth(Path(h))["profile_id"] == t["profile_id"]] or base
+        r_h = float(np.mean([r[h] for h in same]))
+        for k, tk in (("D1_percent", "d1_true"), ("D2_percent", "d2_true")):
+            d = getattr(b.damage, k)
+            p = 100 * (1 - (1 - t[tk] / 100) * r[b.path] / r_h)
+            err.append(d - t[tk])
+            pred.append(p - t[tk])
+        rows.append([Path(b.path).name, 100 * (r[b.path] - 1), 100 * (r_h - 1), err[-2], pred[-2]])
+    err, pred = np.array(err), np.array(pred)
+    res = err - pred
+    return (
+        "## What the errors are made of\n\n"
+        "Each batch's estimated mean static axle load against the truth (r − 1, %), its "
+        "baseline's, the D1 error and the error those load levels alone predict, "
+        "D_pred = 1 − (1 − D_true) r_d / r_h:\n\n"
+        + markdown_table(["batch", "load level %", "baseline's %", "D1 error", "predicted"], rows)
+        + f"\n\nOver D1 and D2: RMS error {np.sqrt(np.mean(err**2)):.2f} points, of which "
+        f"the load levels predict {np.sqrt(np.mean(pred**2)):.2f} (correlation "
+        f"{np.corrcoef(err, pred)[0, 1]:.2f}); what is left: {np.sqrt(np.mean(res**2)):.2f}.\n"
+    )
+
+
+def figure(scores, path: Path, title: str) -> None:
+    """D1 and D2 against the truth with their 95 % intervals (one point per batch)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
+    for ax, (label, true, est, ci) in zip(
+        axes,
+        (("D1", "d1_true", "D1", "D1_ci95"), ("D2", "d2_true", "D2", "D2_ci95")),
+        strict=True,
+    ):
+        pts = [(getattr(s, true), getattr(s, est), getattr(s, ci)) for s in scores]
+        pts = [p for p in pts if p[1] is not None and p[2] is not None]
+        t = np.array([p[0] for p in pts])
+        e = np.array([p[1] for p in pts])
+        lo = e - np.array([p[2][0] for p in pts])
+        hi = np.array([p[2][1] for p in pts]) - e
+        ax.errorbar(t, e, yerr=[lo, hi], fmt="o", ms=4, capsize=2)
+        lim = [min(-1.0, t.min() - 2), t.max() + 3]
+        ax.plot(lim, lim, "k--", lw=0.8)
+        ax.set_xlabel(f"true {label} (%)")
+        ax.set_title(f"{title}: {label}")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("estimate with 95 % interval (%)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def page_coverage(out: Path) -> None:
@@ -198,13 +328,13 @@ def page_coverage(out: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pages", default=",".join(["samples", *SCENARIOS, "coverage"]))
+    ap.add_argument("--pages", default=",".join(["fleet", *SCENARIOS, "coverage"]))
     args = ap.parse_args(argv)
     DOCS.mkdir(exist_ok=True)
     for page in args.pages.split(","):
         print(f"validate: {page}", file=sys.stderr)
-        if page == "samples":
-            page_samples(DOCS)
+        if page == "fleet":
+            page_fleet(DOCS)
         elif page == "coverage":
             page_coverage(DOCS)
         elif page in SCENARIOS:
