@@ -180,8 +180,9 @@ def analyse_batch(
         from .vehicle_uncertainty import VehicleUncertainty, sensitivities
 
         route = "cross" if "cross" in il.lines else "bridge"
-        grad = sensitivities(batch, props, il, model, route)
-        il = replace(il, vehicle=VehicleUncertainty(joint, unit, member, grad))
+        vu = VehicleUncertainty(joint, unit, member, {})
+        grad = sensitivities(batch, props, il, model, route, vu.cov)
+        il = replace(il, vehicle=replace(vu, grad=grad))
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
     try:

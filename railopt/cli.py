@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from .blindtest import MODELS as BLIND_TEST_MODELS
@@ -131,6 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="carriage model: refine each batch's calibrated properties on the agreement of "
         "each bogie's two axles off the bridge (default on)",
     )
+    _dask_option(q)
     q.set_defaults(func=cmd_assess)
 
     q = sub.add_parser("blind-test", help="the paper's blind test: simulate, assess, Table 5")
@@ -144,8 +146,43 @@ def build_parser() -> argparse.ArgumentParser:
         default=",".join(BLIND_TEST_MODELS),
         help="analyses, comma-separated (default: all of them)",
     )
+    _dask_option(q)
     q.set_defaults(func=cmd_blind_test)
+    _network_parsers(sub)
     return p
+
+
+def _dask_option(q) -> None:
+    q.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run the batches on Dask: 'local' (a LocalCluster, one single-threaded worker "
+        "per core; 'local:N' for N workers) or a scheduler's tcp://HOST:PORT "
+        "(default: worker processes of this command)",
+    )
+
+
+def _network_parsers(sub) -> None:
+    q = sub.add_parser("ingest", help="assess batches into a store and update its alarms")
+    q.add_argument("batches", nargs="+", metavar="BATCH", help="batch folders (with a period)")
+    q.add_argument("--store", required=True, metavar="DIR", help="the store (made if new)")
+    q.add_argument("--model", choices=("carriage", "halfcar"), default="carriage")
+    _method_option(q)
+    _dask_option(q)
+    q.add_argument("--force", action="store_true", help="replace a batch whose content changed")
+    q.set_defaults(func=cmd_ingest)
+
+    q = sub.add_parser("status", help="one row per site of a store: latest D, trend, alarm")
+    q.add_argument("--store", required=True, metavar="DIR")
+    q.add_argument("--json", action="store_true", help="JSON on stdout instead of a table")
+    q.set_defaults(func=cmd_status)
+
+    q = sub.add_parser("trend", help="a site's D over time and its alarm chart")
+    q.add_argument("site", metavar="SITE", help="site id")
+    q.add_argument("--store", required=True, metavar="DIR")
+    q.add_argument("--out", required=True, help="output folder (trend.png, trend.csv)")
+    q.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    q.set_defaults(func=cmd_trend)
 
 
 def _halfcar_masses_option(q) -> None:
@@ -165,7 +202,7 @@ def _batch_progress(desc: str):
 
 
 def cmd_assess(args) -> int:
-    from .assess import assess, baseline_disagreements
+    from .assess import VEHICLE_NOTE_SD_PERCENT, assess, baseline_disagreements
     from .batch import read_batch
     from .report import write_assessment
 
@@ -176,15 +213,17 @@ def cmd_assess(args) -> int:
         seen[key] = p
     batches = [(p, read_batch(p)) for p in args.batches]  # every input checked first
     out = _out_dir(args.out, args.force)
-    result = assess(
-        batches,
-        model=args.model,
-        method=args.method,
-        progress=_batch_progress(f"assess {args.model}"),
-        globals_mode=args.globals,
-        halfcar_masses=args.halfcar_masses,
-        refine=args.refine == "on",
-    )
+    with _executor(args.dask) as executor:
+        result = assess(
+            batches,
+            model=args.model,
+            method=args.method,
+            progress=_batch_progress(f"assess {args.model}"),
+            globals_mode=args.globals,
+            halfcar_masses=args.halfcar_masses,
+            refine=args.refine == "on",
+            executor=executor,
+        )
     write_assessment(out, result)
     for b in result.batches:
         if b.error:
@@ -197,6 +236,13 @@ def cmd_assess(args) -> int:
             )
             if b.analysis.track_note:
                 print(f"railopt: note: {b.path}: {b.analysis.track_note}", file=sys.stderr)
+            if (d.vehicle_sd_percent[0] or 0.0) > VEHICLE_NOTE_SD_PERCENT:
+                print(
+                    f"railopt: note: {b.path}: the units' load levels, which no record fixes, "
+                    f"add ±{1.96 * d.vehicle_sd_percent[0]:.1f} points to D1 (in its interval); "
+                    "batches naming one unit (vehicle.unit_id) cancel them",
+                    file=sys.stderr,
+                )
     print(f"wrote {out / 'assessment.json'} and {out / 'report.md'}")
     for line in baseline_disagreements(result):
         print(f"railopt: warning: {line}", file=sys.stderr)
@@ -246,15 +292,17 @@ def cmd_blind_test(args) -> int:
             f"--models: expected some of {', '.join(BLIND_TEST_MODELS)}, got {args.models!r}"
         )
     out = Path(args.out)
-    scores, text = run_blind_test(
-        out,
-        runs=args.runs,
-        seed=args.seed,
-        problem=problem,
-        method=args.method,
-        models=models,
-        progress=_batch_progress,
-    )
+    with _executor(args.dask) as executor:
+        scores, text = run_blind_test(
+            out,
+            runs=args.runs,
+            seed=args.seed,
+            problem=problem,
+            method=args.method,
+            models=models,
+            progress=_batch_progress,
+            executor=executor,
+        )
     print(text)
     reports = [str(out / m / "report.md") for m in models] + [str(out / "table5.md")]
     print("reports: " + ", ".join(reports))
@@ -287,6 +335,70 @@ def cmd_calibrate(args) -> int:
     state = "converged" if result.converged else "DID NOT CONVERGE (best estimate written)"
     print(f"{args.method}: objective {result.objective:.4g} in {result.seconds:.1f} s, {state}")
     return 0 if result.converged else 3
+
+
+@contextmanager
+def _executor(spec: str | None):
+    """The Dask pool of ``--dask`` (:mod:`railopt.cluster`), or None without it."""
+    if not spec:
+        yield None
+        return
+    from .cluster import dask_pool
+
+    with dask_pool(spec) as pool:
+        yield pool
+
+
+def cmd_ingest(args) -> int:
+    from tqdm import tqdm
+
+    from .ingest import ingest, print_result
+
+    result = ingest(
+        args.batches,
+        args.store,
+        args.model,
+        args.method,
+        force=args.force,
+        dask=args.dask,
+        progress=lambda it, n: tqdm(it, "ingest", n, unit="batch", file=sys.stderr, leave=False),
+    )
+    print_result(result, args.store)
+    for p in result.unconverged:
+        _warn_unconverged(p)
+    return _status(bool(result.errors), bool(result.unconverged))
+
+
+def cmd_status(args) -> int:
+    import json
+
+    from .status import status_json, status_table
+    from .store import Store
+
+    store = Store.open(args.store)
+    try:
+        data = status_json(store)
+    finally:
+        store.close()
+    print(json.dumps(data, indent=1) if args.json else status_table(data))
+    return 0
+
+
+def cmd_trend(args) -> int:
+    from .store import Store
+    from .trend import write_trend
+
+    store = Store.open(args.store)
+    try:
+        if args.site not in store.sites():
+            known = ", ".join(store.sites()) or "none"
+            raise InputError(f"site {args.site!r}: not in the store {args.store} (sites: {known})")
+        out = _out_dir(args.out, args.force)
+        csv_path, png = write_trend(store, args.site, out)
+    finally:
+        store.close()
+    print(f"wrote {csv_path} and {png}")
+    return 0
 
 
 def main(argv=None) -> int:

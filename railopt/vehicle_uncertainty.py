@@ -33,8 +33,10 @@ import numpy as np
 from .calibration.globals import PHI_KEYS, phi_block
 from .properties import Properties, RunProperties
 
-#: Step of the finite differences in ln φ (the line is smooth in the properties).
+#: Step of the finite differences in ln φ without a covariance (the line is smooth in
+#: the properties), and the shortest step along a principal axis of one.
 FD_STEP = 0.02
+MIN_STEP = 0.002
 #: Statistics of a line whose sensitivities are kept (D1: mid-span, D2: area).
 STATS = ("mid", "area")
 
@@ -98,20 +100,45 @@ class VehicleUncertainty:
         }
 
 
-def perturbed(props: Properties, key: str, step: float) -> Properties:
-    """The properties with one φ scaled by ``exp(step)`` (a global, or a level of every run)."""
-    f = float(np.exp(step))
-    if key in props.global_:
-        return replace(props, global_=dict(props.global_) | {key: props.global_[key] * f})
+def perturbed(props: Properties, step: np.ndarray) -> Properties:
+    """The properties with ln φ moved by ``step`` (:data:`PHI_KEYS` order): the globals,
+    and the levels of every run's m_v and I_v."""
+    f = dict(zip(PHI_KEYS, np.exp(np.asarray(step, float)), strict=True))
+    glob = {k: v * float(f.get(k, 1.0)) for k, v in props.global_.items()}
     runs = tuple(
-        RunProperties(r.file, dict(r.local) | {key: r.local[key] * f}, r.speed_mps)
+        RunProperties(
+            r.file, {k: v * float(f.get(k, 1.0)) for k, v in r.local.items()}, r.speed_mps
+        )
         for r in props.runs
     )
-    return replace(props, runs=runs)
+    return replace(props, global_=glob, runs=runs)
 
 
-def sensitivities(batch, props: Properties, il, model: str = "carriage", route: str = "cross"):
-    """∂ ln s / ∂ ln φ of the batch's line for s in :data:`STATS` (one line per key).
+def directions(cov: np.ndarray | None) -> list[np.ndarray]:
+    """The steps in ln φ along which the line is differenced: the principal axes of the
+    batch's covariance, each one sd long (at least :data:`MIN_STEP`): the properties move
+    together as the fit lets them (k_s with m_v, ...), where a move of one alone would
+    leave the vehicle the fit found and test the line far from it. Without a covariance,
+    :data:`FD_STEP` along each key."""
+    n = len(PHI_KEYS)
+    if cov is None:
+        return [FD_STEP * e for e in np.eye(n)]
+    lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+    return [max(np.sqrt(max(lv, 0.0)), MIN_STEP) * vec[:, i] for i, lv in enumerate(lam)]
+
+
+def sensitivities(
+    batch,
+    props: Properties,
+    il,
+    model: str = "carriage",
+    route: str = "cross",
+    cov: np.ndarray | None = None,
+):
+    """∂ ln s / ∂ ln φ of the batch's line for s in :data:`STATS`.
+
+    Differenced along :func:`directions` (one line each) and put back on the keys: with
+    steps δ_i (orthogonal) and changes Δ_i of ln s, ``g = Σ_i Δ_i δ_i / |δ_i|²``.
 
     Parameters
     ----------
@@ -120,6 +147,7 @@ def sensitivities(batch, props: Properties, il, model: str = "carriage", route: 
     il : InfluenceLine  the batch's line (its λ is kept, so only the vehicle moves)
     model : str  analysis model
     route : str  the profile-free route whose line is differenced
+    cov : ndarray (9, 9), optional  the batch's covariance of ln φ
     """
     from .influence import mr_il
     from .profiles import profile_batch
@@ -142,8 +170,9 @@ def sensitivities(batch, props: Properties, il, model: str = "carriage", route: 
 
     s0 = stats(props)
     grads = np.zeros((len(STATS), len(PHI_KEYS)))
-    for j, key in enumerate(PHI_KEYS):
-        grads[:, j] = np.log(stats(perturbed(props, key, FD_STEP)) / s0) / FD_STEP
+    for step in directions(cov):
+        change = np.log(stats(perturbed(props, step)) / s0)
+        grads += change[:, None] * step[None, :] / float(step @ step)
     return {w: grads[i] for i, w in enumerate(STATS)}
 
 
