@@ -177,12 +177,10 @@ def analyse_batch(
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
     if joint is not None and (model == "carriage" or halfcar_masses == "calibrated"):
-        from .vehicle_uncertainty import VehicleUncertainty, sensitivities
+        from .vehicle_uncertainty import VehicleUncertainty, load_gradient
 
-        route = "cross" if "cross" in il.lines else "bridge"
-        vu = VehicleUncertainty(joint, unit, member, {})
-        grad = sensitivities(batch, props, il, model, route, vu.cov)
-        il = replace(il, vehicle=replace(vu, grad=grad))
+        vu = VehicleUncertainty(joint, unit, member, load_gradient(props))
+        il = replace(il, vehicle=vu)
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
     try:

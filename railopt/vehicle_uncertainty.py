@@ -12,9 +12,10 @@ uncertain as the prior says (docs/fleet.md):
 - the wheelset mass enters the loads and nothing the bogies measure.
 
 So each batch carries ``Σ``, the covariance of ln φ (:data:`PHI_KEYS`), and the
-sensitivities ``g = ∂ ln s / ∂ ln φ`` of its line's mid-span and area statistics ``s``
-(finite differences of the profile-free line at fixed λ). With ``q = h / d`` the ratio of
-the pooled baseline statistic to the batch's (``D = 1 − q``)::
+sensitivities ``g = ∂ ln s / ∂ ln φ`` of its line's mid-span and area statistics ``s``:
+those of a line proportional to 1 / (static axle load), :func:`load_gradient` (the
+finite differences of the line itself, :func:`sensitivities`, check it). With
+``q = h / d`` the ratio of the pooled baseline statistic to the batch's (``D = 1 − q``)::
 
     Var(ln q) = Σ_ij c_i c_j g_iᵀ Cov(φ_i, φ_j) g_j,  c = −1 (batch), w_j / Σw (baselines)
 
@@ -114,6 +115,22 @@ def perturbed(props: Properties, step: np.ndarray) -> Properties:
     return replace(props, global_=glob, runs=runs)
 
 
+def load_gradient(props: Properties) -> dict:
+    """∂ ln s / ∂ ln φ of a line that scales as the inverse of the mean static axle load
+    P = m̄_v / 4 + m_b / 2 + m_w (per axle, the runs' mean body mass): −(share of each
+    mass in P), the same for every statistic. Along the uniform scaling of the vehicle
+    this is what the line does (tests/test_fleet.py), and on the blind tests the errors
+    of D follow the batches' load levels with a correlation of 0.95-0.99 (docs/); the
+    line's differenced sensitivities (:func:`sensitivities`) to the ratios the fit fixes
+    are large and erratic on short spans, where D's errors are not."""
+    g = props.global_
+    m_v = float(np.mean([r.local["m_v"] for r in props.runs]))
+    parts = {"m_v": m_v / 4, "m_b": g["m_b"] / 2, "m_w": g["m_w"]}
+    total = sum(parts.values())
+    grad = np.array([-parts.get(k, 0.0) / total for k in PHI_KEYS])
+    return {w: grad for w in STATS}
+
+
 def directions(cov: np.ndarray | None) -> list[np.ndarray]:
     """The steps in ln φ along which the line is differenced: the principal axes of the
     batch's covariance, each one sd long (at least :data:`MIN_STEP`): the properties move
@@ -194,4 +211,10 @@ def ratio_variance(
     return max(var, 0.0)
 
 
-__all__ = ["VehicleUncertainty", "perturbed", "ratio_variance", "sensitivities"]
+__all__ = [
+    "VehicleUncertainty",
+    "load_gradient",
+    "perturbed",
+    "ratio_variance",
+    "sensitivities",
+]

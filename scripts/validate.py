@@ -197,12 +197,12 @@ def page_fleet(out: Path) -> None:
         + f"\n\nRMS deviation of the samples' units from the reference over every global: "
         f"{100 * spread:.1f} % (`UNIT_SD` = {100 * UNIT_SD:.1f} %, the prior of the fit).\n"
         "\n## How each property moves the line\n\n"
-        "∂ ln(line)/∂ ln(property) of the mid-span and area statistics (finite differences "
-        "at 2 %, λ and the track compliance held), the property's posterior sd (%), and "
-        "|∂ ln mid| × sd (% of the line). Individual directions move the line far more than "
-        "their sum: the fit fixes the ratios (k_s / m_v, k_p / m_b, ...) and the covariance "
-        "carries those correlations; along the uniform scaling of the vehicle the line moves "
-        "as −(1 − m_w / P) (tests/test_fleet.py).\n\n"
+        "The interval's model: the line scales as 1 / P, P the mean static axle load "
+        "(m_v / 4 + m_b / 2 + m_w), so ∂ ln(line) / ∂ ln(property) is minus the property's "
+        "share of P; beside it the property's posterior sd (%) and their product (% of the "
+        "line). Along the uniform scaling of the vehicle the line's own finite differences "
+        "give the same (tests/test_fleet.py); the blind-test pages show D's errors following "
+        "the batches' load levels.\n\n"
         + markdown_table(
             ["batch", "property", "∂ mid", "∂ area", "sd %", "|∂ mid| sd"], _sensitivity_rows(sens)
         )  # fmt: skip
