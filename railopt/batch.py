@@ -11,9 +11,11 @@ import gzip
 import io
 import json
 import math
+import re
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -107,6 +109,8 @@ class Batch:
     site: Site
     runs: tuple[Run, ...]
     meta: Mapping = field(repr=False, default_factory=dict)
+    #: The first and last day of the runs (``period``), or None where batch.json has none.
+    period: Period | None = None
 
     @property
     def dt(self) -> float:
@@ -120,6 +124,39 @@ def run_stem(file: str) -> str:
         if name.endswith(suffix):
             return name[: -len(suffix)]
     return name
+
+
+@dataclass(frozen=True)
+class Period:
+    """The days of a batch's runs (``period`` of batch.json): ``start`` <= ``end``."""
+
+    start: date
+    end: date
+
+
+_ISO_DATE = re.compile(r"\d{4}-\d{2}-\d{2}")
+
+
+def _period(value, path) -> Period | None:
+    """``period``: ``{"start": "YYYY-MM-DD", "end": "YYYY-MM-DD"}`` with start <= end, or absent."""
+    if value is None:
+        return None
+    if not isinstance(value, dict) or set(value) != {"start", "end"}:
+        raise BatchError(path, f"period must be an object with start and end, got {value!r}")
+    days = []
+    for key in ("start", "end"):
+        text = value[key]
+        try:
+            if not (isinstance(text, str) and _ISO_DATE.fullmatch(text)):
+                raise ValueError
+            days.append(date.fromisoformat(text))
+        except ValueError:
+            raise BatchError(
+                path, f"period.{key} must be an ISO 8601 date YYYY-MM-DD, got {text!r}"
+            ) from None
+    if days[1] < days[0]:
+        raise BatchError(path, f"period ends ({days[1]}) before it starts ({days[0]})")
+    return Period(*days)
 
 
 def _unit_id(value, path) -> str | None:
@@ -376,6 +413,7 @@ def read_batch(path, *, min_off_bridge_m: float = MIN_OFF_BRIDGE_M) -> Batch:
         site=site_obj,
         runs=tuple(runs),
         meta=meta,
+        period=_period(meta.get("period"), meta_path),
     )
 
 

@@ -201,12 +201,14 @@ def run_blind_test(
     models=MODELS,
     progress=None,
     on_result=None,
+    executor=None,
 ) -> tuple[list, str]:
     """Simulate (cached), assess with every analysis of ``models`` (names of
     :data:`ANALYSES`), score; writes the reports under ``out/<name>``.
 
     The units' globals depend on the batches and the method only: calibrated once, for
     every model. ``on_result(name, assessment)``, if given, sees each analysis' result.
+    ``executor`` runs the batches (:func:`railopt.assess.assess`; e.g. a Dask cluster's).
     """
     from .assess import assess, fleet_globals_or_empty
 
@@ -223,6 +225,7 @@ def run_blind_test(
             progress=progress(f"assess {name}") if progress else None,
             fleet=fleet,
             halfcar_masses=halfcar_masses,
+            executor=executor,
         )
         if on_result is not None:
             on_result(name, result)

@@ -1,0 +1,344 @@
+"""The alarm rule: a one-sided EWMA chart of each site's D1, and what it costs and catches.
+
+The rule (statistical process control; Lucas & Saccucci 1990, Crowder & Hamilton 1989)
+-------------------------------------------------------------------------------------
+Per site, the batches that are not baselines and end after the site's latest healthy
+baseline (by period end) are charted in order of period end. Batch *i* with D1 = dᵢ
+(%) and 95 % interval [lᵢ, uᵢ] is standardised::
+
+    zᵢ = (dᵢ − μ₀) / σᵢ,    σᵢ = max(s·√(1 + 1/n), (uᵢ − lᵢ) / (2·1.96), SD_FLOOR_PERCENT)
+
+where μ₀ and s are the mean and sample standard deviation of the D1 of the site's *n*
+healthy baselines (each against them all, itself included: their own scatter; s is
+missing with one baseline), √(1 + 1/n) adds the baselines' own error to a later batch's,
+and the interval's half-width (which carries the runs and, since the fleet work, the
+vehicle units: ``vehicle_sd_percent``) replaces s where it is wider. The statistic::
+
+    Z₀ = 0,    Zᵢ = max(0, (1 − λ) Zᵢ₋₁ + λ zᵢ)
+
+(an EWMA of the standardised D1, reflected at 0 so that it is ready to rise: damage
+increases D1) raises the site's alarm at the first batch with Zᵢ > h, and the alarm
+stays on (``alarm_since``: that batch's period end) until a new healthy baseline
+(an inspection) restarts the chart after its period. λ = :data:`LAMBDA`; h is set so
+that the in-control average run length (zᵢ ~ N(0, 1), no damage) is :data:`ARL0` = 370
+batches (one false alarm per 370 weekly batches of a healthy site, about 7 years),
+by the Markov chain of Brook & Evans (1972) (:func:`limit_for_arl`; h = 0.921 for λ = 0.2,
+with the defaults) and checked by Monte Carlo (:func:`run_lengths`).
+
+Average run lengths at a shift of the mean of z (σ units; :func:`arl`)::
+
+    shift   0     0.5    1     1.5    2     3
+    ARL     370   30.1   9.0   5.0    3.45  2.24
+
+The Monte Carlo functions measure the rule on simulated D histories (pure numpy,
+vectorised over histories): :func:`run_lengths`, :func:`average_run_length`,
+:func:`detection_delays` and :func:`false_alarm_probability`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+#: EWMA weight of the newest batch.
+LAMBDA = 0.2
+#: In-control average run length the limit is set for, batches.
+ARL0 = 370.0
+#: Least sd (points of D) a batch is given: below it 2-3 baselines do not tell the
+#: scatter, and the blind test's carriage errors reach 0.5 points.
+SD_FLOOR_PERCENT = 0.3
+#: Interval states of the Markov chain (the limit to about 1e-3).
+MARKOV_STATES = 400
+Z95 = 1.959964
+
+
+def _norm_cdf(x: np.ndarray) -> np.ndarray:
+    from scipy.special import ndtr
+
+    return ndtr(x)
+
+
+def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -> float:
+    """Average run length of the one-sided reflected EWMA (Markov chain, Brook & Evans).
+
+    Parameters
+    ----------
+    lam : float
+        EWMA weight λ (0 < λ <= 1).
+    h : float
+        Limit on Z (standardised units).
+    shift : float
+        Mean of the standardised observations (0: in control).
+    states : int
+        Interval states on (0, h]; one more holds the atom Z = 0.
+
+    Returns
+    -------
+    float
+        Expected batches until the first Z > h, starting from Z = 0.
+    """
+    w = h / states
+    centre = np.concatenate([[0.0], (np.arange(states) + 0.5) * w])
+    edges = np.arange(states + 1) * w  # upper edges of the atom and each interval
+    y = (edges[None, :] - (1 - lam) * centre[:, None]) / lam - shift
+    cdf = _norm_cdf(y)
+    q = np.empty((states + 1, states + 1))
+    q[:, 0] = cdf[:, 0]
+    q[:, 1:] = np.diff(cdf, axis=1)
+    lengths = np.linalg.solve(np.eye(states + 1) - q, np.ones(states + 1))
+    return float(lengths[0])
+
+
+@lru_cache(maxsize=32)
+def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0) -> float:
+    """The limit h at which :func:`arl` (in control) is ``arl0``.
+
+    Regula falsi (Illinois) on ln ARL, nearly linear in h: about 10 solves of the chain.
+    """
+
+    def f(h):
+        return math.log(arl(lam, h)) - math.log(arl0)
+
+    lo, hi = 0.0, 0.25
+    f_lo, f_hi = -math.log(arl0), f(hi)
+    while f_hi < 0:  # bracket from below: far above it the chain is ill-posed
+        lo, f_lo, hi = hi, f_hi, 1.5 * hi
+        f_hi = f(hi)
+    side = 0
+    for _ in range(60):
+        h = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
+        fh = f(h)
+        if abs(fh) < 1e-9 or hi - lo < 1e-9:
+            break
+        if fh < 0:
+            lo, f_lo = h, fh
+            f_hi = f_hi / 2 if side == -1 else f_hi
+            side = -1
+        else:
+            hi, f_hi = h, fh
+            f_lo = f_lo / 2 if side == 1 else f_lo
+            side = 1
+    return h
+
+
+def ewma(z: np.ndarray, lam: float = LAMBDA) -> np.ndarray:
+    """The reflected EWMA Zᵢ of standardised values along the last axis (Z₀ = 0)."""
+    z = np.asarray(z, dtype=float)
+    out = np.empty_like(z)
+    prev = np.zeros(z.shape[:-1])
+    for i in range(z.shape[-1]):
+        prev = np.maximum(0.0, (1 - lam) * prev + lam * z[..., i])
+        out[..., i] = prev
+    return out
+
+
+@dataclass(frozen=True)
+class InControl:
+    """A site's in-control D1 from its healthy baselines (each against them all).
+
+    Attributes
+    ----------
+    mean_percent : float
+        μ₀, the mean of their D1, % (0 without baselines).
+    sd_percent : float or None
+        s, their sample standard deviation, points (None with fewer than 2).
+    n : int
+        Baselines.
+    """
+
+    mean_percent: float
+    sd_percent: float | None
+    n: int
+
+    def batch_sd(self, ci: Sequence[float] | None) -> float:
+        """σᵢ of a later batch with 95 % interval ``ci`` (points; module doc)."""
+        parts = [SD_FLOOR_PERCENT]
+        if self.sd_percent is not None:
+            parts.append(self.sd_percent * math.sqrt(1 + 1 / self.n))
+        if ci is not None:
+            parts.append((ci[1] - ci[0]) / (2 * Z95))
+        return max(parts)
+
+
+def in_control(healthy_d1: Sequence[float]) -> InControl:
+    """:class:`InControl` of the D1 (%) of a site's healthy baselines."""
+    d = np.asarray([x for x in healthy_d1 if x is not None and math.isfinite(x)], dtype=float)
+    if len(d) == 0:
+        return InControl(0.0, None, 0)
+    sd = float(np.std(d, ddof=1)) if len(d) >= 2 else None
+    return InControl(float(d.mean()), sd, len(d))
+
+
+@dataclass(frozen=True)
+class Chart:
+    """A site's EWMA chart (module doc) over its charted batches, in order.
+
+    Attributes
+    ----------
+    sd_percent : ndarray
+        σᵢ of each batch, points.
+    z : ndarray
+        Standardised D1.
+    statistic : ndarray
+        Zᵢ.
+    limit : float
+        h.
+    alarm_index : int or None
+        The first batch with Zᵢ > h (the alarm stays on from it), or None.
+    """
+
+    sd_percent: np.ndarray
+    z: np.ndarray
+    statistic: np.ndarray
+    limit: float
+    alarm_index: int | None
+    lam: float = LAMBDA
+    arl0: float = ARL0
+
+
+def chart(
+    d1: Sequence[float],
+    ci: Sequence,
+    base: InControl,
+    lam: float = LAMBDA,
+    arl0: float = ARL0,
+) -> Chart:
+    """The EWMA chart of a site's batches: their D1 (%) and 95 % intervals (or None)."""
+    sd = np.array([base.batch_sd(c) for c in ci], dtype=float)
+    z = (np.asarray(d1, dtype=float) - base.mean_percent) / sd if len(sd) else np.zeros(0)
+    stat = ewma(z, lam) if len(z) else np.zeros(0)
+    h = limit_for_arl(lam, arl0)
+    above = np.flatnonzero(stat > h)
+    return Chart(sd, z, stat, h, int(above[0]) if len(above) else None, lam, arl0)
+
+
+# --- Monte Carlo on simulated histories --------------------------------------------------
+
+
+def run_lengths(
+    shifts,
+    n_sims: int = 2000,
+    lam: float = LAMBDA,
+    h: float | None = None,
+    max_len: int = 10000,
+    seed: int = 0,
+) -> np.ndarray:
+    """Batches until the first alarm of simulated standardised D histories.
+
+    Parameters
+    ----------
+    shifts : float or array (n,)
+        Mean of zᵢ per batch (σ units); beyond its end the last value holds.
+    n_sims : int
+        Histories (z = shift + N(0, 1) noise).
+    lam, h : float
+        The rule (h default: :func:`limit_for_arl` of ``lam`` and :data:`ARL0`).
+    max_len : int
+        Histories are cut here; one without an alarm gets ``max_len + 1``.
+    seed : int
+
+    Returns
+    -------
+    ndarray of int (n_sims,)
+        1 for an alarm on the first batch.
+    """
+    h = limit_for_arl(lam, ARL0) if h is None else h
+    mean = np.atleast_1d(np.asarray(shifts, dtype=float))
+    rng = np.random.default_rng(seed)
+    out = np.full(n_sims, max_len + 1)
+    live = np.arange(n_sims)
+    z = np.zeros(n_sims)
+    for i in range(max_len):
+        if len(live) == 0:
+            break
+        m = mean[min(i, len(mean) - 1)]
+        z = np.maximum(0.0, (1 - lam) * z + lam * (m + rng.standard_normal(len(live))))
+        hit = z > h
+        out[live[hit]] = i + 1
+        live, z = live[~hit], z[~hit]
+    return out
+
+
+def average_run_length(
+    shift: float = 0.0, n_sims: int = 4000, lam: float = LAMBDA, h=None, seed: int = 0
+) -> tuple[float, float]:
+    """Monte Carlo ARL at a constant standardised shift: (mean, its standard error)."""
+    rl = run_lengths(shift, n_sims, lam, h, seed=seed)
+    return float(rl.mean()), float(rl.std(ddof=1) / math.sqrt(n_sims))
+
+
+def loss_history(n: int, onset: int, kind: str, size: float) -> np.ndarray:
+    """A site's true loss of EI per batch, %: 0 before ``onset`` (0-based), then a step
+    of ``size`` (``kind="sudden"``) or a rise of ``size`` per batch (``"gradual"``)."""
+    t = np.arange(n)
+    if kind == "sudden":
+        return np.where(t >= onset, size, 0.0)
+    if kind == "gradual":
+        return np.clip(t - onset + 1, 0, None) * size
+    raise ValueError(f"kind must be sudden or gradual, not {kind!r}")
+
+
+def detection_delays(
+    loss_percent,
+    sd_percent: float,
+    threshold_percent: float = 3.0,
+    n_sims: int = 2000,
+    lam: float = LAMBDA,
+    seed: int = 0,
+    horizon: int = 500,
+) -> np.ndarray:
+    """Batches from the loss first reaching ``threshold_percent`` to the alarm.
+
+    Parameters
+    ----------
+    loss_percent : array (n,)
+        True D1 per batch, % (e.g. :func:`loss_history`); it must reach the threshold.
+        After its end the last loss holds, for ``horizon`` more batches.
+    sd_percent : float
+        σ of each batch's D1, points (the rule's σᵢ, taken as right).
+
+    Returns
+    -------
+    ndarray of float (n_sims,)
+        0 for an alarm on the batch where the loss reaches the threshold, negative for
+        one before it (a false or an early alarm), NaN for none within the horizon.
+    """
+    loss = np.asarray(loss_percent, dtype=float)
+    reach = np.flatnonzero(loss >= threshold_percent)
+    if len(reach) == 0:
+        raise ValueError("the loss never reaches the threshold")
+    n = len(loss) + horizon
+    rl = run_lengths(loss / sd_percent, n_sims, lam, max_len=n, seed=seed).astype(float)
+    rl[rl > n] = np.nan
+    return rl - 1 - int(reach[0])
+
+
+def false_alarm_probability(
+    n_batches: int, n_sims: int = 4000, lam: float = LAMBDA, seed: int = 0
+) -> float:
+    """Chance that a healthy site alarms within ``n_batches`` (Monte Carlo)."""
+    rl = run_lengths(0.0, n_sims, lam, max_len=n_batches, seed=seed)
+    return float(np.mean(rl <= n_batches))
+
+
+__all__ = [
+    "ARL0",
+    "LAMBDA",
+    "SD_FLOOR_PERCENT",
+    "Chart",
+    "InControl",
+    "arl",
+    "average_run_length",
+    "chart",
+    "detection_delays",
+    "ewma",
+    "false_alarm_probability",
+    "in_control",
+    "limit_for_arl",
+    "loss_history",
+    "run_lengths",
+]

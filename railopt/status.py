@@ -1,0 +1,163 @@
+"""``railopt status``: one row per site of a store, and each site's EWMA chart.
+
+:func:`site_chart` is the one place that turns a site's stored history into the alarm
+chart of :mod:`railopt.monitor`: ``ingest`` stores its state, ``status`` reads it and
+``trend`` draws it.
+
+``status --json`` writes::
+
+    {"sites": [{"site_id": ..., "batches": n, "baselines": n,
+                "latest": {"path": ..., "period_start": ..., "period_end": ...,
+                           "healthy": ..., "D1_percent": ..., "D2_percent": ...,
+                           "D1_ci95": [lo, hi], "D2_ci95": [lo, hi], "error": ...},
+                "alarm": true | false, "alarm_since": <period_end or null>,
+                "ewma": Z, "limit": h, "trend_points_per_week": slope or null,
+                "location": null}]}
+
+``location`` is null: D1 and D2 are mid-span and area indicators of the whole span, and
+railopt does not locate damage. ``trend_points_per_week`` is the least-squares slope of
+D1 over the site's last :data:`TREND_BATCHES` charted batches (at least 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import date
+
+import numpy as np
+
+from .monitor import Chart, InControl, chart, in_control
+from .report import interval
+from .store import AssessmentRecord, Store
+
+#: Charted batches the trend's slope is fitted to.
+TREND_BATCHES = 8
+
+
+@dataclass(frozen=True, eq=False)
+class SiteChart:
+    """A site's history, the batches on its chart (in order) and the chart."""
+
+    history: tuple[AssessmentRecord, ...]
+    charted: tuple[AssessmentRecord, ...]
+    base: InControl
+    chart: Chart
+
+    @property
+    def alarm_since(self) -> str | None:
+        i = self.chart.alarm_index
+        return None if i is None else self.charted[i].batch.period_end
+
+    def alarm_state(self) -> dict:
+        """The ``alarms`` row of the store (without site and time)."""
+        stat = self.chart.statistic
+        return {
+            "alarm": int(self.chart.alarm_index is not None),
+            "alarm_since": self.alarm_since,
+            "statistic": float(stat[-1]) if len(stat) else None,
+            "limit_value": self.chart.limit,
+            "mean_percent": self.base.mean_percent,
+            "sd_percent": self.base.sd_percent,
+            "lam": self.chart.lam,
+            "arl0": self.chart.arl0,
+            "charted": len(self.charted),
+        }
+
+    def trend_points_per_week(self) -> float | None:
+        """Least-squares slope of D1 over the last :data:`TREND_BATCHES` charted batches."""
+        last = self.charted[-TREND_BATCHES:]
+        if len(last) < 3:
+            return None
+        t = np.array([date.fromisoformat(r.batch.period_end).toordinal() for r in last]) / 7
+        if np.ptp(t) == 0:
+            return None
+        return float(np.polyfit(t, [r.d1 for r in last], 1)[0])
+
+
+def site_chart(history) -> SiteChart:
+    """The chart of a site (:mod:`railopt.monitor`): its batches that are not baselines,
+    have a D1 and end after its latest healthy baseline."""
+    history = tuple(history)
+    healthy = [r for r in history if r.batch.healthy is True]
+    last = max((r.batch.period_end for r in healthy), default=None)
+    charted = tuple(
+        r
+        for r in history
+        if r.batch.healthy is not True
+        and r.d1 is not None
+        and last is not None
+        and r.batch.period_end > last
+    )
+    base = in_control([r.d1 for r in healthy])
+    c = chart([r.d1 for r in charted], [r.d1_ci for r in charted], base)
+    return SiteChart(history, charted, base, c)
+
+
+def _latest(r: AssessmentRecord) -> dict:
+    return {
+        "path": r.batch.path,
+        "period_start": r.batch.period_start,
+        "period_end": r.batch.period_end,
+        "healthy": r.batch.healthy,
+        "D1_percent": r.d1,
+        "D2_percent": r.d2,
+        "D1_ci95": None if r.d1_ci is None else list(r.d1_ci),
+        "D2_ci95": None if r.d2_ci is None else list(r.d2_ci),
+        "error": r.error,
+    }
+
+
+def site_status(store: Store, site: str) -> dict:
+    """The ``status --json`` entry of one site (module doc)."""
+    sc = site_chart(store.history(site))
+    state = store.alarm(site) or sc.alarm_state()
+    stat = sc.chart.statistic
+    return {
+        "site_id": site,
+        "batches": len(sc.history),
+        "baselines": sc.base.n,
+        "latest": _latest(sc.history[-1]) if sc.history else None,
+        "alarm": bool(state["alarm"]),
+        "alarm_since": state["alarm_since"],
+        "ewma": float(stat[-1]) if len(stat) else None,
+        "limit": sc.chart.limit,
+        "trend_points_per_week": sc.trend_points_per_week(),
+        "location": None,
+    }
+
+
+def status_json(store: Store) -> dict:
+    """``{"sites": [...]}`` of every site of the store."""
+    return {"sites": [site_status(store, s) for s in store.sites()]}
+
+
+def status_table(data: dict) -> str:
+    """The sites as a Markdown table (``railopt status`` without ``--json``)."""
+    from .report import markdown_table
+
+    rows = []
+    for s in data["sites"]:
+        la = s["latest"] or {}
+        trend = s["trend_points_per_week"]
+        alarm = f"ALARM since {s['alarm_since']}" if s["alarm"] else "–"
+        rows.append(
+            [
+                s["site_id"],
+                s["batches"],
+                la.get("period_end", "–"),
+                la.get("D1_percent"),
+                interval(la.get("D1_ci95"), 1),
+                la.get("D2_percent"),
+                interval(la.get("D2_ci95"), 1),
+                "–",
+                "–" if trend is None else f"{trend:+.2f}/wk",
+                "–" if s["ewma"] is None else f"{s['ewma']:.2f} / {s['limit']:.2f}",
+                alarm,
+            ]
+        )
+    header = ["site", "batches", "latest", "D1", "D1 95 %", "D2", "D2 95 %", "location"]
+    header += ["trend D1", "EWMA / limit", "alarm"]
+    return markdown_table(header, rows)
+
+
+__all__ = ["SiteChart", "site_chart", "site_status", "status_json", "status_table"]

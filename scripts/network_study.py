@@ -1,0 +1,323 @@
+"""A bridge network over time: simulate sites × weeks, ingest week by week, score the alarms.
+
+Each site is a scenario of ``problems/blind-test.toml`` (Table 4 carriage, a culvert on
+ballasted track, a unit of the fleet per batch) with its own seed (its own track and
+vehicles) and span; its bridge states are its weeks: healthy for the first weeks (the
+first ``--baselines`` marked ``site.healthy = true``), then for the degrading sites a
+loss of EI from an onset week on, sudden (a step) or gradual (a rise per week), at
+several sizes. Every batch gets its week as ``period``. The weeks are ingested in
+order, one ``ingest`` per week (all sites' batches of that week), into ``OUT/store``;
+then, per site, the alarm against the truth:
+
+- detection delay: batches from the first week whose loss reaches 3 % to the alarm;
+- false alarms: healthy sites that alarm, and degrading sites that alarm before onset;
+- batches per hour per core of the ingest; and, with ``--speedup-batches N``, the
+  speed-up of 2 Dask workers over 1 on an ingest of the first N batches (fresh stores,
+  ``--dask local:1`` and ``local:2``), with the two stores' D compared.
+
+Usage::
+
+    python scripts/network_study.py --out out/network --sites 4 --weeks 8 --runs 6
+
+Prints the tables and writes ``OUT/summary.json``. The simulation is cached in
+``OUT/batches`` (per site: delete the folder to redo it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sqlite3
+import sys
+import time
+from dataclasses import asdict, dataclass
+from datetime import date, timedelta
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from railopt.ingest import ingest  # noqa: E402
+from railopt.monitor import detection_delays, loss_history  # noqa: E402
+from railopt.simulate.scenarios import simulate_scenario  # noqa: E402
+from railopt.status import site_chart  # noqa: E402
+from railopt.store import Store  # noqa: E402
+
+BASE = ROOT / "problems" / "blind-test.toml"
+FIRST_MONDAY = date(2026, 1, 5)
+#: (kind, size): sudden steps of size %, gradual rises of size % per week; cycled.
+DEGRADATIONS = (("sudden", 6.0), ("gradual", 3.0), ("gradual", 1.5), ("sudden", 4.0))
+SPANS_M = (10.2, 12.0)
+THRESHOLD = 3.0
+
+
+@dataclass(frozen=True)
+class SiteSpec:
+    """One site of the network: id, span (m), seed, and its degradation (or none)."""
+
+    id: str
+    span_m: float
+    seed: int
+    kind: str | None
+    size: float
+    onset: int  # 0-based week of the first loss
+
+    def loss(self, weeks: int) -> np.ndarray:
+        if self.kind is None:
+            return np.zeros(weeks)
+        return loss_history(weeks, self.onset, self.kind, self.size)
+
+
+def network(n_sites: int, weeks: int, baselines: int, n_degrading: int, seed: int):
+    """The sites: the first ``n_degrading`` degrade (onsets staggered), the rest do not."""
+    sites = []
+    for k in range(n_sites):
+        kind, size = DEGRADATIONS[k % len(DEGRADATIONS)] if k < n_degrading else (None, 0.0)
+        onset = min(baselines + k % 2, weeks - 1)
+        sites.append(
+            SiteSpec(
+                f"site-{k + 1:02d}", SPANS_M[k % len(SPANS_M)], seed + 101 * k, kind, size, onset
+            )
+        )
+    return sites
+
+
+def scenario_toml(site: SiteSpec, weeks: int, runs: int) -> str:
+    loss = [round(float(x), 4) for x in site.loss(weeks)]
+    names = [f"week-{w + 1:02d}" for w in range(weeks)]
+    return (
+        f'extends = "{BASE}"\n\n[scenario]\nseed = {site.seed}\nruns = {runs}\n\n'
+        f'[site]\nid = "{site.id}"\n\n[bridge]\nspan_m = {site.span_m}\n'
+        f"damage_percent = {loss}\nstate_names = {json.dumps(names)}\n\n[profile]\ncount = 1\n"
+    )
+
+
+def period(week: int) -> dict:
+    start = FIRST_MONDAY + timedelta(weeks=week)
+    return {"start": start.isoformat(), "end": (start + timedelta(days=6)).isoformat()}
+
+
+def simulate_site(site: SiteSpec, weeks: int, runs: int, baselines: int, out: Path) -> list[Path]:
+    """The site's batches (cached), each with its period, flag and a unit id of its own."""
+    folder = out / site.id
+    toml = out / f"{site.id}.toml"
+    text = scenario_toml(site, weeks, runs)
+    paths = [folder / f"profile-1_week-{w + 1:02d}" for w in range(weeks)]  # the simulator's
+    cached = toml.exists() and toml.read_text() == text
+    if not (cached and all((p / "truth.json").is_file() for p in paths)):
+        shutil.rmtree(folder, ignore_errors=True)
+        out.mkdir(parents=True, exist_ok=True)
+        toml.write_text(text)
+        simulate_scenario(toml, folder)
+    for w, p in enumerate(paths):
+        meta = json.loads((p / "batch.json").read_text())
+        meta["period"] = period(w)
+        meta["site"]["healthy"] = True if w < baselines else None
+        unit = str(meta["vehicle"]["unit_id"])
+        meta["vehicle"]["unit_id"] = unit if unit.startswith(site.id) else f"{site.id}-{unit}"
+        (p / "batch.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return paths
+
+
+def ingest_weeks(paths_by_site: dict, weeks: int, store: Path, dask: str | None) -> list[float]:
+    """One ingest per week (every site's batch of that week); the seconds of each."""
+    seconds = []
+    for w in range(weeks):
+        week = [str(paths[w]) for paths in paths_by_site.values()]
+        t0 = time.perf_counter()
+        res = ingest(week, store, dask=dask)
+        seconds.append(time.perf_counter() - t0)
+        for line in res.errors:
+            print(f"  error: {line}", file=sys.stderr)
+        print(
+            f"  week {w + 1:2d}: {len(res.ingested)} ingested, {len(res.unchanged)} unchanged "
+            f"in {seconds[-1]:.0f} s",
+            flush=True,
+        )
+    return seconds
+
+
+def score_site(site: SiteSpec, weeks: int, store: Store) -> dict:
+    """The site's alarm against its truth; delays in batches (weeks)."""
+    sc = site_chart(store.history(site.id))
+    week_of = {date.fromisoformat(period(w)["end"]).isoformat(): w for w in range(weeks)}
+    alarm_week = None if sc.alarm_since is None else week_of[sc.alarm_since]
+    loss = site.loss(weeks)
+    reach = np.flatnonzero(loss >= THRESHOLD)
+    reach_week = int(reach[0]) if len(reach) else None
+    out = {
+        "site": site.id,
+        "kind": site.kind or "healthy",
+        "size": site.size,
+        "onset_week": site.onset + 1 if site.kind else None,
+        "reach_3_week": None if reach_week is None else reach_week + 1,
+        "alarm_week": None if alarm_week is None else alarm_week + 1,
+        "delay_batches": None,
+        "false_alarm": bool(
+            alarm_week is not None and (site.kind is None or alarm_week < site.onset)
+        ),
+        "D1": [r.d1 for r in sc.history],
+        "sd": [float(x) for x in sc.chart.sd_percent],
+        "z": [float(x) for x in sc.chart.z],
+    }
+    if reach_week is not None and alarm_week is not None:
+        out["delay_batches"] = alarm_week - reach_week
+    if reach_week is not None and len(sc.chart.sd_percent):
+        mc = detection_delays(loss, float(np.median(sc.chart.sd_percent)), THRESHOLD, 2000)
+        out["mc_delay_median"] = float(np.nanmedian(mc))
+        out["mc_within_4"] = float(np.mean((mc >= 0) & (mc <= 4)))
+        out["mc_before_3"] = float(np.mean(mc < 0))
+    return out
+
+
+def truth_d1(paths) -> list[float]:
+    return [json.loads((p / "truth.json").read_text()).get("d1_true") for p in paths]
+
+
+def d_rows(store_dir: Path) -> dict:
+    """path → (D1, D1 lo, D1 hi, D2) of a store."""
+    q = (
+        "SELECT b.path, a.d1_percent, a.d1_lo, a.d1_hi, a.d2_percent FROM batches b "
+        "JOIN assessments a ON a.batch_id = b.id"
+    )
+    with sqlite3.connect(store_dir / "railopt.sqlite") as c:
+        return {r[0]: r[1:] for r in c.execute(q)}
+
+
+def speedup(paths: list[Path], out: Path) -> dict:
+    """Wall time of one ingest of ``paths`` on 1 and on 2 local Dask workers."""
+    times, rows = {}, {}
+    for n in (1, 2):
+        store = out / f"speedup-{n}"
+        shutil.rmtree(store, ignore_errors=True)
+        t0 = time.perf_counter()
+        res = ingest([str(p) for p in paths], store, dask=f"local:{n}")
+        times[n] = time.perf_counter() - t0
+        rows[n] = d_rows(store)
+        print(f"  {len(res.ingested)} batches on {n} Dask worker(s): {times[n]:.0f} s", flush=True)
+    return {
+        "batches": len(paths),
+        "seconds_1": times[1],
+        "seconds_2": times[2],
+        "speedup": times[1] / times[2],
+        "same_numbers": rows[1] == rows[2],
+    }
+
+
+def first_batches(paths: dict, sites, args) -> list[Path]:
+    """The first ``--speedup-batches`` batches in week order (baselines first)."""
+    order = [paths[s.id][w] for w in range(args.weeks) for s in sites]
+    return order[: args.speedup_batches or 10]
+
+
+def print_speedup(sp: dict) -> None:
+    print(
+        f"speed-up of 2 Dask workers over 1 on {sp['batches']} batches: {sp['speedup']:.2f} "
+        f"({sp['seconds_1']:.0f} s → {sp['seconds_2']:.0f} s); same D: {sp['same_numbers']}"
+    )
+
+
+def _cell(v, fmt="{}"):
+    return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
+
+
+def print_scores(sites: list[SiteSpec], scores: list[dict]) -> None:
+    print(
+        "\n| site | degradation | onset | loss ≥ 3 % | alarm | delay | false alarm | median σ "
+        "| MC delay (median) | MC P(0 ≤ delay ≤ 4) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for sc, s in zip(scores, sites, strict=True):
+        deg = "healthy" if s.kind is None else f"{s.kind} {s.size:g} %"
+        deg += "/week" if s.kind == "gradual" else ""
+        cells = [s.id, deg, _cell(sc["onset_week"]), _cell(sc["reach_3_week"])]
+        cells += [_cell(sc["alarm_week"]), _cell(sc["delay_batches"])]
+        cells += ["yes" if sc["false_alarm"] else "no"]
+        cells += [_cell(float(np.median(sc["sd"])) if sc["sd"] else None, "{:.2f}")]
+        cells += [_cell(sc.get("mc_delay_median"), "{:.1f}")]
+        cells += [_cell(sc.get("mc_within_4"), "{:.2f}")]
+        print("| " + " | ".join(cells) + " |")
+
+
+def in_control_z(sites, scores, baselines: int) -> list[float]:
+    """z of the charted batches taken before any loss (healthy sites, pre-onset weeks)."""
+    out = []
+    for s, sc in zip(sites, scores, strict=True):
+        weeks = range(baselines, baselines + len(sc["z"]))
+        out += [z for z, w in zip(sc["z"], weeks, strict=True) if s.kind is None or w < s.onset]
+    return out
+
+
+def parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--sites", type=int, default=4)
+    ap.add_argument("--weeks", type=int, default=8)
+    ap.add_argument("--runs", type=int, default=6, help="runs per batch")
+    ap.add_argument("--baselines", type=int, default=2, help="healthy weeks marked as such")
+    ap.add_argument("--degrading", type=int, help="degrading sites (default: half, at least 1)")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--dask", help="ingest on Dask (local, local:N, tcp://...)")
+    ap.add_argument("--speedup-batches", type=int, default=0, help="0: no speed-up run")
+    ap.add_argument("--speedup-only", action="store_true", help="simulate (cached), speed-up")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    n_deg = args.degrading if args.degrading is not None else max(1, args.sites // 2)
+    sites = network(args.sites, args.weeks, args.baselines, n_deg, args.seed)
+    t0 = time.perf_counter()
+    out_b = args.out / "batches"
+    paths = {s.id: simulate_site(s, args.weeks, args.runs, args.baselines, out_b) for s in sites}
+    t_sim = time.perf_counter() - t0
+    print(f"simulated {len(sites)} sites × {args.weeks} weeks × {args.runs} runs in {t_sim:.0f} s")
+    if args.speedup_only:
+        print_speedup(speedup(first_batches(paths, sites, args), args.out))
+        return 0
+    store_dir = args.out / "store"
+    shutil.rmtree(store_dir, ignore_errors=True)
+    seconds = ingest_weeks(paths, args.weeks, store_dir, args.dask)
+    cores = min(os.cpu_count() or 1, args.sites)
+    n_batches = len(sites) * args.weeks
+    store = Store.open(store_dir)
+    scores = [score_site(s, args.weeks, store) for s in sites]
+    store.close()
+    print_scores(sites, scores)
+    z_in = in_control_z(sites, scores, args.baselines)
+    summary = {
+        "args": {k: str(v) for k, v in vars(args).items()},
+        "sites": [asdict(s) for s in sites],
+        "scores": scores,
+        "truth_d1": {s.id: truth_d1(paths[s.id]) for s in sites},
+        "simulate_seconds": t_sim,
+        "ingest_seconds": seconds,
+        "batches": n_batches,
+        "cores": cores,
+        "batches_per_hour_per_core": n_batches / (sum(seconds) / 3600) / cores,
+        "in_control_z_sd": float(np.std(z_in, ddof=1)) if len(z_in) > 1 else None,
+        "in_control_z_n": len(z_in),
+    }
+    print(
+        f"\ningest: {n_batches} batches in {sum(seconds):.0f} s on {cores} cores: "
+        f"{summary['batches_per_hour_per_core']:.0f} batches per hour per core"
+    )
+    if summary["in_control_z_sd"] is not None:
+        print(
+            f"in-control charted batches: sd of z {summary['in_control_z_sd']:.2f} (n = "
+            f"{len(z_in)}; 1 if the intervals are right, below 1 if they are wide)"
+        )
+    if args.speedup_batches:
+        summary["speedup"] = speedup(first_batches(paths, sites, args), args.out)
+        print_speedup(summary["speedup"])
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(f"wrote {args.out / 'summary.json'}; railopt status --store {store_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

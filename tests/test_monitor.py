@@ -1,0 +1,71 @@
+"""The alarm rule (railopt/monitor.py): its limit, run lengths, delays, the chart."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from railopt import monitor as m
+
+
+def test_limit_gives_the_stated_arl0_by_markov_chain():
+    h = m.limit_for_arl(m.LAMBDA, m.ARL0)
+    assert m.arl(m.LAMBDA, h) == pytest.approx(m.ARL0, rel=1e-4)
+    # the chain has converged in its number of states
+    assert m.arl(m.LAMBDA, h, states=800) == pytest.approx(m.ARL0, rel=2e-3)
+    assert h == pytest.approx(0.921, abs=2e-3)
+
+
+def test_limit_gives_the_stated_arl0_by_monte_carlo():
+    """4000 simulated in-control histories: the mean run length is 370 within 3
+    standard errors (about 6 batches each)."""
+    mean, se = m.average_run_length(0.0, n_sims=4000, seed=1)
+    assert abs(mean - m.ARL0) < 3 * se
+    assert 4 < se < 8
+
+
+@pytest.mark.parametrize("shift", [1.0, 2.0])
+def test_monte_carlo_agrees_with_the_chain_out_of_control(shift):
+    mean, se = m.average_run_length(shift, n_sims=4000, seed=2)
+    assert abs(mean - m.arl(m.LAMBDA, m.limit_for_arl(), shift)) < 4 * se
+
+
+def test_detection_delay_and_false_alarms():
+    """A sudden 6-point loss at σ = 1 point is caught at once (but for the few histories
+    with a false alarm in the 10 batches before it); at σ = 3 points within a few
+    batches; a healthy 52-week history alarms about 1 − exp(−52/370) of the time."""
+    loss = m.loss_history(30, 10, "sudden", 6.0)
+    fast = m.detection_delays(loss, 1.0, n_sims=1000)
+    assert np.mean(fast == 0) > 0.9 and np.mean(fast < 0) < 0.05 and fast.max() <= 1
+    slow = m.detection_delays(loss, 3.0, n_sims=2000)
+    assert 1 <= np.median(slow) <= 4
+    p = m.false_alarm_probability(52, n_sims=4000, seed=3)
+    assert p == pytest.approx(1 - np.exp(-52 / m.ARL0), abs=0.03)
+
+
+def test_loss_history_kinds():
+    assert list(m.loss_history(5, 2, "gradual", 1.5)) == [0, 0, 1.5, 3.0, 4.5]
+    assert list(m.loss_history(4, 1, "sudden", 5.0)) == [0, 5, 5, 5]
+    with pytest.raises(ValueError):
+        m.loss_history(4, 1, "sideways", 1.0)
+
+
+def test_batch_sd_takes_the_largest_part():
+    base = m.in_control([0.4, -0.4])
+    assert base.n == 2 and base.mean_percent == 0.0
+    s = base.sd_percent * np.sqrt(1.5)
+    assert base.batch_sd(None) == pytest.approx(s)
+    assert base.batch_sd((0.0, 10 * m.Z95)) == pytest.approx(5.0)  # the interval wins
+    one = m.in_control([0.0])  # one baseline: no scatter; the floor or the interval
+    assert one.sd_percent is None and one.batch_sd(None) == m.SD_FLOOR_PERCENT
+
+
+def test_chart_alarms_and_stays_on():
+    base = m.in_control([0.0, 0.0, 0.0])
+    d1 = [0.1, -0.2, 0.0, 4.0, 4.2, 0.0]
+    c = m.chart(d1, [(x - 1.0, x + 1.0) for x in d1], base)
+    assert c.alarm_index == 3  # 4 points at σ 0.51: z 7.8, Z 1.57 > h
+    assert c.statistic[3] > c.limit
+    quiet = m.chart([0.1, -0.2, 0.3], [None] * 3, base)
+    assert quiet.alarm_index is None
+    assert m.chart([], [], base).alarm_index is None
