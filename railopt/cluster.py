@@ -25,7 +25,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from .errors import InputError
-from .parallel import THREAD_VARS
+from .parallel import single_threaded_blas
 
 #: Seconds to wait for an existing cluster's scheduler.
 CONNECT_TIMEOUT_S = 20
@@ -76,26 +76,18 @@ def dask_pool(spec: str) -> Iterator[DaskPool]:
         finally:
             client.close()
         return
-    saved = {k: os.environ.get(k) for k in THREAD_VARS}
-    os.environ.update({k: "1" for k in saved})  # inherited by the worker processes
-    try:
-        with (
-            LocalCluster(
-                n_workers=n or os.cpu_count() or 1,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=logging.ERROR,
-            ) as cluster,
-            Client(cluster) as client,
-        ):
-            yield DaskPool(client)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    with (
+        single_threaded_blas(),  # inherited by the worker processes
+        LocalCluster(
+            n_workers=n or os.cpu_count() or 1,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        yield DaskPool(client)
 
 
 __all__ = ["DaskPool", "dask_pool", "parse_address"]

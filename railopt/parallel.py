@@ -43,22 +43,14 @@ def _exit_with_parent(parent_pid: int) -> None:
 
 
 @contextmanager
-def process_pool(n_workers: int) -> Iterator[ProcessPoolExecutor]:
-    """A ``spawn`` process pool whose workers use one BLAS thread each.
-
-    The thread variables are set while the pool lives (workers may start on demand) and
-    restored afterwards; this process's own BLAS is already loaded and keeps its threads.
-    """
+def single_threaded_blas() -> Iterator[None]:
+    """The BLAS thread variables set to 1 while the block runs (worker processes started
+    in it inherit them) and restored afterwards; this process's own BLAS is already
+    loaded and keeps its threads."""
     saved = {k: os.environ.get(k) for k in THREAD_VARS}
     os.environ.update({k: "1" for k in saved})
     try:
-        with ProcessPoolExecutor(
-            n_workers,
-            mp_context=get_context("spawn"),
-            initializer=_exit_with_parent,
-            initargs=(os.getpid(),),
-        ) as pool:
-            yield pool
+        yield
     finally:
         for k, v in saved.items():
             if v is None:
@@ -67,4 +59,20 @@ def process_pool(n_workers: int) -> Iterator[ProcessPoolExecutor]:
                 os.environ[k] = v
 
 
-__all__ = ["THREAD_VARS", "default_workers", "process_pool"]
+@contextmanager
+def process_pool(n_workers: int) -> Iterator[ProcessPoolExecutor]:
+    """A ``spawn`` process pool whose workers use one BLAS thread each (set while the
+    pool lives: workers may start on demand)."""
+    with (
+        single_threaded_blas(),
+        ProcessPoolExecutor(
+            n_workers,
+            mp_context=get_context("spawn"),
+            initializer=_exit_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool,
+    ):
+        yield pool
+
+
+__all__ = ["THREAD_VARS", "default_workers", "process_pool", "single_threaded_blas"]

@@ -86,6 +86,7 @@ def test_assess_hand_made_batches(sample_assessment):
         assert (out / "figures" / png).stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_assess_without_baseline_is_an_error_for_that_batch(tmp_path, capsys):
     later = tmp_path / "later"
     shutil.copytree(SAMPLES / "later", later)
@@ -145,7 +146,6 @@ def test_assess_samples_within_one_point(sample_assessment):
         assert r["dynamic_loads"] and 1e-10 < r["track_compliance_m_per_N"] < 1e-7
 
 
-@pytest.mark.slow
 def test_blind_test_end_to_end_few_runs(tmp_path, capsys):
     """The default configuration end to end (IPOPT, each batch its own unit and globals,
     the refinement, the vehicle's uncertainty in the intervals) on a reduced blind test
@@ -197,6 +197,7 @@ def test_blind_test_end_to_end_few_runs(tmp_path, capsys):
     assert "cached" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_blind_test_reports_failed_batches(tmp_path, capsys):
     """A scenario whose records start too close to the bridge for the calibration: every
     batch's error reaches stderr as one line naming it, and the status is 2."""
@@ -252,6 +253,7 @@ def _close(a, b, rel=1e-9, atol=0.0, pct_atol=1e-12):
     return a == b
 
 
+@pytest.mark.slow
 def test_assess_in_worker_processes_equals_sequential():
     """Batches analysed in two worker processes give the sequential results (to the
     round-off of the BLAS thread count), in batch order, with one progress item per
@@ -277,6 +279,7 @@ def test_assess_in_worker_processes_equals_sequential():
     assert _close(_without_seconds(par), _without_seconds(seq), rel=1e-5, pct_atol=1e-4)
 
 
+@pytest.mark.slow
 def test_assess_error_in_one_batch_marks_that_batch(monkeypatch):
     """A RailoptError while analysing one batch marks that batch; the others go on."""
     import railopt.assess as assess_mod
@@ -415,6 +418,7 @@ def test_too_smooth_track_is_said_so(tmp_path, capsys):
         assert "too smooth to calibrate on" in ln and "units" not in ln
 
 
+@pytest.mark.slow
 def test_axles_further_apart_than_the_span_is_an_error(tmp_path, capsys):
     """The Table 2 half-car (axles 17 m apart) on the 10.2 m culvert over rough track:
     no cross MR-IL exists and the site-mean loads do not vary, so Eq 16 would compare
@@ -468,6 +472,7 @@ def test_reported_numbers_have_no_negative_zero(v, digits):
     assert text.lstrip("-") == f"{v:.{digits}f}".lstrip("-")
 
 
+@pytest.mark.slow
 def test_short_approach_loses_only_the_track_condition(tmp_path, capsys):
     """48 m of approach at 6-7 m/s: enough for the calibration (40 m after the first 0.5 s
     and 3 m before the bridge), not for two 25 m waves of the track condition's band. The
@@ -479,7 +484,7 @@ def test_short_approach_loses_only_the_track_condition(tmp_path, capsys):
         f'extends = "{ROOT / "problems" / "blind-test.toml"}"\n'
         "[scenario]\nruns = 3\nsample_rate_hz = 500.0\nsubsteps = 4\n"
         "[site]\napproach_m = 48.0\n[bridge]\ndamage_percent = [0.0, 10.0]\n"
-        "[profile]\ncount = 1\n[vehicle]\nspeed_range_mps = [6.0, 7.0]\n",
+        '[profile]\ncount = 1\n[vehicle]\nspeed_range_mps = [6.0, 7.0]\nunits = "one"\n',
     )
     out = tmp_path / "a"
     status = main(["assess", *paths, "--out", str(out), "--globals", "off", "--refine", "off"])
@@ -495,6 +500,7 @@ def test_short_approach_loses_only_the_track_condition(tmp_path, capsys):
     assert abs(rows[1]["D2_percent"] - truth["d2_true"]) < 1.0
 
 
+@pytest.mark.slow
 def test_blind_test_of_a_two_axle_vehicle_writes_its_report(tmp_path, capsys):
     """A ``halfcar-2axle`` fleet (the wagon of problems/vehicles.toml): the report's
     properties figure takes that vehicle's local masses (m_s, I_s), where it asked for
@@ -541,6 +547,7 @@ def test_wrong_carriage_geometry_is_said_so(tmp_path, capsys, key, value, said):
     assert said in ln
 
 
+@pytest.mark.slow
 def test_healthy_baselines_that_disagree_are_said_so(tmp_path, capsys):
     """The damaged sample batch marked healthy beside the healthy one: each then reads
     about ±5 % against the two pooled, and the site's D would follow whichever is wrong.

@@ -50,6 +50,7 @@ def test_no_common_mode_identifies_nothing(batches):
     assert abs(cm.a) < 5e-3 and abs(cm.b) < 5e-3
 
 
+@pytest.mark.slow
 def test_correction_restores_the_cross_mril_and_leaves_the_raw_route(batches):
     P, Pc = batches
     kw = dict(routes=("raw", "cross"), n_boot=0, solver="numpy")

@@ -28,6 +28,7 @@ def test_eq24_is_the_loss_of_stiffness_for_a_scaled_line(j, loss):
     assert eq24(j, j / (1 - loss)) == pytest.approx(100 * loss, abs=1e-9)
 
 
+@pytest.mark.slow
 def test_profile_bias_and_its_removal():
     """A 1 mm RMS profile makes the paper's D wrong by many points; the profile-free
     cross MR-IL gives the loss of EI within half a point."""
@@ -40,6 +41,7 @@ def test_profile_bias_and_its_removal():
     assert res.D1_ci95[0] <= res.D1_percent <= res.D1_ci95[1]
 
 
+@pytest.mark.slow
 def test_paper_indicators_right_without_profile():
     h, d = pair(0.05)
     res = damage(d, [h])
@@ -132,6 +134,7 @@ def test_baselines_on_another_track_are_set_aside():
     assert res.n_baseline_runs == i_own.n_runs
 
 
+@pytest.mark.slow
 def test_common_mode_error_switches_to_gls_cross_route():
     """An error common to both axles (a half-car analysis's missing body force) ruins the
     profile-free route by ordinary least squares; weighted by the off-bridge error

@@ -88,25 +88,32 @@ def test_one_named_unit_cancels_its_load_level(one_unit_assessment):
 def test_uniform_vehicle_scaling_moves_the_line_as_one_over_the_static_load():
     """Scaling every mass, stiffness and damping by one factor leaves the bogie signals
     unchanged, so the APs are too, and the line (deflection / static load) scales as the
-    inverse of the load's part that scales: Σ_k ∂ln s/∂ln φ_k over every key but m_w is
-    −(1 − m_w / P), and ∂ln s/∂ln m_w is −m_w / P, P = m_v/4 + m_b/2 + m_w per axle."""
+    inverse of the load's part that scales: a step of ln(1.02) in every key but m_w moves
+    ln(line) by −(1 − m_w / P) times it, and one in m_w alone by −m_w / P, with
+    P = m_v/4 + m_b/2 + m_w per axle (the model of the intervals, ``load_gradient``)."""
     from railopt.calibration import calibrate
     from railopt.influence import mr_il
     from railopt.profiles import profile_batch
-    from railopt.vehicle_uncertainty import sensitivities
+    from railopt.vehicle_uncertainty import load_gradient, perturbed
 
     batch = read_batch(SAMPLES / "healthy")
     props = calibrate(batch, method="lsq").properties
-    il = mr_il(profile_batch(batch, props, "carriage"), batch.site.bridge_length_m, n_boot=0)
-    grad = sensitivities(batch, props, il)
-    g = props.global_
-    m_v = np.mean([r.local["m_v"] for r in props.runs])
-    share = g["m_w"] / (m_v / 4 + g["m_b"] / 2 + g["m_w"])
-    for what in ("mid", "area"):
-        gk = dict(zip(PHI_KEYS, grad[what], strict=True))
-        # 0.1: the track compliance is held while the dynamic loads it multiplies scale
-        assert sum(v for k, v in gk.items() if k != "m_w") == pytest.approx(-(1 - share), abs=0.1)
-        assert gk["m_w"] == pytest.approx(-share, abs=0.02)
+    L = batch.site.bridge_length_m
+
+    def line(p, lam=None):  # without the dynamic loads' compliance term (held, it would not scale)
+        return mr_il(profile_batch(batch, p, "carriage"), L, routes=("cross",), n_boot=0,
+                     dynamic_loads=False, lam=lam)  # fmt: skip
+
+    il = line(props)
+    lam = {k: il.lam[k] for k in ("cross", "raw")}
+    s0 = np.array([il.lines["cross"].mid, il.lines["cross"].area])
+    model = load_gradient(props)["mid"]
+    for keys in ([k for k in PHI_KEYS if k != "m_w"], ["m_w"]):
+        step = np.array([0.02 if k in keys else 0.0 for k in PHI_KEYS])
+        moved = line(perturbed(props, step), lam).lines["cross"]
+        change = np.log(np.array([moved.mid, moved.area]) / s0) / 0.02
+        expect = float(model @ (step / 0.02))
+        assert change == pytest.approx([expect, expect], abs=0.01)
 
 
 def _vu(cov, g, unit=None, member=None):
