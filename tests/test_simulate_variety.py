@@ -266,27 +266,28 @@ def _fingerprint(name: str) -> tuple:
 def test_existing_scenarios_plan_identical_structures(name):
     """The new keys at their defaults: every existing scenario plans the structures it
     planned before (the rows were taken from the simulator without the keys)."""
-    if not (PROBLEMS / f"{name}.toml").exists():
-        pytest.skip(f"{name}.toml is gone")
+    assert (PROBLEMS / f"{name}.toml").exists(), f"{name}.toml is gone: refresh FINGERPRINTS"
     row = _fingerprint(name)
     ref = FINGERPRINTS[name]
     assert row[:2] == ref[:2]
     np.testing.assert_allclose(row[2:], ref[2:], rtol=1e-10)
 
 
-@pytest.mark.parametrize("name", _bridge_scenarios())
+def _uses_new_keys(name: str) -> bool:
+    cfg = load_scenario(PROBLEMS / f"{name}.toml")
+    br_cfg, track_cfg = cfg["bridge"], cfg["track"]
+    return (
+        br_cfg["bearing"]["k"] is not None
+        or br_cfg["soil"]["k_far"] is not None
+        or (track_cfg is not None and bool(track_cfg["deck"]))
+    )
+
+
+@pytest.mark.parametrize("name", [n for n in _bridge_scenarios() if not _uses_new_keys(n)])
 def test_defaults_resolve_to_the_old_parameters(name):
     """A scenario without the new keys gets no bearings, no deck track, uniform soil and
     structures equal to those of the parameters without them."""
     plan = plan_scenario(PROBLEMS / f"{name}.toml", runs=1)
-    br_cfg, track_cfg = plan.cfg["bridge"], plan.cfg["track"]
-    uses_new = (
-        br_cfg["bearing"]["k"] is not None
-        or br_cfg["soil"]["k_far"] is not None
-        or (track_cfg is not None and track_cfg["deck"])
-    )
-    if uses_new:
-        return
     spec = plan.structures[(0, "healthy")]
     br = spec.bridge
     assert br.bearing is None and br.deck_track is None

@@ -12,7 +12,7 @@ from railopt.cli import main
 from railopt.store import SCHEMA_VERSION, Store, StoreError, content_hash, ingest_lock
 
 FIELDS = dict(
-    path="/x/week-01",
+    path="week-01",  # a name only: the store keeps it as given
     content_hash="ab" * 32,
     site_id="s",
     healthy=True,
