@@ -14,7 +14,7 @@ uncertain as the prior says (docs/fleet.md):
 So each batch carries ``Σ``, the covariance of ln φ (:data:`PHI_KEYS`), and the
 sensitivities ``g = ∂ ln s / ∂ ln φ`` of its line's mid-span and area statistics ``s``:
 those of a line proportional to 1 / (static axle load), :func:`load_gradient` (the
-finite differences of the line itself, :func:`sensitivities`, check it). With
+line's own finite differences check it: tests/test_fleet.py). With
 ``q = h / d`` the ratio of the pooled baseline statistic to the batch's (``D = 1 − q``)::
 
     Var(ln q) = Σ_ij c_i c_j g_iᵀ Cov(φ_i, φ_j) g_j,  c = −1 (batch), w_j / Σw (baselines)
@@ -34,10 +34,6 @@ import numpy as np
 from .calibration.globals import PHI_KEYS, phi_block
 from .properties import Properties, RunProperties
 
-#: Step of the finite differences in ln φ without a covariance (the line is smooth in
-#: the properties), and the shortest step along a principal axis of one.
-FD_STEP = 0.02
-MIN_STEP = 0.002
 #: Statistics of a line whose sensitivities are kept (D1: mid-span, D2: area).
 STATS = ("mid", "area")
 
@@ -120,77 +116,15 @@ def load_gradient(props: Properties) -> dict:
     P = m̄_v / 4 + m_b / 2 + m_w (per axle, the runs' mean body mass): −(share of each
     mass in P), the same for every statistic. Along the uniform scaling of the vehicle
     this is what the line does (tests/test_fleet.py), and on the blind tests the errors
-    of D follow the batches' load levels with a correlation of 0.95-0.99 (docs/); the
-    line's differenced sensitivities (:func:`sensitivities`) to the ratios the fit fixes
-    are large and erratic on short spans, where D's errors are not."""
+    of D follow the batches' load levels with a correlation of 0.95-0.99 (docs/). The
+    line's differences along each property alone were tried: large and erratic on short
+    spans (intervals ±20 points on a 6 m culvert whose errors stayed under 1)."""
     g = props.global_
     m_v = float(np.mean([r.local["m_v"] for r in props.runs]))
     parts = {"m_v": m_v / 4, "m_b": g["m_b"] / 2, "m_w": g["m_w"]}
     total = sum(parts.values())
     grad = np.array([-parts.get(k, 0.0) / total for k in PHI_KEYS])
     return {w: grad for w in STATS}
-
-
-def directions(cov: np.ndarray | None) -> list[np.ndarray]:
-    """The steps in ln φ along which the line is differenced: the principal axes of the
-    batch's covariance, each one sd long (at least :data:`MIN_STEP`): the properties move
-    together as the fit lets them (k_s with m_v, ...), where a move of one alone would
-    leave the vehicle the fit found and test the line far from it. Without a covariance,
-    :data:`FD_STEP` along each key."""
-    n = len(PHI_KEYS)
-    if cov is None:
-        return [FD_STEP * e for e in np.eye(n)]
-    lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
-    return [max(np.sqrt(max(lv, 0.0)), MIN_STEP) * vec[:, i] for i, lv in enumerate(lam)]
-
-
-def sensitivities(
-    batch,
-    props: Properties,
-    il,
-    model: str = "carriage",
-    route: str = "cross",
-    cov: np.ndarray | None = None,
-):
-    """∂ ln s / ∂ ln φ of the batch's line for s in :data:`STATS`.
-
-    Differenced along :func:`directions` (one line each) and put back on the keys: with
-    steps δ_i (orthogonal) and changes Δ_i of ln s, ``g = Σ_i Δ_i δ_i / |δ_i|²``.
-
-    Parameters
-    ----------
-    batch : Batch
-    props : Properties  the properties the line was computed with
-    il : InfluenceLine  the batch's line (its λ is kept, so only the vehicle moves)
-    model : str  analysis model
-    route : str  the profile-free route whose line is differenced
-    cov : ndarray (9, 9), optional  the batch's covariance of ln φ
-    """
-    from .influence import mr_il
-    from .profiles import profile_batch
-
-    L = float(batch.site.bridge_length_m)
-    # λ and the track's compliance held: only the vehicle moves.
-    keep = (route, "raw", "track_compliance", "track_compliance_r2", "dynamic_loads")
-    fixed = {k: il.lam[k] for k in keep if k in il.lam}
-
-    def stats(p):
-        line = mr_il(
-            profile_batch(batch, p, model),
-            L,
-            routes=(route,),
-            n_boot=0,
-            lam=fixed,
-            site_id=batch.site.id,
-        ).lines[route]
-        return np.array([getattr(line, w) for w in STATS])
-
-    s0 = stats(props)
-    grads = np.zeros((len(STATS), len(PHI_KEYS)))
-    for step in directions(cov):
-        change = np.log(stats(perturbed(props, step)) / s0)
-        grads += change[:, None] * step[None, :] / float(step @ step)
-    return {w: grads[i] for i, w in enumerate(STATS)}
 
 
 def ratio_variance(
@@ -216,5 +150,4 @@ __all__ = [
     "load_gradient",
     "perturbed",
     "ratio_variance",
-    "sensitivities",
 ]

@@ -147,48 +147,9 @@ from .steps import (
 )
 from .uncertainty import _boot_indices, _boot_joint, _per_run
 
-#: The private names of the MR-IL that :func:`mr_il` itself does not call, re-exported:
-#: what was importable from the single module ``railopt.influence`` still is.
-_REEXPORTED = (
-    _offbridge_cross,
-    _bridge_basis,
-    _check,
-    _cross_knots,
-    _knots,
-    _nuisance,
-    _Problem,
-    _rows,
-    _RunData,
-    _second_difference,
-    _select,
-    _smoothness,
-    _split_unknowns,
-    _butter_lowpass,
-    _gls_cross,
-    _rotate,
-    _whiten,
-    _check_run,
-    _dynamic_loads,
-    _compress,
-    _fit,
-    _gcv,
-    _lam_grid,
-    _merge_runs,
-    _reduce,
-    _Reduced,
-    _solve_cvxpy,
-    _solve_normal,
-    _sqrt_psd,
-    _build_cross,
-    _build_profile,
-    _build_raw,
-    _build_weights,
-    _noise_rms,
-    _profile_prior,
-    _boot_indices,
-    _boot_joint,
-    _per_run,
-)
+# The private names above that mr_il itself does not call are re-exported on purpose:
+# what was importable from the single module ``railopt.influence`` still is (ruff's F401
+# is off for this file).
 
 __all__ = [
     "BRIDGE_SEGMENTS",

@@ -200,13 +200,9 @@ def _cross_compliance(fit: _Fitting, profiles, dynamic_loads: bool) -> float | N
     off the bridge (MIN_COMPLIANCE_R2: an analysis model without the carriage body does
     not, nor does sensor noise that swamps the difference).
     """
-    lam, lams = fit.lam, fit.lams
-    if "track_compliance" in lam:  # given with λ: a line redone at other properties
-        c_track, r2_track = lam["track_compliance"], lam.get("track_compliance_r2", np.nan)
-        use_dyn = dynamic_loads and bool(lam.get("dynamic_loads", 0.0))
-    else:
-        c_track, r2_track = track_compliance(offbridge_references(profiles, fit.L), fit.L)
-        use_dyn = dynamic_loads and c_track > 0 and r2_track >= MIN_COMPLIANCE_R2
+    lams = fit.lams
+    c_track, r2_track = track_compliance(offbridge_references(profiles, fit.L), fit.L)
+    use_dyn = dynamic_loads and c_track > 0 and r2_track >= MIN_COMPLIANCE_R2
     lams["track_compliance"], lams["track_compliance_r2"] = c_track, r2_track
     lams["dynamic_loads"] = float(use_dyn)
     return c_track if use_dyn else None
