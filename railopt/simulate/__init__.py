@@ -9,7 +9,9 @@ laboratory of the paper's Section 6. Modules, bottom up:
   the assembled :class:`~railopt.simulate.bridge.Structure`, static MR-IL;
 - ``irregularity``: unloaded profile from a published track spectrum;
 - ``coupled``: vehicle–structure interaction by Newmark-β (average acceleration);
-- ``scenarios``: TOML scenario files → batches (``railopt simulate``).
+- ``config``: the scenario files (``problems/*.toml``): keys, defaults, validation;
+- ``plan``: a scenario resolved into structures, units, runs and batches (the draws);
+- ``scenarios``: the plan simulated and written as batches (``railopt simulate``).
 
 Entry point: :func:`railopt.simulate.scenarios.simulate_scenario`.
 """

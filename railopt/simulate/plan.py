@@ -1,0 +1,275 @@
+"""Scenario → plan: the structures, units, runs and batches to simulate, every random draw
+from its own seeded stream (see :mod:`railopt.simulate.config` for the file format)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..batch import CARRIAGE, GLOBAL_KEYS, LOCAL_KEYS
+from ..errors import InputError
+from ..vehicles import parameter_sets
+from .bridge import (
+    BearingParams,
+    BridgeParams,
+    SoilParams,
+    build_structure,
+    deck_rigidity,
+)
+from .config import EXACT, load_scenario
+from .irregularity import Profile, synthesize
+from .track import TrackFields, TrackParams, track_fields
+
+# Purposes of the random streams (the first entry of every spawn key).
+_GLOBAL, _PROFILE, _STATE, _RUN, _NOISE = range(5)
+
+
+def _rng(seed: int, *key: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
+
+
+@dataclass(frozen=True, eq=False)
+class StructureSpec:
+    """Everything that defines one structure (picklable, for the worker processes)."""
+
+    key: tuple
+    bridge: BridgeParams
+    deck_EI: np.ndarray
+    track: TrackParams | None
+    fields: TrackFields | None
+
+    def build(self):
+        return build_structure(self.bridge, self.deck_EI, self.track, self.fields)
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """One run: its file, true and GPS speed, local properties and record length."""
+
+    file: str
+    speed_mps: float
+    speed_gps_mps: float
+    local: dict
+    n_out: int
+    bridge_entry_time_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class BatchPlan:
+    name: str
+    profile_id: str
+    profile_index: int
+    state_index: int
+    damage_percent: float
+    healthy: bool | None
+    runs: tuple[RunPlan, ...]
+    #: The unit that records the batch and its actual globals (every key of the model).
+    unit_id: str = "unit-1"
+    actual: dict | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A scenario resolved into batches, structures and per-run inputs."""
+
+    cfg: dict
+    seed: int
+    model: str
+    reference: dict
+    actual: dict
+    local_mean: dict
+    x1_start: float
+    dt_out: float
+    substeps: int
+    profiles: tuple[Profile, ...]
+    structures: dict
+    batches: tuple[BatchPlan, ...]
+
+
+def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> Plan:
+    """Resolve a scenario file into a :class:`Plan` (all random draws made here)."""
+    cfg = load_scenario(problem)
+    sc, site, br, veh_cfg = cfg["scenario"], cfg["site"], cfg["bridge"], cfg["vehicle"]
+    seed = sc["seed"] if seed is None else int(seed)
+    n_runs = sc["runs"] if runs is None else int(runs)
+    if n_runs < 1:
+        raise InputError(f"--runs must be at least 1, got {n_runs}")
+    vehicle = parameter_sets()[veh_cfg["parameters"]]
+    model = vehicle.model
+    gkeys, lkeys = GLOBAL_KEYS[model], LOCAL_KEYS[model]
+    reference = {k: float(getattr(vehicle, k)) for k in gkeys}
+    if veh_cfg["units"] not in ("one", "per-batch"):
+        raise InputError(f"{problem}: vehicle.units must be 'one' or 'per-batch'")
+
+    def unit_globals(unit: int) -> dict:
+        # unit 0 is the stream of the one-unit scenarios (their tables unchanged)
+        g = _rng(seed, _GLOBAL) if unit == 0 else _rng(seed, _GLOBAL, unit)
+        eps = g.standard_normal(len(gkeys))
+        sd = veh_cfg["global_noise_sd"]
+        actual = {
+            k: reference[k] if k in EXACT else float(reference[k] * max(0.2, 1 + sd * e))
+            for k, e in zip(gkeys, eps, strict=True)
+        }
+        # The simulator's wheelsets are part of the global properties too.
+        return actual if model == CARRIAGE else actual | {"m_w": float(vehicle.m_w)}
+
+    actual_full = unit_globals(0)
+    local_mean = {k: float(getattr(vehicle, k)) for k in lkeys}
+    offsets = vehicle.system().axle_offsets_m
+    length = float(offsets[-1])
+    span = float(br["span_m"])
+    approach, tail, margin = site["approach_m"], site["tail_m"], site["margin_m"]
+    x_min = -approach - length - margin
+    x_max = span + tail + length + margin
+
+    bridge, track = _structure_params(cfg)
+    prof_cfg = cfg["profile"]
+    profiles, fields_ = [], []
+    for p in range(prof_cfg["count"]):
+        profiles.append(
+            synthesize(
+                x_min - 5,
+                x_max + 5,
+                _rng(seed, _PROFILE, p, 0),
+                name=prof_cfg["spectrum"],
+                rms=prof_cfg["rms_m"],
+                wavelength_min=prof_cfg["wavelength_min_m"],
+                wavelength_max=prof_cfg["wavelength_max_m"],
+            )
+        )
+        fields_.append(
+            track_fields(track, x_min, x_max, _rng(seed, _PROFILE, p, 1)) if track else None
+        )
+    damage = [float(d) for d in br["damage_percent"]]
+    names = br["state_names"] or [f"state-{i + 1}" for i in range(len(damage))]
+    deck_EI = [
+        deck_rigidity(bridge, d, br["scatter_sd"], _rng(seed, _STATE, s))
+        for s, d in enumerate(damage)
+    ]
+    structures = {}
+    for p in range(len(profiles)):
+        for s in range(len(damage)):
+            key = (p, s)
+            structures[key] = StructureSpec(key, bridge, deck_EI[s], track, fields_[p])
+        # The healthy reference of this profile (for d1_true / d2_true).
+        structures[(p, "healthy")] = StructureSpec(
+            (p, "healthy"), bridge, np.full(bridge.n_elements, bridge.EI), track, fields_[p]
+        )
+
+    fs = float(sc["sample_rate_hz"])
+    speeds = veh_cfg["speeds_mps"]
+    speed_axis = [None] if speeds is None else [float(v) for v in speeds]
+    with_profile = len(profiles) > 1 or speeds is None
+    gps = cfg["gps"]
+    per_batch = veh_cfg["units"] == "per-batch"
+    batches = []
+    b = 0
+    for p in range(len(profiles)):
+        for v_fixed in speed_axis:
+            for s, d in enumerate(damage):
+                parts = ([f"profile-{p + 1}"] if with_profile else []) + (
+                    [f"speed-{v_fixed:g}"] if v_fixed is not None else []
+                )
+                name = "_".join(parts + [names[s]])
+                run_key = 0 if veh_cfg["same_fleet"] else b
+                plans = []
+                for i in range(n_runs):
+                    rng = _rng(seed, _RUN, run_key, i)
+                    local = _draw_local(model, local_mean, veh_cfg, rng)
+                    lo, hi = veh_cfg["speed_range_mps"]
+                    u_speed = rng.uniform(lo, hi)
+                    speed = v_fixed if v_fixed is not None else float(u_speed)
+                    err = gps["sd"] * rng.standard_normal()
+                    if rng.uniform() < gps["large_probability"]:
+                        lo_e, hi_e = gps["large_range"]
+                        err = rng.choice([-1.0, 1.0]) * rng.uniform(lo_e, hi_e)
+                    duration = (approach + span + length + tail) / speed
+                    plans.append(
+                        RunPlan(
+                            file=f"run_{i:03d}.csv.gz",
+                            speed_mps=speed,
+                            speed_gps_mps=round(speed * (1 + err), 2),
+                            local=local,
+                            n_out=int(math.floor(duration * fs)) + 1,
+                            bridge_entry_time_s=approach / speed,
+                        )
+                    )
+                batches.append(
+                    BatchPlan(
+                        name=name,
+                        profile_id=f"profile-{p + 1}",
+                        profile_index=p,
+                        state_index=s,
+                        damage_percent=d,
+                        healthy=True if d == 0 else None,
+                        runs=tuple(plans),
+                        unit_id=f"unit-{b + 1}" if per_batch else "unit-1",
+                        actual=unit_globals(b + 1) if per_batch else actual_full,
+                    )
+                )
+                b += 1
+    return Plan(
+        cfg=cfg,
+        seed=seed,
+        model=model,
+        reference=reference,
+        actual=actual_full,
+        local_mean=local_mean,
+        x1_start=-approach,
+        dt_out=1.0 / fs,
+        substeps=sc["substeps"],
+        profiles=tuple(profiles),
+        structures=structures,
+        batches=tuple(batches),
+    )
+
+
+def _structure_params(cfg: dict) -> tuple[BridgeParams, TrackParams | None]:
+    """The bridge (deck, bearings, soil, the deck's track) and the track of a scenario."""
+    br, track_cfg = cfg["bridge"], cfg["track"]
+    soil_cfg, bearing_cfg = br["soil"], br["bearing"]
+    soil = None
+    if soil_cfg["length_m"] > 0 and track_cfg is not None:
+        soil = SoilParams(
+            soil_cfg["length_m"],
+            soil_cfg["k"],
+            soil_cfg["c"],
+            soil_cfg["mass"],
+            k_far=soil_cfg["k_far"],
+        )
+    bearing = None
+    if bearing_cfg["k"] is not None:
+        bearing = BearingParams(bearing_cfg["k"], bearing_cfg["c"])
+    track = deck_track = None
+    if track_cfg is not None:
+        params = {k: v for k, v in track_cfg.items() if k != "deck"}
+        track = TrackParams(**params)
+        if track_cfg["deck"]:
+            deck_track = TrackParams(**(params | track_cfg["deck"]))
+    bridge = BridgeParams(
+        float(br["span_m"]),
+        br["EI"],
+        br["mass_per_m"],
+        br["damping_ratio"],
+        br["element_m"],
+        soil,
+        bearing=bearing,
+        deck_track=deck_track,
+    )
+    return bridge, track
+
+
+def _draw_local(model: str, mean: dict, veh_cfg: dict, rng) -> dict:
+    m_key, i_key = LOCAL_KEYS[model]
+    m_mean, i_mean = mean[m_key], mean[i_key]
+    m = m_mean * max(0.3, 1 + veh_cfg["mass_sd"] * rng.standard_normal())
+    e_i = rng.standard_normal()
+    if veh_cfg["inertia_ratio"] is not None:
+        inertia = veh_cfg["inertia_ratio"] * m
+    else:
+        # Inertia follows the mass (a heavier load is spread along the body) with a
+        # scatter of its own.
+        inertia = i_mean * (m / m_mean) * max(0.3, 1 + veh_cfg["inertia_sd"] * e_i)
+    return {m_key: float(m), i_key: float(inertia)}
