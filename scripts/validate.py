@@ -157,6 +157,25 @@ def _globals_rows():
     return rows
 
 
+OFFBRIDGE_TEXT = """
+
+## What the axles' off-bridge difference adds (tried; not used)
+
+Off the bridge the two axles of a bogie pass the same rail, so what is left of their AP
+difference is the track's compliance c times their dynamic-load difference. That load
+is the primary suspension's force less the wheelset's inertia, m_w times its
+acceleration: two regressors, so in principle the difference fixes m_w (which nothing
+else shows), and c, being the track's, could carry the load level from a batch to its
+baseline. Measured on the samples (the batch's own fitted globals, every run's
+off-bridge rows, the table below): m_w does not come out (the four batches read nearly
+one value whatever their true m_w), and c of one track differs between two batches by
+far more than the couple of per cent of load level it would have to resolve (on the
+blind test, 14 batches of one track: 1.0-1.25e-8 m/N). So neither is used; the
+level stays with the priors, and the interval says so.
+
+"""
+
+
 def _sensitivity_rows(sens):
     """Per batch and property: the line's sensitivity, the posterior sd (%), their product."""
     rows = []
@@ -165,6 +184,37 @@ def _sensitivity_rows(sens):
             sd = v["sd_percent"][k]
             rows.append([label, k, g, v["sensitivity"]["area"][k], sd, abs(g) * sd])
     return rows
+
+
+def _offbridge_fit(path: Path) -> list:
+    """What the axles' off-bridge difference adds: ``r_A − r_B = c (q_f + m_w q_w)``.
+
+    ``q_f`` is the two wheels' primary-force difference and ``q_w`` minus their
+    acceleration difference (:func:`railopt.apparent_profile.dynamic_wheel_loads`, linear
+    in m_w): least squares for ``c`` and ``c m_w`` over the off-bridge rows of every run,
+    on the batch's own fitted globals. Returns the row of the page's table.
+    """
+    from dataclasses import replace
+
+    from railopt.assess import batch_properties
+    from railopt.influence.references import offbridge_differences, offbridge_references
+    from railopt.profiles import profile_batch
+
+    batch = read_batch(path)
+    truth = json.loads((path / "truth.json").read_text())
+    _, props, _, _ = batch_properties(batch, calibrate_globals=True)
+    L, g = batch.site.bridge_length_m, dict(props.global_)
+    y, q = {}, {}
+    for m_w in (g["m_w"], 0.0):
+        prof = profile_batch(batch, replace(props, global_={**g, "m_w": m_w}), "carriage")
+        y[m_w], q[m_w] = offbridge_differences(offbridge_references(prof, L), L)
+    A = np.c_[q[0.0], (q[g["m_w"]] - q[0.0]) / g["m_w"]]
+    (c, cm), *_ = np.linalg.lstsq(A, y[0.0], rcond=None)
+    res = y[0.0] - A @ [c, cm]
+    r2 = 1 - float(res @ res) / float(y[0.0] @ y[0.0])
+    m_w_true = truth["global_actual"]["m_w"]
+    return [f"{path.parent.name}/{path.name}", f"{m_w_true:.0f}", f"{g['m_w']:.0f}",
+            f"{cm / c:.0f}", f"{c:.3g}", r2]  # fmt: skip
 
 
 def page_fleet(out: Path) -> None:
@@ -205,6 +255,12 @@ def page_fleet(out: Path) -> None:
         "the batches' load levels.\n\n"
         + markdown_table(
             ["batch", "property", "∂ mid", "∂ area", "sd %", "|∂ mid| sd"], _sensitivity_rows(sens)
+        )  # fmt: skip
+        + OFFBRIDGE_TEXT
+        + markdown_table(
+            ["batch", "m_w true", "m_w prior", "m_w from the difference", "c (m/N)", "R²"],
+            [_offbridge_fit(DATA / s / b) for s in ("short-culvert", "sample-bridge")
+             for b in ("healthy", "later")],
         )  # fmt: skip
         + "\n"
     )
