@@ -302,6 +302,82 @@ def _check_time(path: Path, t: np.ndarray, fs: float) -> None:
         )
 
 
+def _read_vehicle(veh, meta_path: Path) -> VehicleSpec:
+    """``batch.json``'s ``vehicle`` object, validated."""
+    if not isinstance(veh, dict):
+        raise BatchError(meta_path, "vehicle must be an object")
+    model = veh.get("model")
+    if model not in MODELS:
+        raise BatchError(meta_path, f"vehicle.model must be one of {MODELS}, got {model!r}")
+    glob, local = veh.get("global"), veh.get("local_mean")
+    if not isinstance(glob, dict) or not isinstance(local, dict):
+        raise BatchError(meta_path, "vehicle.global and vehicle.local_mean must be objects")
+    for k in GLOBAL_KEYS[model]:
+        if k not in glob:
+            raise BatchError(meta_path, f"vehicle.global lacks {k!r}")
+    for k in LOCAL_KEYS[model]:
+        if k not in local:
+            raise BatchError(meta_path, f"vehicle.local_mean lacks {k!r}")
+    glob = {k: _positive_number(v, f"vehicle.global.{k}", meta_path) for k, v in glob.items()}
+    local = {k: _positive_number(v, f"vehicle.local_mean.{k}", meta_path) for k, v in local.items()}
+    return VehicleSpec(model, glob, local, _unit_id(veh.get("unit_id"), meta_path))
+
+
+def _read_site(site, meta_path: Path) -> Site:
+    """``batch.json``'s ``site`` object, validated."""
+    if not isinstance(site, dict) or "id" not in site or "bridge_length_m" not in site:
+        raise BatchError(meta_path, "site must be an object with id and bridge_length_m")
+    healthy = site.get("healthy")
+    if healthy not in (True, False, None):
+        raise BatchError(meta_path, f"site.healthy must be true, false or null, got {healthy!r}")
+    length = _positive_number(site["bridge_length_m"], "site.bridge_length_m", meta_path)
+    return Site(id=str(site["id"]), bridge_length_m=length, healthy=healthy)
+
+
+def _run_file_name(rm, where: str, seen: set, meta_path: Path) -> str:
+    """A run's ``file``: one name in the batch folder, listed once, .csv or .csv.gz."""
+    if not isinstance(rm, dict) or "file" not in rm:
+        raise BatchError(meta_path, f"{where} must be an object with a file")
+    fname = str(rm["file"])
+    if fname in seen:
+        raise BatchError(meta_path, f"{where}: file {fname} listed twice")
+    seen.add(fname)
+    if Path(fname).name != fname or fname in ("", ".", ".."):
+        raise BatchError(
+            meta_path, f"{where}: file {fname!r} must be a file name in the batch folder"
+        )
+    if not (fname.endswith(".csv") or fname.endswith(".csv.gz")):
+        raise BatchError(meta_path, f"{where}: file {fname} must end in .csv or .csv.gz")
+    return fname
+
+
+def _read_run(folder: Path, meta_path: Path, i: int, rm, seen: set, fs, columns, min_off_m):
+    """Run ``i`` of ``batch.json``'s ``runs``: its entry and its file, validated."""
+    where = f"runs[{i}]"
+    fname = _run_file_name(rm, where, seen, meta_path)
+    speed = _positive_number(rm.get("speed_gps_mps"), f"{where}.speed_gps_mps", meta_path)
+    t_e = rm.get("bridge_entry_time_s")
+    if isinstance(t_e, bool) or not isinstance(t_e, (int, float)) or not math.isfinite(t_e):
+        raise BatchError(meta_path, f"{where}.bridge_entry_time_s must be a finite number")
+    run_path = folder / fname
+    table = read_table(run_path, ("time_s",) + columns)
+    t = table.pop("time_s")
+    _check_time(run_path, t, fs)
+    _check_signals(run_path, table)
+    if not (0.0 < t_e < t[-1]):
+        raise BatchError(
+            run_path,
+            f"bridge_entry_time_s {t_e} s is outside the record (0 to {t[-1]:.4g} s)",
+        )
+    if speed * t_e < min_off_m:
+        raise BatchError(
+            run_path,
+            f"only {speed * t_e:.1f} m of off-bridge track at the GPS speed "
+            f"(at least {min_off_m:g} m needed)",
+        )
+    return Run(fname, speed, float(t_e), t, table)
+
+
 def read_batch(path, *, min_off_bridge_m: float = MIN_OFF_BRIDGE_M) -> Batch:
     """Read and validate a batch folder.
 
@@ -332,86 +408,23 @@ def read_batch(path, *, min_off_bridge_m: float = MIN_OFF_BRIDGE_M) -> Batch:
         if key not in meta:
             raise BatchError(meta_path, f"missing key {key!r}")
     fs = _positive_number(meta["sample_rate_hz"], "sample_rate_hz", meta_path)
-
-    veh = meta["vehicle"]
-    if not isinstance(veh, dict):
-        raise BatchError(meta_path, "vehicle must be an object")
-    model = veh.get("model")
-    if model not in MODELS:
-        raise BatchError(meta_path, f"vehicle.model must be one of {MODELS}, got {model!r}")
-    glob, local = veh.get("global"), veh.get("local_mean")
-    if not isinstance(glob, dict) or not isinstance(local, dict):
-        raise BatchError(meta_path, "vehicle.global and vehicle.local_mean must be objects")
-    for k in GLOBAL_KEYS[model]:
-        if k not in glob:
-            raise BatchError(meta_path, f"vehicle.global lacks {k!r}")
-    for k in LOCAL_KEYS[model]:
-        if k not in local:
-            raise BatchError(meta_path, f"vehicle.local_mean lacks {k!r}")
-    glob = {k: _positive_number(v, f"vehicle.global.{k}", meta_path) for k, v in glob.items()}
-    local = {k: _positive_number(v, f"vehicle.local_mean.{k}", meta_path) for k, v in local.items()}
-
-    site = meta["site"]
-    if not isinstance(site, dict) or "id" not in site or "bridge_length_m" not in site:
-        raise BatchError(meta_path, "site must be an object with id and bridge_length_m")
-    healthy = site.get("healthy")
-    if healthy not in (True, False, None):
-        raise BatchError(meta_path, f"site.healthy must be true, false or null, got {healthy!r}")
-    site_obj = Site(
-        id=str(site["id"]),
-        bridge_length_m=_positive_number(
-            site["bridge_length_m"], "site.bridge_length_m", meta_path
-        ),
-        healthy=healthy,
-    )
-
+    vehicle = _read_vehicle(meta["vehicle"], meta_path)
+    site = _read_site(meta["site"], meta_path)
     runs_meta = meta["runs"]
     if not isinstance(runs_meta, list) or not runs_meta:
         raise BatchError(meta_path, "runs must be a non-empty list")
-    columns = CARRIAGE_COLUMNS if model == CARRIAGE else HALFCAR_COLUMNS
-    runs = []
-    seen = set()
-    for i, rm in enumerate(runs_meta):
-        where = f"runs[{i}]"
-        if not isinstance(rm, dict) or "file" not in rm:
-            raise BatchError(meta_path, f"{where} must be an object with a file")
-        fname = str(rm["file"])
-        if fname in seen:
-            raise BatchError(meta_path, f"{where}: file {fname} listed twice")
-        seen.add(fname)
-        if Path(fname).name != fname or fname in ("", ".", ".."):
-            raise BatchError(
-                meta_path, f"{where}: file {fname!r} must be a file name in the batch folder"
-            )
-        if not (fname.endswith(".csv") or fname.endswith(".csv.gz")):
-            raise BatchError(meta_path, f"{where}: file {fname} must end in .csv or .csv.gz")
-        speed = _positive_number(rm.get("speed_gps_mps"), f"{where}.speed_gps_mps", meta_path)
-        t_e = rm.get("bridge_entry_time_s")
-        if isinstance(t_e, bool) or not isinstance(t_e, (int, float)) or not math.isfinite(t_e):
-            raise BatchError(meta_path, f"{where}.bridge_entry_time_s must be a finite number")
-        run_path = folder / fname
-        table = read_table(run_path, ("time_s",) + columns)
-        t = table.pop("time_s")
-        _check_time(run_path, t, fs)
-        _check_signals(run_path, table)
-        if not (0.0 < t_e < t[-1]):
-            raise BatchError(
-                run_path,
-                f"bridge_entry_time_s {t_e} s is outside the record (0 to {t[-1]:.4g} s)",
-            )
-        if speed * t_e < min_off_bridge_m:
-            raise BatchError(
-                run_path,
-                f"only {speed * t_e:.1f} m of off-bridge track at the GPS speed "
-                f"(at least {min_off_bridge_m:g} m needed)",
-            )
-        runs.append(Run(fname, speed, float(t_e), t, table))
+    columns = CARRIAGE_COLUMNS if vehicle.model == CARRIAGE else HALFCAR_COLUMNS
+    seen: set = set()
+    runs = tuple(
+        _read_run(folder, meta_path, i, rm, seen, fs, columns, min_off_bridge_m)
+        for i, rm in enumerate(runs_meta)
+    )
     return Batch(
         path=folder,
         sample_rate_hz=fs,
-        vehicle=VehicleSpec(model, glob, local, _unit_id(veh.get("unit_id"), meta_path)),
-        site=site_obj,
-        runs=tuple(runs),
+        vehicle=vehicle,
+        site=site,
+        runs=runs,
         meta=meta,
         period=_period(meta.get("period"), meta_path),
     )
