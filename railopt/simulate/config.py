@@ -189,7 +189,10 @@ def _merge_track(base: dict | None, track, path: Path) -> dict:
     return out
 
 
-def _validate(cfg: dict, path: Path) -> None:
+def _positive_checker(path: Path):
+    """``positive(where, value, allow_zero=False)``: an InputError naming ``path`` unless
+    ``value`` is a finite positive (or, allowed, zero) number."""
+
     def positive(where, value, allow_zero=False):
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         ok = ok and math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
@@ -197,7 +200,21 @@ def _validate(cfg: dict, path: Path) -> None:
             kind = "non-negative" if allow_zero else "positive"
             raise InputError(f"{path}: {where} must be a {kind} number, got {value!r}")
 
-    sc, site, br, veh = cfg["scenario"], cfg["site"], cfg["bridge"], cfg["vehicle"]
+    return positive
+
+
+def _validate(cfg: dict, path: Path) -> None:
+    """Raise InputError (naming ``path`` and the key) unless every value is usable."""
+    _validate_scenario(cfg["scenario"], cfg["site"], path)
+    _validate_bridge(cfg["bridge"], path)
+    _validate_track(cfg["track"], cfg["profile"], path)
+    _validate_vehicle(cfg["vehicle"], path)
+    _validate_gps_noise(cfg["gps"], cfg["noise"], path)
+
+
+def _validate_scenario(sc: dict, site: dict, path: Path) -> None:
+    """``[scenario]`` and ``[site]``."""
+    positive = _positive_checker(path)
     for key in ("runs", "substeps"):
         if not isinstance(sc[key], int) or sc[key] < 1:
             raise InputError(f"{path}: scenario.{key} must be a positive integer")
@@ -207,6 +224,11 @@ def _validate(cfg: dict, path: Path) -> None:
     for key in ("approach_m", "margin_m"):
         positive(f"site.{key}", site[key])
     positive("site.tail_m", site["tail_m"], allow_zero=True)
+
+
+def _validate_bridge(br: dict, path: Path) -> None:
+    """``[bridge]`` with its soil and bearings."""
+    positive = _positive_checker(path)
     for key in ("span_m", "EI", "mass_per_m", "element_m"):
         positive(f"bridge.{key}", br[key])
     for key in ("damping_ratio", "scatter_sd"):
@@ -232,8 +254,13 @@ def _validate(cfg: dict, path: Path) -> None:
     names = br["state_names"]
     if names is not None and (not isinstance(names, list) or len(names) != len(damage)):
         raise InputError(f"{path}: bridge.state_names must list one name per damage state")
-    if cfg["track"] is not None:
-        track = dict(cfg["track"])
+
+
+def _validate_track(track_cfg: dict | None, prof: dict, path: Path) -> None:
+    """``[track]`` (with ``[track.deck]``) and ``[profile]``."""
+    positive = _positive_checker(path)
+    if track_cfg is not None:
+        track = dict(track_cfg)
         for where, table in (("track.deck", track.pop("deck")), ("track", track)):
             for key, val in table.items():
                 if key == "elements_per_bay":
@@ -241,7 +268,6 @@ def _validate(cfg: dict, path: Path) -> None:
                         raise InputError(f"{path}: {where}.{key} must be a positive integer")
                 else:
                     positive(f"{where}.{key}", val, allow_zero=key.startswith("gp_"))
-    prof = cfg["profile"]
     if not isinstance(prof["count"], int) or prof["count"] < 1:
         raise InputError(f"{path}: profile.count must be a positive integer")
     if prof["spectrum"] not in SPECTRA:
@@ -251,6 +277,11 @@ def _validate(cfg: dict, path: Path) -> None:
     positive("profile.wavelength_max_m", prof["wavelength_max_m"])
     if prof["wavelength_min_m"] >= prof["wavelength_max_m"]:
         raise InputError(f"{path}: profile.wavelength_min_m must be below wavelength_max_m")
+
+
+def _validate_vehicle(veh: dict, path: Path) -> None:
+    """``[vehicle]``."""
+    positive = _positive_checker(path)
     sets = parameter_sets()
     if veh["parameters"] not in sets:
         raise InputError(
@@ -272,7 +303,11 @@ def _validate(cfg: dict, path: Path) -> None:
         raise InputError(f"{path}: vehicle.speed_range_mps must be [low, high]")
     for s in rng:
         positive("vehicle.speed_range_mps entries", s)
-    gps = cfg["gps"]
+
+
+def _validate_gps_noise(gps: dict, noise: dict, path: Path) -> None:
+    """``[gps]`` and ``[noise]``."""
+    positive = _positive_checker(path)
     positive("gps.sd", gps["sd"], allow_zero=True)
     positive("gps.large_probability", gps["large_probability"], allow_zero=True)
     if gps["large_probability"] > 1:
@@ -280,6 +315,6 @@ def _validate(cfg: dict, path: Path) -> None:
     lr = gps["large_range"]
     if not isinstance(lr, list) or len(lr) != 2 or not (0 <= lr[0] <= lr[1] < 1):
         raise InputError(f"{path}: gps.large_range must be [low, high] with 0 <= low <= high < 1")
-    positive("noise.relative_rms", cfg["noise"]["relative_rms"], allow_zero=True)
-    positive("noise.acc_bias_mps2", cfg["noise"]["acc_bias_mps2"], allow_zero=True)
-    positive("noise.rate_bias_radps", cfg["noise"]["rate_bias_radps"], allow_zero=True)
+    positive("noise.relative_rms", noise["relative_rms"], allow_zero=True)
+    positive("noise.acc_bias_mps2", noise["acc_bias_mps2"], allow_zero=True)
+    positive("noise.rate_bias_radps", noise["rate_bias_radps"], allow_zero=True)
