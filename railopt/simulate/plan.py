@@ -88,43 +88,26 @@ class Plan:
     batches: tuple[BatchPlan, ...]
 
 
-def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> Plan:
-    """Resolve a scenario file into a :class:`Plan` (all random draws made here)."""
-    cfg = load_scenario(problem)
-    sc, site, br, veh_cfg = cfg["scenario"], cfg["site"], cfg["bridge"], cfg["vehicle"]
-    seed = sc["seed"] if seed is None else int(seed)
-    n_runs = sc["runs"] if runs is None else int(runs)
-    if n_runs < 1:
-        raise InputError(f"--runs must be at least 1, got {n_runs}")
-    vehicle = parameter_sets()[veh_cfg["parameters"]]
+def _unit_globals(seed: int, unit: int, vehicle, sd: float) -> dict:
+    """The actual globals of unit ``unit`` of the class: each drawn within ``sd`` of the
+    reference (the geometry exact). Unit 0 is the stream of the one-unit scenarios."""
     model = vehicle.model
-    gkeys, lkeys = GLOBAL_KEYS[model], LOCAL_KEYS[model]
-    reference = {k: float(getattr(vehicle, k)) for k in gkeys}
-    if veh_cfg["units"] not in ("one", "per-batch"):
-        raise InputError(f"{problem}: vehicle.units must be 'one' or 'per-batch'")
+    gkeys = GLOBAL_KEYS[model]
+    g = _rng(seed, _GLOBAL) if unit == 0 else _rng(seed, _GLOBAL, unit)
+    eps = g.standard_normal(len(gkeys))
+    actual = {
+        k: float(getattr(vehicle, k))
+        if k in EXACT
+        else float(getattr(vehicle, k) * max(0.2, 1 + sd * e))
+        for k, e in zip(gkeys, eps, strict=True)
+    }
+    # The simulator's wheelsets are part of the global properties too.
+    return actual if model == CARRIAGE else actual | {"m_w": float(vehicle.m_w)}
 
-    def unit_globals(unit: int) -> dict:
-        # unit 0 is the stream of the one-unit scenarios (their tables unchanged)
-        g = _rng(seed, _GLOBAL) if unit == 0 else _rng(seed, _GLOBAL, unit)
-        eps = g.standard_normal(len(gkeys))
-        sd = veh_cfg["global_noise_sd"]
-        actual = {
-            k: reference[k] if k in EXACT else float(reference[k] * max(0.2, 1 + sd * e))
-            for k, e in zip(gkeys, eps, strict=True)
-        }
-        # The simulator's wheelsets are part of the global properties too.
-        return actual if model == CARRIAGE else actual | {"m_w": float(vehicle.m_w)}
 
-    actual_full = unit_globals(0)
-    local_mean = {k: float(getattr(vehicle, k)) for k in lkeys}
-    offsets = vehicle.system().axle_offsets_m
-    length = float(offsets[-1])
-    span = float(br["span_m"])
-    approach, tail, margin = site["approach_m"], site["tail_m"], site["margin_m"]
-    x_min = -approach - length - margin
-    x_max = span + tail + length + margin
-
-    bridge, track = _structure_params(cfg)
+def _track_realisations(cfg: dict, track, x_min: float, x_max: float, seed: int):
+    """Every profile realisation: the unloaded irregularity and the track's stiffness
+    field (None without a track), from their own streams."""
     prof_cfg = cfg["profile"]
     profiles, fields_ = [], []
     for p in range(prof_cfg["count"]):
@@ -142,86 +125,117 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
         fields_.append(
             track_fields(track, x_min, x_max, _rng(seed, _PROFILE, p, 1)) if track else None
         )
+    return profiles, fields_
+
+
+def _structures(n_profiles: int, bridge, deck_EI: list, track, fields_) -> dict:
+    """A structure per (profile, state), and each profile's healthy reference (for
+    d1_true / d2_true) under ``(p, "healthy")``."""
+    structures = {}
+    for p in range(n_profiles):
+        for s, ei in enumerate(deck_EI):
+            structures[(p, s)] = StructureSpec((p, s), bridge, ei, track, fields_[p])
+        structures[(p, "healthy")] = StructureSpec(
+            (p, "healthy"), bridge, np.full(bridge.n_elements, bridge.EI), track, fields_[p]
+        )
+    return structures
+
+
+def _run_plan(i: int, rng, cfg: dict, local_mean: dict, model: str, v_fixed, length: float):
+    """Run ``i`` of a batch: its body mass and inertia, speed, GPS speed and length."""
+    veh_cfg, gps, site = cfg["vehicle"], cfg["gps"], cfg["site"]
+    local = _draw_local(model, local_mean, veh_cfg, rng)
+    lo, hi = veh_cfg["speed_range_mps"]
+    u_speed = rng.uniform(lo, hi)
+    speed = v_fixed if v_fixed is not None else float(u_speed)
+    err = gps["sd"] * rng.standard_normal()
+    if rng.uniform() < gps["large_probability"]:
+        lo_e, hi_e = gps["large_range"]
+        err = rng.choice([-1.0, 1.0]) * rng.uniform(lo_e, hi_e)
+    approach = site["approach_m"]
+    duration = (approach + float(cfg["bridge"]["span_m"]) + length + site["tail_m"]) / speed
+    return RunPlan(
+        file=f"run_{i:03d}.csv.gz",
+        speed_mps=speed,
+        speed_gps_mps=round(speed * (1 + err), 2),
+        local=local,
+        n_out=int(math.floor(duration * float(cfg["scenario"]["sample_rate_hz"]))) + 1,
+        bridge_entry_time_s=approach / speed,
+    )
+
+
+def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> Plan:
+    """Resolve a scenario file into a :class:`Plan` (all random draws made here)."""
+    cfg = load_scenario(problem)
+    sc, site, br, veh_cfg = cfg["scenario"], cfg["site"], cfg["bridge"], cfg["vehicle"]
+    seed = sc["seed"] if seed is None else int(seed)
+    n_runs = sc["runs"] if runs is None else int(runs)
+    if n_runs < 1:
+        raise InputError(f"--runs must be at least 1, got {n_runs}")
+    vehicle = parameter_sets()[veh_cfg["parameters"]]
+    model = vehicle.model
+    if veh_cfg["units"] not in ("one", "per-batch"):
+        raise InputError(f"{problem}: vehicle.units must be 'one' or 'per-batch'")
+    sd, per_batch = veh_cfg["global_noise_sd"], veh_cfg["units"] == "per-batch"
+    actual_full = _unit_globals(seed, 0, vehicle, sd)
+    local_mean = {k: float(getattr(vehicle, k)) for k in LOCAL_KEYS[model]}
+    length = float(vehicle.system().axle_offsets_m[-1])
+    span = float(br["span_m"])
+    x_min = -site["approach_m"] - length - site["margin_m"]
+    x_max = span + site["tail_m"] + length + site["margin_m"]
+    bridge, track = _structure_params(cfg)
+    profiles, fields_ = _track_realisations(cfg, track, x_min, x_max, seed)
     damage = [float(d) for d in br["damage_percent"]]
     names = br["state_names"] or [f"state-{i + 1}" for i in range(len(damage))]
     deck_EI = [
         deck_rigidity(bridge, d, br["scatter_sd"], _rng(seed, _STATE, s))
         for s, d in enumerate(damage)
     ]
-    structures = {}
-    for p in range(len(profiles)):
-        for s in range(len(damage)):
-            key = (p, s)
-            structures[key] = StructureSpec(key, bridge, deck_EI[s], track, fields_[p])
-        # The healthy reference of this profile (for d1_true / d2_true).
-        structures[(p, "healthy")] = StructureSpec(
-            (p, "healthy"), bridge, np.full(bridge.n_elements, bridge.EI), track, fields_[p]
-        )
-
-    fs = float(sc["sample_rate_hz"])
     speeds = veh_cfg["speeds_mps"]
     speed_axis = [None] if speeds is None else [float(v) for v in speeds]
     with_profile = len(profiles) > 1 or speeds is None
-    gps = cfg["gps"]
-    per_batch = veh_cfg["units"] == "per-batch"
     batches = []
-    b = 0
     for p in range(len(profiles)):
         for v_fixed in speed_axis:
             for s, d in enumerate(damage):
+                b = len(batches)
                 parts = ([f"profile-{p + 1}"] if with_profile else []) + (
                     [f"speed-{v_fixed:g}"] if v_fixed is not None else []
                 )
-                name = "_".join(parts + [names[s]])
                 run_key = 0 if veh_cfg["same_fleet"] else b
-                plans = []
-                for i in range(n_runs):
-                    rng = _rng(seed, _RUN, run_key, i)
-                    local = _draw_local(model, local_mean, veh_cfg, rng)
-                    lo, hi = veh_cfg["speed_range_mps"]
-                    u_speed = rng.uniform(lo, hi)
-                    speed = v_fixed if v_fixed is not None else float(u_speed)
-                    err = gps["sd"] * rng.standard_normal()
-                    if rng.uniform() < gps["large_probability"]:
-                        lo_e, hi_e = gps["large_range"]
-                        err = rng.choice([-1.0, 1.0]) * rng.uniform(lo_e, hi_e)
-                    duration = (approach + span + length + tail) / speed
-                    plans.append(
-                        RunPlan(
-                            file=f"run_{i:03d}.csv.gz",
-                            speed_mps=speed,
-                            speed_gps_mps=round(speed * (1 + err), 2),
-                            local=local,
-                            n_out=int(math.floor(duration * fs)) + 1,
-                            bridge_entry_time_s=approach / speed,
-                        )
-                    )
+                plans = tuple(
+                    _run_plan(
+                        i, _rng(seed, _RUN, run_key, i), cfg, local_mean, model, v_fixed, length
+                    )  # fmt: skip
+                    for i in range(n_runs)
+                )
                 batches.append(
                     BatchPlan(
-                        name=name,
+                        name="_".join(parts + [names[s]]),
                         profile_id=f"profile-{p + 1}",
                         profile_index=p,
                         state_index=s,
                         damage_percent=d,
                         healthy=True if d == 0 else None,
-                        runs=tuple(plans),
+                        runs=plans,
                         unit_id=f"unit-{b + 1}" if per_batch else "unit-1",
-                        actual=unit_globals(b + 1) if per_batch else actual_full,
+                        actual=_unit_globals(seed, b + 1, vehicle, sd)
+                        if per_batch
+                        else actual_full,
                     )
                 )
-                b += 1
     return Plan(
         cfg=cfg,
         seed=seed,
         model=model,
-        reference=reference,
+        reference={k: float(getattr(vehicle, k)) for k in GLOBAL_KEYS[model]},
         actual=actual_full,
         local_mean=local_mean,
-        x1_start=-approach,
-        dt_out=1.0 / fs,
+        x1_start=-site["approach_m"],
+        dt_out=1.0 / float(sc["sample_rate_hz"]),
         substeps=sc["substeps"],
         profiles=tuple(profiles),
-        structures=structures,
+        structures=_structures(len(profiles), bridge, deck_EI, track, fields_),
         batches=tuple(batches),
     )
 
