@@ -246,53 +246,18 @@ def static_state(solver: StructureSolver, vehicle: LinearVehicle, x_axles, profi
     return q[:n], u, z, P
 
 
-def simulate_run(
-    solver: StructureSolver,
-    vehicle: LinearVehicle,
-    profile: Profile,
-    speed: float,
-    x1_start: float,
-    n_out: int,
-    substeps: int = 1,
-) -> RunRecord:
-    """One crossing at constant speed.
+def _contact_operator(solver: StructureSolver, vehicle: LinearVehicle, speed: float):
+    """The vehicle's side of one Newmark step as affine maps (the same for every step).
 
-    Parameters
-    ----------
-    solver : StructureSolver
-        Factorised structure; its time step is the integration step.
-    vehicle : LinearVehicle
-        The vehicle with its actual properties.
-    profile : Profile
-        Unloaded profile r(x), m, positive down.
-    speed : float
-        m/s.
-    x1_start : float
-        Position of axle 1 at t = 0, m.
-    n_out : int
-        Number of output samples; the output step is ``substeps × solver.dt``.
-    substeps : int
-        Integration steps per output sample.
-
-    Returns
-    -------
-    RunRecord
+    Returns ``T_sv, T_rr, T_nl, t_const`` (the contact equations' right-hand side and the
+    new sprung state's part without the new contact forces, affine in the sprung state,
+    the profile terms and the structure's response at the contacts), ``MGv`` (the
+    contact matrix and the sprung state's ΔP term before the structure's compliance)
+    and ``Mup`` (the Newmark update of the window state).
     """
-    st = solver.structure
-    n, ns, na = st.n, vehicle.M.shape[0], vehicle.n_axles
-    dt = solver.dt
-    a0, a1, a2, a3, a4, a5, a6, a7 = solver.a
-    n_steps = (n_out - 1) * substeps
-    t = dt * np.arange(n_steps + 1)
-    X = x1_start + speed * t[:, None] - vehicle.axle_offsets_m[None, :]
-    IDX, W, dW, d2W = st.contact.shape(X)
-    IDX = np.where(IDX == GROUND, n, IDX)
-    R = profile(X)
-
-    Rp = profile(X, 1)
-    Rpp = profile(X, 2)
-    NS = np.stack([W, dW, d2W], axis=1)  # (steps, 3, na, 4)
-    m_w, k_p, c_p, v = vehicle.m_w, vehicle.k_p, vehicle.c_p, float(speed)
+    m_w, k_p, c_p, v = vehicle.m_w, vehicle.k_p, vehicle.c_p, speed
+    ns, na = vehicle.M.shape[0], vehicle.n_axles
+    a0, a1, a2, a3, a4, a5, _, _ = solver.a
     S, Ms, Cs = vehicle.S, vehicle.M, vehicle.C
     kappa = k_p + a1 * c_p
     Ks_inv = np.linalg.inv(vehicle.K + a0 * Ms + a1 * Cs)
@@ -353,8 +318,6 @@ def simulate_run(
         .transpose(0, 3, 2, 1)
         .reshape(len(t_const), 12 * na)
     )
-    RR = np.concatenate([R, Rp, Rpp], axis=1)  # (steps, 3 na)
-    O_rr = RR @ T_rr.T + t_const  # (steps, n_o)
     # The (c, i) blocks of McH and CDH in (i, c) order, as the A of the loop below has them.
     perm = np.array([c * na + i for i in range(na) for c in range(3)])
     # Rows: the contact equations' matrix (eye + McH A) and sv' = sv_free + G_sv A ΔP.
@@ -362,20 +325,88 @@ def simulate_run(
     # Newmark update of (q, q̇, q̈) from the rows (q, q̇, q̈, qs, Δq) of the window state.
     Mup = np.array([[1.0, 0, 0, 0, 1.0], [0, -1.0, 0, 0, a1], [0, -a2, -1.0, 0, a0]])
 
-    # Initial state: static equilibrium, at speed.
-    q0, u0, z0, P0 = static_state(solver, vehicle, X[0], profile)
+    return T_sv, T_rr, T_nl, t_const, MGv, Mup
+
+
+def _initial_state(solver, vehicle, profile, v: float, x0, shapes, rp0, rpp0):
+    """Static equilibrium at speed: the structure's ``q`` (with the ground DOF), the
+    sprung state ``(u, u̇, ü)``, ``q̈``, the wheels' ``z``, ``ż`` and contact forces.
+
+    ``shapes``: the contact DOFs and shape functions ``(N, N', N'')`` at ``x0``.
+    """
+    idx0, w0, dw0, d2w0 = shapes
+    n, ns, na = solver.structure.n, vehicle.M.shape[0], vehicle.n_axles
+    m_w, c_p, S, Ms = vehicle.m_w, vehicle.c_p, vehicle.S, vehicle.M
+    q0, u0, z0, P0 = static_state(solver, vehicle, x0, profile)
     q = np.append(q0, 0.0)
-    zd0 = v * (_gather(q, IDX[0], dW[0]) + Rp[0])
+    zd0 = v * (_gather(q, idx0, dw0) + rp0)
     udd0 = np.linalg.solve(Ms, c_p * S @ zd0)
-    c = v**2 * (_gather(q, IDX[0], d2W[0]) + Rpp[0])
+    c = v**2 * (_gather(q, idx0, d2w0) + rpp0)
     F = np.zeros((n + 1, na))
-    np.add.at(F, (IDX[0], np.arange(na)[:, None]), W[0])
+    np.add.at(F, (idx0, np.arange(na)[:, None]), w0)
     Hm = np.vstack([solver.mass_lu.solve(F[:n]), np.zeros((1, na))])
-    H0 = np.einsum("jk,jki->ji", W[0], Hm[IDX[0]])
+    H0 = np.einsum("jk,jki->ji", w0, Hm[idx0])
     dP = np.linalg.solve(m_w * H0 + np.eye(na), -c_p * zd0 - m_w * c)
     qdd = Hm @ dP
     sv = np.concatenate([u0, np.zeros(ns), udd0])
 
+    return q, sv, qdd, z0, zd0, P0 + dP
+
+
+def simulate_run(
+    solver: StructureSolver,
+    vehicle: LinearVehicle,
+    profile: Profile,
+    speed: float,
+    x1_start: float,
+    n_out: int,
+    substeps: int = 1,
+) -> RunRecord:
+    """One crossing at constant speed.
+
+    Parameters
+    ----------
+    solver : StructureSolver
+        Factorised structure; its time step is the integration step.
+    vehicle : LinearVehicle
+        The vehicle with its actual properties.
+    profile : Profile
+        Unloaded profile r(x), m, positive down.
+    speed : float
+        m/s.
+    x1_start : float
+        Position of axle 1 at t = 0, m.
+    n_out : int
+        Number of output samples; the output step is ``substeps × solver.dt``.
+    substeps : int
+        Integration steps per output sample.
+
+    Returns
+    -------
+    RunRecord
+    """
+    st = solver.structure
+    n, ns, na = st.n, vehicle.M.shape[0], vehicle.n_axles
+    dt = solver.dt
+    n_steps = (n_out - 1) * substeps
+    t = dt * np.arange(n_steps + 1)
+    X = x1_start + speed * t[:, None] - vehicle.axle_offsets_m[None, :]
+    IDX, W, dW, d2W = st.contact.shape(X)
+    IDX = np.where(IDX == GROUND, n, IDX)
+    R = profile(X)
+
+    Rp = profile(X, 1)
+    Rpp = profile(X, 2)
+    NS = np.stack([W, dW, d2W], axis=1)  # (steps, 3, na, 4)
+    T_sv, T_rr, T_nl, t_const, MGv, Mup = _contact_operator(solver, vehicle, float(speed))
+    v = float(speed)
+    RR = np.concatenate([R, Rp, Rpp], axis=1)  # (steps, 3 na)
+    O_rr = RR @ T_rr.T + t_const  # (steps, n_o)
+    eye = np.eye(na)
+    # Initial state: static equilibrium, at speed.
+    q, sv, qdd, z0, zd0, P0 = _initial_state(
+        solver, vehicle, profile, v, X[0], (IDX[0], W[0], dW[0], d2W[0]), Rp[0], Rpp[0]
+    )
     acc = np.array(vehicle.acc_dofs)
     rate = ns + np.array(vehicle.rate_dofs)
     accs = 2 * ns + acc
@@ -389,7 +420,7 @@ def simulate_run(
         sv[rate],
         z0,
         zd0,
-        P0 + dP,
+        P0,
     )
 
     # The structure's history in trapezoidal form (equivalent to average-acceleration
@@ -402,7 +433,7 @@ def simulate_run(
     lo_k, hi_k = solver.windows_for(X[:, -1], X[:, 0])
     cuts = np.flatnonzero((np.diff(lo_k[1:]) != 0) | (np.diff(hi_k[1:]) != 0)) + 2
     bounds = [1, *cuts.tolist(), n_steps + 1]
-    f_prev = (W[0] * (P0 + dP)[:, None]).ravel()
+    f_prev = (W[0] * P0[:, None]).ravel()
     # Per output sample: the sprung state, the contact forces and (q, q̇) at the contact
     # DOFs (the wheel kinematics are formed after the loop).
     out_sv = np.empty((n_out, 3 * ns))
