@@ -28,6 +28,8 @@ offset is unknown) and carries the drift of double integration; see :func:`detre
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -62,8 +64,32 @@ def first_order_filter(k, c, dt):
     return np.array([g, g]), np.array([1.0, -(1 - alpha) / (1 + alpha)])
 
 
+#: Measured states of recent records, keyed by the content of their signals (the
+#: refinement and the globals' fit rebuild the inverse of one record for tens of trial
+#: properties; the states depend on the signals alone). Records, not runs: 64 cover the
+#: 4 batches of a unit's joint fit.
+STATES_CACHE_SIZE = 64
+_STATES: OrderedDict = OrderedDict()
+
+
+def _states_key(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt) -> tuple:
+    """The content of what :func:`measured_states` reads: the measured channels' bytes
+    (hashed), their shapes, the measured DOFs and ``dt``."""
+    h = hashlib.blake2b(digest_size=16)
+    shapes = []
+    for b in range(len(vehicle.acc_dofs)):
+        for c in (f"bogie{b + 1}_acc", f"bogie{b + 1}_pitch_rate"):
+            a = np.ascontiguousarray(signals[c], dtype=float)
+            h.update(a.data)
+            shapes.append(a.shape)
+    return (h.digest(), tuple(shapes), tuple(vehicle.acc_dofs), tuple(vehicle.rate_dofs), dt)
+
+
 def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt):
     """Displacement, velocity and acceleration of the measured DOFs (A1-A8).
+
+    Remembered for the last :data:`STATES_CACHE_SIZE` records (keyed by the signals'
+    content, so a changed signal is computed afresh); the arrays returned are read-only.
 
     Returns
     -------
@@ -71,6 +97,11 @@ def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], d
         The measured DOFs, in the order of the rows below.
     u, v, a : ndarray (n_measured, N)
     """
+    key = _states_key(vehicle, signals, dt)
+    hit = _STATES.get(key)
+    if hit is not None:
+        _STATES.move_to_end(key)
+        return list(hit[0]), *hit[1:]
     idx, us, vs, as_ = [], [], [], []
     for b, (ia, ir) in enumerate(zip(vehicle.acc_dofs, vehicle.rate_dofs, strict=True)):
         acc = np.asarray(signals[f"bogie{b + 1}_acc"], dtype=float)
@@ -80,7 +111,13 @@ def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], d
         us += [trapezoid_cumulative(vel, dt), trapezoid_cumulative(rate, dt)]
         vs += [vel, rate]
         as_ += [acc, trapezoid_derivative(rate, dt)]
-    return idx, np.array(us), np.array(vs), np.array(as_)
+    out = (tuple(idx), np.array(us), np.array(vs), np.array(as_))
+    for a in out[1:]:
+        a.flags.writeable = False
+    _STATES[key] = out
+    while len(_STATES) > STATES_CACHE_SIZE:
+        _STATES.popitem(last=False)
+    return list(idx), *out[1:]
 
 
 def body_forcing(vehicle: LinearVehicle, m_idx, um, vm):

@@ -109,6 +109,7 @@ def moving_reference(
     margin_m: float | None = None,
     dx: float | None = None,
     spacing_m: float | None = None,
+    lead_trail: bool = True,
 ) -> tuple[MovingReference, ...]:
     """Moving-reference APs of the axles of a bogie across the bridge, per run.
 
@@ -129,6 +130,10 @@ def moving_reference(
     spacing_m : float, optional
         Axle spacing that sets the scan grid (another bogie's, so that both share one
         grid); the runs' own spacing must agree with it to 1e-6.
+    lead_trail : bool
+        Compute the low-passed loads ``dq_a_lead``, ``dq_b_trail`` (the cross routes'
+        weights); False leaves them None for the fits that read only ``dq_a``, ``dq_b``
+        (:func:`offbridge_references`), which saves most of the time of this function.
     """
     L = float(bridge_length_m)
     if not np.isfinite(L) or L <= 0:
@@ -147,7 +152,7 @@ def moving_reference(
         ra = np.interp(xs, run.x[a], run.ap_time[a], left=np.nan, right=np.nan)
         rb = np.interp(xs, run.x[b], run.ap_time[b], left=np.nan, right=np.nan)
         w = np.asarray(run.axle_loads_N, dtype=float)
-        dq = _dynamic_loads(run, a, b, xs, h, d)
+        dq = _dynamic_loads(run, a, b, xs, h, d, lead_trail)
         out.append(
             MovingReference(
                 run.file, k, h, c, ra, rb, float(w[a]), float(w[b]), d, run.speed_mps, **dq
@@ -175,10 +180,13 @@ def _check_run(run: RunProfile, bogie: int, d: float, L: float) -> None:
             )
 
 
-def _dynamic_loads(run: RunProfile, a: int, b: int, xs: np.ndarray, h: float, d: float) -> dict:
+def _dynamic_loads(
+    run: RunProfile, a: int, b: int, xs: np.ndarray, h: float, d: float, lead_trail: bool = True
+) -> dict:
     """The dynamic-load fields of :class:`MovingReference` for axles ``a`` (A) and ``b``
     (B) at the scan positions ``xs`` (m, spacing ``h``, axle spacing ``d``), N; empty when
-    the run carries no dynamic loads."""
+    the run carries no dynamic loads; without ``dq_a_lead``, ``dq_b_trail`` unless
+    ``lead_trail``."""
     if run.dyn_load_N is None:
         return {}
 
@@ -186,7 +194,10 @@ def _dynamic_loads(run: RunProfile, a: int, b: int, xs: np.ndarray, h: float, d:
         x, q = run.x[axle], run.dyn_load_N[axle]
         return np.interp(pos, x, q, left=np.nan, right=np.nan)
 
-    dq = dict(dq_a=at(a, xs), dq_b=at(b, xs), dq_a_lead=at(a, xs + d), dq_b_trail=at(b, xs - d))
+    dq = dict(dq_a=at(a, xs), dq_b=at(b, xs))
+    if not lead_trail:
+        return dq
+    dq.update(dq_a_lead=at(a, xs + d), dq_b_trail=at(b, xs - d))
     # The loads that weight g: what varies within one axle spacing averages out
     # against the smooth line, and there the AP's sensor noise, made a second
     # derivative by the wheelset's inertia, is all there is (on the noisy blind
@@ -202,14 +213,15 @@ def offbridge_references(
 ) -> tuple[MovingReference, ...]:
     """Moving references of every bogie of the analysis model over the whole record (all
     its off-bridge track, not only a span's length beside the bridge), for the fits that
-    use the off-bridge rows (:func:`track_compliance`, :mod:`railopt.refine`)."""
+    use the off-bridge rows (:func:`track_compliance`, :mod:`railopt.refine`): these read
+    only ``dq_a``, ``dq_b``, so the low-passed ``dq_a_lead``, ``dq_b_trail`` are left None."""
     L = float(bridge_length_m)
     margin = max(float(-profiles.grid[0]), float(profiles.grid[-1] - L), L)
     n_bogies = profiles.runs[0].x.shape[0] // 2
     return tuple(
         r
         for bogie in range(1, n_bogies + 1)
-        for r in moving_reference(profiles, L, bogie, margin_m=margin)
+        for r in moving_reference(profiles, L, bogie, margin_m=margin, lead_trail=False)
     )
 
 
