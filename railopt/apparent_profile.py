@@ -28,14 +28,13 @@ offset is unknown) and carries the drift of double integration; see :func:`detre
 
 from __future__ import annotations
 
-import hashlib
-from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.signal import lfilter
 
+from .memo import Memo, content_key, read_only
 from .newmark import sdof_filters
 from .vehicles import LinearVehicle
 
@@ -64,32 +63,17 @@ def first_order_filter(k, c, dt):
     return np.array([g, g]), np.array([1.0, -(1 - alpha) / (1 + alpha)])
 
 
-#: Measured states of recent records, keyed by the content of their signals (the
-#: refinement and the globals' fit rebuild the inverse of one record for tens of trial
-#: properties; the states depend on the signals alone). Records, not runs: 64 cover the
-#: 4 batches of a unit's joint fit.
-STATES_CACHE_SIZE = 64
-_STATES: OrderedDict = OrderedDict()
-
-
-def _states_key(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt) -> tuple:
-    """The content of what :func:`measured_states` reads: the measured channels' bytes
-    (hashed), their shapes, the measured DOFs and ``dt``."""
-    h = hashlib.blake2b(digest_size=16)
-    shapes = []
-    for b in range(len(vehicle.acc_dofs)):
-        for c in (f"bogie{b + 1}_acc", f"bogie{b + 1}_pitch_rate"):
-            a = np.ascontiguousarray(signals[c], dtype=float)
-            h.update(a.data)
-            shapes.append(a.shape)
-    return (h.digest(), tuple(shapes), tuple(vehicle.acc_dofs), tuple(vehicle.rate_dofs), dt)
+#: Measured states of recent records, by the content of their signals (the refinement and
+#: the globals' fit rebuild the inverse of one record for tens of trial properties; the
+#: states depend on the signals alone). 64 records cover the 4 batches of a unit's fit.
+_STATES = Memo(64)
 
 
 def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt):
     """Displacement, velocity and acceleration of the measured DOFs (A1-A8).
 
-    Remembered for the last :data:`STATES_CACHE_SIZE` records (keyed by the signals'
-    content, so a changed signal is computed afresh); the arrays returned are read-only.
+    Remembered for the last 64 records by the content of their signals
+    (:mod:`railopt.memo`: a changed signal is computed afresh); the arrays are read-only.
 
     Returns
     -------
@@ -97,27 +81,27 @@ def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], d
         The measured DOFs, in the order of the rows below.
     u, v, a : ndarray (n_measured, N)
     """
-    key = _states_key(vehicle, signals, dt)
-    hit = _STATES.get(key)
-    if hit is not None:
-        _STATES.move_to_end(key)
-        return list(hit[0]), *hit[1:]
+    channels = [
+        np.asarray(signals[f"bogie{b + 1}_{c}"], dtype=float)
+        for b in range(len(vehicle.acc_dofs))
+        for c in ("acc", "pitch_rate")
+    ]
+    key = content_key(channels, tuple(vehicle.acc_dofs), tuple(vehicle.rate_dofs), float(dt))
+    idx, u, v, a = _STATES.get(key, lambda: _measured_states(vehicle, channels, dt))
+    return list(idx), u, v, a
+
+
+def _measured_states(vehicle: LinearVehicle, channels, dt) -> tuple:
+    """:func:`measured_states` computed (``channels``: acc and pitch rate per bogie)."""
     idx, us, vs, as_ = [], [], [], []
     for b, (ia, ir) in enumerate(zip(vehicle.acc_dofs, vehicle.rate_dofs, strict=True)):
-        acc = np.asarray(signals[f"bogie{b + 1}_acc"], dtype=float)
-        rate = np.asarray(signals[f"bogie{b + 1}_pitch_rate"], dtype=float)
+        acc, rate = channels[2 * b], channels[2 * b + 1]
         vel = trapezoid_cumulative(acc, dt)
         idx += [ia, ir]
         us += [trapezoid_cumulative(vel, dt), trapezoid_cumulative(rate, dt)]
         vs += [vel, rate]
         as_ += [acc, trapezoid_derivative(rate, dt)]
-    out = (tuple(idx), np.array(us), np.array(vs), np.array(as_))
-    for a in out[1:]:
-        a.flags.writeable = False
-    _STATES[key] = out
-    while len(_STATES) > STATES_CACHE_SIZE:
-        _STATES.popitem(last=False)
-    return list(idx), *out[1:]
+    return (tuple(idx), *read_only(np.array(us), np.array(vs), np.array(as_)))
 
 
 def body_forcing(vehicle: LinearVehicle, m_idx, um, vm):
@@ -382,7 +366,9 @@ def bandpass(y, dx: float, lam_min: float = 1.0, lam_max: float = 25.0, order: i
     lam_min, lam_max : float
         Shortest and longest wavelength kept, m (EN 13848 D1 band: 3-25 m).
     """
-    from scipy.signal import butter, sosfiltfilt
+    from scipy.signal import butter
+
+    from .zerophase import sosfiltfilt
 
     nyq = 0.5 / dx
     lo, hi = 1.0 / lam_max, min(1.0 / lam_min, 0.99 * nyq)

@@ -21,7 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import make_interp_spline
 from scipy.optimize import minimize_scalar
-from scipy.signal import butter, sosfiltfilt
+from scipy.signal import butter
+
+from ..memo import Memo, content_key
+from ..zerophase import sosfiltfilt
 
 #: Wavelength band used for aligning two axles, m. Short wavelengths are the track's own
 #: features; longer ones carry the body's bounce and pitch (≈ 1-1.5 Hz), which the two
@@ -220,7 +223,29 @@ def run_speeds(batch, props, i: int, analysis: str = "carriage") -> dict[str, De
     i : int
         Run index.
     analysis : {"carriage", "halfcar"}
+
+    Remembered by the content of the run's signals, the vehicle's matrices, the entry
+    time and the GPS speed (:mod:`railopt.memo`).
     """
+    run = batch.runs[i]
+    sysm = props.vehicle(i, analysis).system()
+    signals = [np.asarray(run.signals[c], dtype=float) for c in sysm.channels]
+    key = content_key(
+        signals,
+        [sysm.M, sysm.C, sysm.K, sysm.S, sysm.axle_offsets_m, sysm.k_p, sysm.c_p],
+        [sysm.acc_dofs, sysm.rate_dofs, float(batch.dt)],
+        [float(run.bridge_entry_time_s), float(run.speed_gps_mps)],
+    )
+    return dict(_SPEEDS.get(key, lambda: _run_speeds(batch, props, i, analysis)))
+
+
+#: Delay-based speeds of recent records, by the content of what they are computed from
+#: (a batch's calibration and its globals' fit check the same records' speeds).
+_SPEEDS = Memo(256)
+
+
+def _run_speeds(batch, props, i: int, analysis: str) -> dict[str, DelaySpeed]:
+    """:func:`run_speeds` computed."""
     run = batch.runs[i]
     ap, offs = _run_ap(batch, props, i, analysis)
     out = {}

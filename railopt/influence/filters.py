@@ -27,7 +27,7 @@ def lowpass(values, dx, cutoff_wavelength_m, order=4):
     cutoff_wavelength_m : float
         Wavelengths shorter than this are removed, m.
     """
-    from scipy.signal import sosfiltfilt
+    from ..zerophase import sosfiltfilt
 
     nyq_wavelength = 2 * dx
     if cutoff_wavelength_m <= nyq_wavelength:
