@@ -63,13 +63,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.ndimage import spline_filter1d
-from scipy.signal import butter, sosfiltfilt
+from scipy.signal import butter
 
 from ..apparent_profile import first_order_filter, measured_states
 from ..batch import CARRIAGE, LOCAL_KEYS, Batch
 from ..errors import InputError
 from ..newmark import sdof_filters
 from ..properties import default_properties
+from ..zerophase import sosfiltfilt  # scipy's, its initial conditions designed once
 from .speed import (
     AGREEMENT,
     MIN_AXLE_CORRELATION,
