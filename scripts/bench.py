@@ -1,7 +1,10 @@
 """`make bench`: speed figures of every stage, written to bench/results.json.
 
 Each stage's benchmark lives in scripts/bench_<stage>.py and exposes ``run() -> dict``.
-The inverse Newmark benchmark is here. All figures are measured on one core.
+The inverse Newmark benchmark is here. All figures are measured on one core. The figure of
+issue 19, ``assess.assess_seconds_per_batch_10_runs``, is the CPU time of assessing one
+10-run batch against its baseline as ``railopt ingest`` does (``scripts/bench_assess.py``
+says what it counts).
 """
 
 from __future__ import annotations
@@ -145,7 +148,7 @@ def _stage(name: str) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="bench/results.json")
-    p.add_argument("--stages", default="inverse,simulate,calibration,influence,refine")
+    p.add_argument("--stages", default="inverse,simulate,calibration,influence,refine,assess")
     args = p.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
