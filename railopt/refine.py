@@ -158,9 +158,18 @@ def refine_bogie(
             f"{metres:.0f} m of off-bridge track per bogie (at least {MIN_OFFBRIDGE_M:.0f})",
         )
     r2_0 = compliance_fit(y, q)[1]
+    # The differences at each trial z, kept: the solver starts where y, q were taken and
+    # the refined properties are one of its trials (each costs the inverse of every run).
+    seen = {np.zeros(nz).tobytes(): (y, q)}
+
+    def differences_at(z):
+        key = np.asarray(z, dtype=float).tobytes()
+        if key not in seen:
+            seen[key] = _differences(batch, _scaled(props, z, keys, local_keys), analysis)[:2]
+        return seen[key]
 
     def residual(z):
-        yz, qz, _ = _differences(batch, _scaled(props, z, keys, local_keys), analysis)
+        yz, qz = differences_at(z)
         if len(yz) != len(y):  # the rows must not change with the properties
             return np.full(len(y), 1e3)
         return compliance_fit(yz, qz)[2] * 1e6  # µm
@@ -177,7 +186,7 @@ def refine_bogie(
     except (ValueError, np.linalg.LinAlgError) as exc:  # a trial the data cannot take
         return RefineResult(props, False, r2_0, r2_0, ones, 0, f"solver stopped: {exc}: kept")
     refined = _scaled(props, sol.x, keys, local_keys)
-    r2_1 = compliance_fit(*_differences(batch, refined, analysis)[:2])[1]
+    r2_1 = compliance_fit(*differences_at(sol.x))[1]
     scales = dict(zip((*keys, *local_keys), map(float, np.exp(sol.x)), strict=True))
     if not r2_1 > r2_0:
         return RefineResult(props, False, r2_0, r2_0, ones, sol.nfev, "no improvement: kept")
