@@ -97,14 +97,18 @@ def compare(analysis, baselines: Sequence):
     return damage(analysis.influence, [b.influence for b in baselines])
 
 
-def write_artefacts(folder: Path, model: str, method: str, analysis, damage) -> None:
-    """The batch's ``assessment.json``, ``report.md`` and figures, as ``assess`` writes them."""
+def write_artefacts(
+    folder: Path, model: str, method: str, analysis, damage, figures: dict | None = None
+) -> None:
+    """The batch's ``assessment.json``, ``report.md`` and figures, as ``assess`` writes them
+    (``figures``: those drawn already by the worker, :func:`_task`)."""
     from .report import write_assessment
 
-    write_assessment(
-        folder,
-        Assessment(model, method, (BatchAssessment(analysis, analysis.path, damage=damage),)),
-    )
+    write_assessment(folder, _one(model, method, analysis, damage), rendered=figures)
+
+
+def _one(model: str, method: str, analysis, damage=None) -> Assessment:
+    return Assessment(model, method, (BatchAssessment(analysis, analysis.path, damage=damage),))
 
 
 def keep(analysis):
@@ -125,7 +129,13 @@ def row_of(model: str, method: str, analysis, damage=None, error=None) -> dict:
 
 
 def _task(path, batch, model, method):
-    return analyse(path, batch, model, method)
+    """A worker's part of a batch: its analysis (or error) and the figures that D does not
+    enter, drawn here (:func:`railopt.report.analysis_figures`): they are most of the
+    artefacts' time, which the command would otherwise spend alone, batch after batch."""
+    from .report import analysis_figures
+
+    a = analyse(path, batch, model, method)
+    return a, (analysis_figures(_one(model, method, a)) if isinstance(a, BatchAnalysis) else {})
 
 
 # --- inputs -------------------------------------------------------------------------------
@@ -203,10 +213,12 @@ def _pool(n_tasks: int, dask: str | None, workers):
 
 
 def _results(items: Sequence[Planned], pool, model, method) -> Iterator:
-    """Analyses of ``items`` in their order, all submitted at once to ``pool``."""
+    """``(analysis, figures)`` of ``items`` in their order, all submitted at once to
+    ``pool`` (:func:`_task`); in this process (no pool) the figures are left to the
+    artefacts (None)."""
     if pool is None:
         for p in items:
-            yield analyse(p.key, p.batch, model, method)
+            yield analyse(p.key, p.batch, model, method), None
         return
     futures = [pool.submit(_task, p.key, p.batch, model, method) for p in items]
     try:
@@ -302,8 +314,11 @@ def _check_baselines(store, new: list[tuple[Planned, object]], keys, model, meth
             raise InputError(f"{lines[0]}{more}; nothing ingested")
 
 
-def _commit(store: Store, p: Planned, analysis, model: str, method: str) -> tuple[int, str | None]:
-    """Write one batch in one transaction; (batches re-assessed, a note or None)."""
+def _commit(
+    store: Store, p: Planned, analysis, model: str, method: str, figures: dict | None = None
+) -> tuple[int, str | None]:
+    """Write one batch in one transaction; (batches re-assessed, a note or None).
+    ``figures``: drawn by the worker (:func:`_task`)."""
     site = p.batch.site.id
     baseline_change = p.batch.site.healthy is True or (p.old is not None and p.old.healthy)
     base = _baselines(store, site)
@@ -312,7 +327,7 @@ def _commit(store: Store, p: Planned, analysis, model: str, method: str) -> tupl
     if p.batch.site.healthy is True:
         base = base + [analysis]
     damage = compare(analysis, base) if base else None
-    write_artefacts(store.folder / _artefact_dir(p), model, method, analysis, damage)
+    write_artefacts(store.folder / _artefact_dir(p), model, method, analysis, damage, figures)
     note = None if base else f"{p.given}: {_no_baseline(site)}"
     reassessed = 0
     with store.transaction():
@@ -396,9 +411,9 @@ def ingest(
         results = _results(healthy + others, pool, model, method)
         stack.callback(results.close)
         it = iter(progress(results, len(todo)) if progress else results)
-        new_base = []
+        new_base, figures = [], {}
         for p in healthy:
-            a = next(it)
+            a, figures[p.key] = next(it)
             (errors.append(a) if isinstance(a, str) else new_base.append((p, a)))
         if new_base:
             _check_baselines(store, new_base, {p.key for p in todo}, model, method)
@@ -406,7 +421,8 @@ def ingest(
         def arrivals():
             yield from new_base
             for p in others:  # committed one by one as they arrive
-                yield p, next(it)
+                a, figures[p.key] = next(it)
+                yield p, a
 
         for p, a in arrivals():
             if isinstance(a, str):
@@ -416,7 +432,7 @@ def ingest(
                 store = Store.create(store_dir)
                 stack.callback(store.close)
             try:
-                n, note = _commit(store, p, a, model, method)
+                n, note = _commit(store, p, a, model, method, figures.pop(p.key))
             except RailoptError as exc:
                 errors.append(f"{p.given}: {exc}")
                 continue

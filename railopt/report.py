@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -211,11 +212,43 @@ def fig_track(entries: Sequence[tuple], path: Path) -> Path:
     return _save(fig, path)
 
 
-def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
+def _drawer(fig_dir: Path, rendered: dict):
+    """``draw(name, fn)``: ``fig_dir / name`` from ``rendered`` bytes where it has them,
+    else drawn by ``fn(path)``; the path."""
+
+    def draw(name: str, fn) -> Path:
+        path = fig_dir / name
+        if name in rendered:
+            path.write_bytes(rendered[name])
+            return path
+        return fn(path)
+
+    return draw
+
+
+def analysis_figures(result) -> dict:
+    """The figures of :func:`write_assessment` that D does not enter (all but the
+    best-estimate route's two), drawn from ``result``'s analyses alone: file name → PNG
+    bytes. A worker that analysed a batch draws them there; the command that compares
+    it with its baselines writes them (``write_assessment(..., rendered=...)``)."""
+    import tempfile
+    from dataclasses import replace
+
+    bare = replace(result, batches=tuple(replace(b, damage=None) for b in result.batches))
+    with tempfile.TemporaryDirectory() as tmp:
+        write_assessment(Path(tmp), bare)
+        return {p.name: p.read_bytes() for p in sorted((Path(tmp) / "figures").glob("*.png"))}
+
+
+def write_assessment(
+    out: Path, result, truths: dict | None = None, rendered: dict | None = None
+) -> Path:
     """``out/assessment.json``, the figures and ``out/report.md`` of an assessment.
 
     ``truths`` optionally maps a batch path to its ``truth.json`` (synthetic batches), to
     draw the true properties beside the calibrated ones; the analysis never reads it.
+    ``rendered`` maps figure file names to PNG bytes drawn already (elsewhere, from the
+    same data: :func:`analysis_figures`), which are written instead of drawn again.
     """
     from .assess import assessment_json
     from .batch import write_json
@@ -223,6 +256,7 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
     out = Path(out)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
+    draw = _drawer(fig_dir, rendered or {})
     data = assessment_json(result)
     write_json(out / "assessment.json", data)
     done = [b for b in result.batches if b.analysis is not None]
@@ -234,7 +268,7 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
         figs.append(
             (
                 "Mean fundamental MR-IL per batch (paper's J⁰, Figure 8)",
-                fig_mean_il(il_entries, fig_dir / "mean_mr_il.png"),
+                draw("mean_mr_il.png", lambda p: fig_mean_il(il_entries, p)),
             )
         )
         bridge = [
@@ -246,8 +280,9 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
             figs.append(
                 (
                     "Bridge part of J⁰ per batch (track compliance removed)",
-                    fig_mean_il(
-                        bridge, fig_dir / "bridge_mr_il.png", title="Bridge part of the MR-IL"
+                    draw(
+                        "bridge_mr_il.png",
+                        lambda p: fig_mean_il(bridge, p, title="Bridge part of the MR-IL"),
                     ),
                 )
             )
@@ -262,10 +297,13 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
                 (
                     f"Best-estimate MR-IL per batch (route {', '.join(routes)}: profile and "
                     "track compliance removed; what D1 and D2 are read on)",
-                    fig_mean_il(
-                        [(n, ln.x, ln.value) for n, _, ln in best],
-                        fig_dir / "best_mr_il.png",
-                        title=f"Best-estimate MR-IL ({', '.join(routes)})",
+                    draw(
+                        "best_mr_il.png",
+                        lambda p: fig_mean_il(
+                            [(n, ln.x, ln.value) for n, _, ln in best],
+                            p,
+                            title=f"Best-estimate MR-IL ({', '.join(routes)})",
+                        ),
                     ),
                 )
             )
@@ -274,19 +312,22 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
                 figs.append(
                     (
                         "Mid-span value of every run's own best-estimate line per batch",
-                        fig_box_mid_span(
-                            runs_mid,
-                            fig_dir / "box_best_mid_span.png",
-                            title="Mid-span best-estimate MR-IL per run",
+                        draw(
+                            "box_best_mid_span.png",
+                            lambda p: fig_box_mid_span(
+                                runs_mid, p, title="Mid-span best-estimate MR-IL per run"
+                            ),
                         ),
                     )
                 )
         figs.append(
             (
                 "Mid-span MR-IL of every run per batch (Figures 12-13)",
-                fig_box_mid_span(
-                    [(_slug(b.path), b.analysis.influence.mid_span_runs) for b in done],
-                    fig_dir / "box_mid_span.png",
+                draw(
+                    "box_mid_span.png",
+                    lambda p: fig_box_mid_span(
+                        [(_slug(b.path), b.analysis.influence.mid_span_runs) for b in done], p
+                    ),
                 ),
             )
         )
@@ -299,7 +340,7 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
             figs.append(
                 (
                     "Track condition: off-bridge batch-mean AP in the 3-25 m band (EN 13848 D1)",
-                    fig_track(tracks, fig_dir / "track_condition.png"),
+                    draw("track_condition.png", lambda p: fig_track(tracks, p)),
                 )
             )
         first = done[0].analysis
@@ -310,8 +351,9 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
         figs.append(
             (
                 f"AP over the bridge, {_slug(first.path)} run 1 (Figure 11)",
-                fig_ap_bridge(
-                    first.profiles.grid[sel], ap, fig_dir / "ap_bridge.png", bridge_length_m=L
+                draw(
+                    "ap_bridge.png",
+                    lambda p: fig_ap_bridge(first.profiles.grid[sel], ap, p, bridge_length_m=L),
                 ),
             )
         )
@@ -333,7 +375,7 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
             figs.append(
                 (
                     f"Calibrated properties per run, {_slug(b.path)} (Figure 10)",
-                    fig_properties(est, fig_dir / name, true=true, start=start),
+                    draw(name, partial(fig_properties, est, true=true, start=start)),
                 )
             )
     rows = []
@@ -421,9 +463,11 @@ def write_assessment(out: Path, result, truths: dict | None = None) -> Path:
         figs.append(
             (
                 "Within-bogie agreement before and after the refinement",
-                fig_refinement(
-                    [(_slug(r[0]), r[1] or np.nan, r[2] or np.nan) for r in ref_rows],
-                    fig_dir / "refinement.png",
+                draw(
+                    "refinement.png",
+                    lambda p: fig_refinement(
+                        [(_slug(r[0]), r[1] or np.nan, r[2] or np.nan) for r in ref_rows], p
+                    ),
                 ),
             )
         )

@@ -54,7 +54,7 @@ def fake_compare(analysis, baselines):
     )
 
 
-def fake_artefacts(folder, model, method, analysis, damage):
+def fake_artefacts(folder, model, method, analysis, damage, figures=None):
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "assessment.json").write_text("{}")
 
