@@ -168,7 +168,7 @@ class ProfileOperator:
         w = []
         for j in range(len(b_idx)):
             num = Pc[:, j, None] * num_v + Pk[:, j, None] * num_u  # (n_axles, 3)
-            wj = np.array([lfilter(num[h], [1.0], q[j]) for h in range(num.shape[0])])
+            wj = _fir_rows(num, q[j])
             w.append(lfilter(bp, ap, wj, axis=-1))
         diagC = np.diag(C[sub]).copy()
         diagK = np.diag(K[sub]).copy()
@@ -196,6 +196,19 @@ class ProfileOperator:
                 den = sdof_filters(mp[j], self.body_c[j], self.body_k[j], self.dt)[0]
                 out[p] += lfilter([1.0], den, self.w[j], axis=-1)
         return out[0] if single else out
+
+
+def _fir_rows(num: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``lfilter(num[h], [1.0], x)`` for every row h of ``num``, each distinct row filtered
+    once (a symmetric vehicle's axles share a body DOF's coupling)."""
+    done: dict = {}
+    rows = []
+    for h in range(num.shape[0]):
+        key = num[h].tobytes()
+        if key not in done:
+            done[key] = lfilter(num[h], [1.0], x)
+        rows.append(done[key])
+    return np.array(rows)
 
 
 def dynamic_wheel_loads(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt, r):
@@ -327,7 +340,10 @@ def off_bridge_detrend(ap, t, x, degree: int = 2):
     drift = np.empty_like(ap)
     for h in range(ap.shape[0]):
         ok = x[h] < 0
-        coef, *_ = np.linalg.lstsq(V[ok], ap[h, ok], rcond=None)
+        n = int(np.count_nonzero(ok))
+        # An axle moving forward is off the bridge on a first stretch: a slice, no copy.
+        rows = slice(0, n) if ok[:n].all() else ok
+        coef, *_ = np.linalg.lstsq(V[rows], ap[h, rows], rcond=None)
         drift[h] = V @ coef
     return ap - drift, drift
 
