@@ -10,6 +10,7 @@ afresh, never served a stale result.
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
 
@@ -56,20 +57,25 @@ class Memo:
     def __init__(self, size: int):
         self.size = size
         self._items: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()  # a worker of several threads shares the module
 
     def get(self, key: Hashable, compute: Callable[[], object]):
-        """The result stored under ``key``, or ``compute()`` stored under it."""
-        if key in self._items:
-            self._items.move_to_end(key)
-            return self._items[key]
+        """The result stored under ``key``, or ``compute()`` stored under it (computed
+        outside the lock: two threads may both compute a new key, with one result)."""
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
         value = compute()
-        self._items[key] = value
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
+        with self._lock:
+            self._items[key] = value
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
         return value
 
     def clear(self) -> None:
-        self._items.clear()
+        with self._lock:
+            self._items.clear()
 
     def __len__(self) -> int:
         return len(self._items)
