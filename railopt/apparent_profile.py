@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import lfilter
 
+from .memo import Memo, content_key, read_only
 from .newmark import sdof_filters
 from .vehicles import LinearVehicle
 
@@ -62,8 +63,17 @@ def first_order_filter(k, c, dt):
     return np.array([g, g]), np.array([1.0, -(1 - alpha) / (1 + alpha)])
 
 
+#: Measured states of recent records, by the content of their signals (the refinement and
+#: the globals' fit rebuild the inverse of one record for tens of trial properties; the
+#: states depend on the signals alone). 64 records cover the 4 batches of a unit's fit.
+_STATES = Memo(64)
+
+
 def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt):
     """Displacement, velocity and acceleration of the measured DOFs (A1-A8).
+
+    Remembered for the last 64 records by the content of their signals
+    (:mod:`railopt.memo`: a changed signal is computed afresh); the arrays are read-only.
 
     Returns
     -------
@@ -71,16 +81,27 @@ def measured_states(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], d
         The measured DOFs, in the order of the rows below.
     u, v, a : ndarray (n_measured, N)
     """
+    channels = [
+        np.asarray(signals[f"bogie{b + 1}_{c}"], dtype=float)
+        for b in range(len(vehicle.acc_dofs))
+        for c in ("acc", "pitch_rate")
+    ]
+    key = content_key(channels, tuple(vehicle.acc_dofs), tuple(vehicle.rate_dofs), float(dt))
+    idx, u, v, a = _STATES.get(key, lambda: _measured_states(vehicle, channels, dt))
+    return list(idx), u, v, a
+
+
+def _measured_states(vehicle: LinearVehicle, channels, dt) -> tuple:
+    """:func:`measured_states` computed (``channels``: acc and pitch rate per bogie)."""
     idx, us, vs, as_ = [], [], [], []
     for b, (ia, ir) in enumerate(zip(vehicle.acc_dofs, vehicle.rate_dofs, strict=True)):
-        acc = np.asarray(signals[f"bogie{b + 1}_acc"], dtype=float)
-        rate = np.asarray(signals[f"bogie{b + 1}_pitch_rate"], dtype=float)
+        acc, rate = channels[2 * b], channels[2 * b + 1]
         vel = trapezoid_cumulative(acc, dt)
         idx += [ia, ir]
         us += [trapezoid_cumulative(vel, dt), trapezoid_cumulative(rate, dt)]
         vs += [vel, rate]
         as_ += [acc, trapezoid_derivative(rate, dt)]
-    return idx, np.array(us), np.array(vs), np.array(as_)
+    return (tuple(idx), *read_only(np.array(us), np.array(vs), np.array(as_)))
 
 
 def body_forcing(vehicle: LinearVehicle, m_idx, um, vm):
@@ -147,7 +168,7 @@ class ProfileOperator:
         w = []
         for j in range(len(b_idx)):
             num = Pc[:, j, None] * num_v + Pk[:, j, None] * num_u  # (n_axles, 3)
-            wj = np.array([lfilter(num[h], [1.0], q[j]) for h in range(num.shape[0])])
+            wj = _fir_rows(num, q[j])
             w.append(lfilter(bp, ap, wj, axis=-1))
         diagC = np.diag(C[sub]).copy()
         diagK = np.diag(K[sub]).copy()
@@ -175,6 +196,19 @@ class ProfileOperator:
                 den = sdof_filters(mp[j], self.body_c[j], self.body_k[j], self.dt)[0]
                 out[p] += lfilter([1.0], den, self.w[j], axis=-1)
         return out[0] if single else out
+
+
+def _fir_rows(num: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``lfilter(num[h], [1.0], x)`` for every row h of ``num``, each distinct row filtered
+    once (a symmetric vehicle's axles share a body DOF's coupling)."""
+    done: dict = {}
+    rows = []
+    for h in range(num.shape[0]):
+        key = num[h].tobytes()
+        if key not in done:
+            done[key] = lfilter(num[h], [1.0], x)
+        rows.append(done[key])
+    return np.array(rows)
 
 
 def dynamic_wheel_loads(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt, r):
@@ -306,7 +340,10 @@ def off_bridge_detrend(ap, t, x, degree: int = 2):
     drift = np.empty_like(ap)
     for h in range(ap.shape[0]):
         ok = x[h] < 0
-        coef, *_ = np.linalg.lstsq(V[ok], ap[h, ok], rcond=None)
+        n = int(np.count_nonzero(ok))
+        # An axle moving forward is off the bridge on a first stretch: a slice, no copy.
+        rows = slice(0, n) if ok[:n].all() else ok
+        coef, *_ = np.linalg.lstsq(V[rows], ap[h, rows], rcond=None)
         drift[h] = V @ coef
     return ap - drift, drift
 
@@ -345,7 +382,9 @@ def bandpass(y, dx: float, lam_min: float = 1.0, lam_max: float = 25.0, order: i
     lam_min, lam_max : float
         Shortest and longest wavelength kept, m (EN 13848 D1 band: 3-25 m).
     """
-    from scipy.signal import butter, sosfiltfilt
+    from scipy.signal import butter
+
+    from .zerophase import sosfiltfilt
 
     nyq = 0.5 / dx
     lo, hi = 1.0 / lam_max, min(1.0 / lam_min, 0.99 * nyq)
