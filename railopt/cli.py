@@ -47,7 +47,7 @@ def _progress(desc: str):
 
 def cmd_profile(args) -> int:
     from .batch import read_batch
-    from .calibration.problem import checked_speeds
+    from .calibration.transcription import checked_speeds
     from .profiles import profile_batch, write_profiles
     from .properties import default_properties, read_properties
 
@@ -67,11 +67,18 @@ def cmd_profile(args) -> int:
 
 
 def _method_option(q) -> None:
+    from .calibration import METHODS
+
     q.add_argument(
         "--method",
-        choices=("ipopt", "ce", "lsq"),
+        choices=METHODS,
         default="ipopt",
-        help="calibration solver: IPOPT (default), Cross-Entropy, scipy least_squares",
+        help="solver of the runs' m_v, I_v and speeds: IPOPT (default, the condensed "
+        "problem), IPOPT on the Newmark-constrained CasADi NLP or on the condensed "
+        "problem, scipy least_squares, Cross-Entropy; the same optimum. The unit's "
+        "globals (fitted jointly with the runs) and the within-bogie refinement are "
+        "always solved by scipy least_squares: their residuals are the inverse "
+        "Newmark filter rebuilt at each trial of the globals, with no symbolic form",
     )
 
 

@@ -23,8 +23,8 @@ from railopt.calibration import (
     calibrate,
     write_calibration,
 )
-from railopt.calibration.problem import MIN_CALIBRATION_M
 from railopt.calibration.speed import AGREEMENT, best_speed, delay_speed
+from railopt.calibration.transcription import MIN_CALIBRATION_M
 from railopt.newmark import forward_signals
 from railopt.vehicles import parameter_sets
 
@@ -185,7 +185,7 @@ def test_objective_is_minimal_near_truth(synth):
     assert at_truth < 0.05 * at_start
 
 
-@pytest.mark.parametrize("method", ["lsq", "ipopt", "ipopt-full"])
+@pytest.mark.parametrize("method", ["lsq", "ipopt", "ipopt-constrained"])
 def test_gradient_solvers_recover_known_properties(synth, method):
     batch, truth = synth
     res = calibrate(batch, method=method, mass_level="data")
@@ -208,15 +208,48 @@ def test_cross_entropy_recovers_known_properties(synth):
     assert res.objective <= lsq.objective * 1.02 + 1e-9
 
 
-def test_ipopt_and_numpy_objectives_agree(synth):
-    """The CasADi NLP evaluates the same objective as the numpy problem (CE's)."""
-    from railopt.calibration.nlp import ipopt_full
-
+def test_constrained_and_condensed_reach_the_same_optimum(synth):
+    """The Newmark-constrained CasADi NLP (states, mean profile, nuisances and residuals
+    as variables) and the condensed problem (states eliminated) are one objective: same
+    optimum, to far inside the posterior sd, each reporting its formulation."""
     batch, truth = synth
+    con = calibrate(batch, method="ipopt-constrained", mass_level="data")
+    den = calibrate(batch, method="ipopt-condensed", mass_level="data")
+    assert con.converged and den.converged
+    assert con.formulation == "newmark-constrained" and den.formulation == "condensed"
+    assert con.to_json()["formulation"] == "newmark-constrained"
+    assert con.objective == pytest.approx(den.objective, rel=1e-6)
+    assert np.max(np.abs(con.theta - den.theta) / den.posterior_sd) < 1e-3
+    # the NLP's own objective (residual variables) is the numpy problem's at its optimum
     pb = build_problem(batch)
-    th, rep = ipopt_full(pb)
-    assert rep["converged"]
-    assert abs(rep["objective"] - pb.objective(th)) < 1e-4 * pb.objective(th)
+    assert con.extra["objective"] == pytest.approx(pb.objective(con.theta), rel=1e-6)
+    # and it is an optimum: a step along any run's speed raises it
+    for i in range(len(truth)):
+        th = con.theta.copy()
+        th[i, 2] *= 1 + 3e-4
+        assert pb.objective(th) > pb.objective(con.theta)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"approach_m": 35.0, "seed": 4}, "off-bridge track"),
+        ({"site_mean_factor": 1.6, "seed": 5}, "disagrees with the data"),
+    ],
+)
+def test_constrained_cli_refuses_a_short_batch_or_a_wrong_prior(tmp_path, capsys, kwargs, message):
+    """A batch too short or a site mean the data contradict: one line, exit status 2, no
+    calibration written, whatever the formulation."""
+    from railopt.cli import main
+
+    path, _ = make_batch(tmp_path, n_runs=4, **kwargs)
+    for method in ("ipopt-constrained", "ipopt-condensed"):
+        out = tmp_path / f"cal-{method}"
+        status = main(["calibrate", str(path), "--method", method, "--out", str(out)])
+        err = capsys.readouterr().err.strip()
+        assert status == 2
+        assert message in err and len(err.splitlines()) == 1
+        assert not (out / "calibration.json").exists()
 
 
 def test_mass_level_is_the_site_mean(synth):

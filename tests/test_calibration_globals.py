@@ -21,7 +21,8 @@ from railopt.calibration.globals import (
     global_band_options,
     rebuild,
 )
-from railopt.calibration.problem import ProblemOptions, build_problem
+from railopt.calibration.problem import ProblemOptions
+from railopt.calibration.transcription import build_problem
 from railopt.newmark import forward_signals
 from railopt.vehicles import HalfCar, parameter_sets
 

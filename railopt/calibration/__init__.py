@@ -6,13 +6,16 @@ Public API::
         -> CalibrationResult
     write_calibration(out, batch, result, analysis="carriage")
 
-Methods: ``"ipopt"`` (IPOPT through CasADi on the condensed problem: states, mean
-profile and nuisances eliminated, exact gradient, Gauss-Newton Hessian; the fastest),
-``"ipopt-full"`` (CasADi + IPOPT with the Newmark discretisation as constraints, body
-states, mean profile and nuisances as variables, exact Hessian), ``"ipopt-full-gn"``
-(the same with a Gauss-Newton Hessian), ``"ipopt-full-lbfgs"`` (limited-memory
-Hessian), ``"lsq"`` (``scipy.optimize.least_squares`` on the condensed residuals,
-analytic Jacobian) and ``"ce"`` (Cross-Entropy, as the paper). All minimise
+Methods (:data:`METHODS`; each names its formulation, :data:`FORMULATIONS`, which
+``calibration.json`` states): ``"ipopt-constrained"`` (IPOPT through CasADi on the
+Newmark-constrained NLP, :mod:`.constrained`: body states, mean profile, nuisances and
+residuals as variables, the Newmark discretisation as constraints, exact sparse
+derivatives), ``"ipopt-condensed"`` (IPOPT on the condensed problem, :mod:`.condensed`:
+states, mean profile and nuisances eliminated, exact gradient, Gauss-Newton Hessian),
+``"ipopt"`` (the default: IPOPT on :data:`IPOPT_FORMULATION`, the condensed problem
+until the constrained one is as fast: docs/solvers.md), ``"lsq"``
+(``scipy.optimize.least_squares`` on the condensed residuals, analytic Jacobian) and
+``"ce"`` (Cross-Entropy, as the paper, on the condensed objective). All minimise
 the same objective (:mod:`.problem`). ``analysis="halfcar"``: the half-car standing for
 bogie 1 (Section 6.2) keeps the site means for the body (its axle loads) and has no
 local mass unknowns: on a carriage batch the speeds are those of the carriage
@@ -30,14 +33,17 @@ import numpy as np
 
 from ..batch import CARRIAGE, Batch, write_json
 from ..properties import HALFCAR_MASSES, Properties, RunProperties, default_properties
-from .problem import CalibrationError, CalibrationProblem, ProblemOptions, build_problem
+from .problem import CalibrationError, CalibrationProblem, ProblemOptions
 from .result import CalibrationResult
+from .transcription import build_problem
 
 __all__ = [
     "METHODS",
     "CalibrationError",
     "CalibrationProblem",
     "CalibrationResult",
+    "FORMULATIONS",
+    "IPOPT_FORMULATION",
     "ProblemOptions",
     "build_problem",
     "calibrate",
@@ -45,7 +51,23 @@ __all__ = [
     "write_calibration",
 ]
 
-METHODS = ("ipopt", "ipopt-full", "ipopt-full-gn", "ipopt-full-lbfgs", "lsq", "ce")
+METHODS = ("ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce")
+
+#: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ to 1e-10);
+#: the constrained NLP takes 2-3 times the condensed problem's CPU time on the 10- and
+#: 50-run blind-test batches (most of it MUMPS factorising its KKT system), so the
+#: condensed one stays the default for now (docs/solvers.md, scripts/compare_solvers.py).
+IPOPT_FORMULATION = "condensed"
+
+#: What each method solves: the same optimum (the objective of :mod:`.problem`), posed
+#: with the Newmark recursion as constraints, or with the states eliminated (condensed).
+FORMULATIONS = {
+    "ipopt": "newmark-constrained" if IPOPT_FORMULATION == "newmark-constrained" else "condensed",
+    "ipopt-constrained": "newmark-constrained",
+    "ipopt-condensed": "condensed",
+    "lsq": "condensed",
+    "ce": "condensed",
+}
 
 #: A batch whose calibrated masses sit on average this many prior sds from the site
 #: mean says the site mean (the prior) is wrong; the run-to-run spread of a real fleet
@@ -69,19 +91,14 @@ def solve(problem: CalibrationProblem, method: str = "ipopt", progress=None, **o
             "seconds": res.seconds,
             "restarts": res.restarts,
         }
-    from . import nlp
+    from . import condensed, constrained
 
     if method == "lsq":
-        return nlp.least_squares_condensed(problem, **options)
-    if method == "ipopt":
-        return nlp.ipopt_condensed(problem, **options)
-    if method in ("ipopt-full", "ipopt-full-gn", "ipopt-full-lbfgs"):
-        hessian = {
-            "ipopt-full": "exact",
-            "ipopt-full-gn": "gauss-newton",
-            "ipopt-full-lbfgs": "limited-memory",
-        }
-        return nlp.ipopt_full(problem, hessian=hessian[method], **options)
+        return condensed.least_squares_condensed(problem, **options)
+    if FORMULATIONS.get(method) == "newmark-constrained":
+        return constrained.ipopt_constrained(problem, **options)
+    if method in ("ipopt", "ipopt-condensed"):
+        return condensed.ipopt_condensed(problem, **options)
     raise CalibrationError(f"unknown calibration method {method!r} (one of {', '.join(METHODS)})")
 
 
@@ -100,7 +117,8 @@ def calibrate(
     Parameters
     ----------
     batch : Batch
-    method : {"ipopt", "ipopt-full", "ipopt-full-gn", "ipopt-full-lbfgs", "lsq", "ce"}
+    method : {"ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce"}
+        The solver of the runs' m_v, I_v and speeds (:data:`METHODS`).
     analysis : {"carriage", "halfcar"}
     progress : bool
         Show a progress bar (CE generations) on stderr.
@@ -198,6 +216,7 @@ def calibrate(
     return CalibrationResult(
         properties=props,
         method=method,
+        formulation=FORMULATIONS[method],
         seconds=rep["seconds"],
         objective=float(problem.objective(theta_fit)),
         converged=bool(rep["converged"]),

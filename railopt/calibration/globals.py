@@ -28,14 +28,8 @@ from scipy.optimize import least_squares
 
 from ..batch import CARRIAGE, Batch
 from ..properties import Properties, RunProperties, default_properties
-from .problem import (
-    CalibrationError,
-    CalibrationProblem,
-    ProblemOptions,
-    _lowpass_decimate,
-    _operator_parts,
-    build_problem,
-)
+from .problem import CalibrationError, CalibrationProblem, ProblemOptions
+from .transcription import _lowpass_decimate, _operator_parts, build_problem
 
 #: Globals the data can inform; geometry (L_b, L_v) is known and never calibrated.
 GLOBAL_KEYS = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b", "m_w")

@@ -42,6 +42,9 @@ class CalibrationResult:
         ``data_share > 0.5``: the data, not the prior, determine the value.
     delay_speed_mps, gps_speed_mps : ndarray (n,)
     build_seconds : float
+        Seconds to build the problem from the batch (before the solver).
+    formulation : {"newmark-constrained", "condensed"}
+        How the solver posed the problem (:data:`railopt.calibration.FORMULATIONS`).
     extra : dict
     """
 
@@ -61,6 +64,7 @@ class CalibrationResult:
     delay_speed_mps: np.ndarray
     gps_speed_mps: np.ndarray
     build_seconds: float = 0.0
+    formulation: str = "condensed"
     extra: dict = field(default_factory=dict)
 
     @property
@@ -72,6 +76,7 @@ class CalibrationResult:
         d = self.properties.to_json()
         d.update(
             method=self.method,
+            formulation=self.formulation,
             seconds=round(float(self.seconds), 3),
             objective=float(self.objective),
             converged=bool(self.converged),
