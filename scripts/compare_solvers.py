@@ -1,12 +1,17 @@
-"""Compare the calibration solvers on every batch folder under a directory.
+"""Compare the calibration solvers per scenario (problems/*.toml) or on batch folders.
 
-For CE and every gradient solver: per-run errors of m_v, I_v and v against
-``truth.json``, wall time, evaluations, convergence history; the delay-based and GPS
-speeds; the calibrated APs against the true ones (``truth_ap/``) in the 1-25 m band.
-Writes ``OUT/compare.json``, ``OUT/compare.md`` (the table, also printed) and figures:
-``OUT/fig10_<batch>.png`` (estimated vs true per run, the paper's Figure 10) and
-``OUT/convergence_<batch>.png`` (objective vs wall time).
+For CE and every gradient solver: CPU seconds (``time.process_time`` of the whole
+``calibrate`` call, build included: the machine is shared, wall time is not a measure),
+IPOPT / generation iterations, the objective, the median errors of speed, m_v and I_v
+against ``truth.json``, the formulation; optionally (``--ap``) the calibrated APs
+against the true ones (``truth_ap/``) in the 1-25 m band. With ``--problems``, each
+scenario is simulated once (its first profile, one healthy state, ``--runs`` runs) into
+``--cache``. Writes ``OUT/compare.json``, ``OUT/compare.md`` (the table, also printed)
+and figures: ``OUT/fig10_<batch>.png`` (estimated vs true per run, the paper's Figure
+10) and ``OUT/convergence_<batch>.png`` (objective vs wall time).
 
+    .venv/bin/python scripts/compare_solvers.py --problems problems/blind-test.toml,... --out OUT
+    .venv/bin/python scripts/compare_solvers.py --problems all --runs 10 --out OUT
     .venv/bin/python scripts/compare_solvers.py DIR --out OUT [--methods ce,ipopt,...]
 """
 
@@ -15,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +31,29 @@ from railopt.calibration import calibrate
 from railopt.profiles import profile_batch
 from railopt.properties import Properties, RunProperties, default_properties
 
-DEFAULT_METHODS = ("ce", "ipopt", "ipopt-full", "ipopt-full-gn", "lsq")
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_METHODS = ("ipopt-constrained", "ipopt-condensed", "lsq", "ce")
+#: Scenario files that are not batches of a carriage blind test (vehicle tables, beams).
+NOT_SCENARIOS = ("vehicles.toml", "mril-beam.toml", "ap-recovery.toml")
+
+
+def scenario_batch(problem: Path, cache: Path, runs: int, seed: int = 7) -> Path:
+    """The scenario's first profile in one healthy state with ``runs`` runs, simulated
+    once into ``cache``; returns the batch folder."""
+    from railopt.simulate.scenarios import simulate_scenario
+
+    out = cache / f"{problem.stem}-runs{runs}-seed{seed}"
+    done = sorted(p.parent for p in (out / "batches").glob("*/truth.json"))
+    if done:
+        return done[0]
+    out.mkdir(parents=True, exist_ok=True)
+    toml = out / "scenario.toml"
+    toml.write_text(
+        f'extends = "{problem.resolve().as_posix()}"\n'
+        f"[scenario]\nruns = {runs}\n[bridge]\ndamage_percent = [0.0]\n[profile]\ncount = 1\n"
+    )
+    (path, *_) = simulate_scenario(toml, out / "batches", runs=runs, seed=seed, progress=False)
+    return Path(path)
 
 
 def truth_matrix(truth) -> np.ndarray:
@@ -94,10 +122,14 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
         )
     for m in methods:
         opts = dict(ce_options or {}) if m == "ce" else {}
+        c0 = time.process_time()
         res = calibrate(batch, method=m, **opts)
+        cpu = time.process_time() - c0
         e = res.theta / tr - 1
         site_level = res.extra["theta_site_level"] / tr - 1
         rec = {
+            "cpu_seconds": cpu,
+            "formulation": res.formulation,
             "seconds": res.seconds,
             "build_seconds": res.build_seconds,
             "objective": res.objective,
@@ -116,12 +148,14 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
             "posterior_sd_rel_median": np.nanmedian(res.posterior_sd / res.theta, axis=0).tolist(),
             "data_share_median": np.nanmedian(res.data_share, axis=0).tolist(),
             "history": res.history,
+            "build_cpu_seconds": res.extra.get("build_cpu_seconds"),
+            "ipopt_timings": res.extra.get("timings"),
         }
         if ap:
             rec["ap_band_err"] = ap_band_error(batch, res.properties)
         out["methods"][m] = rec
         print(
-            f"  {path.name} {m}: {res.seconds:.1f} s, F {res.objective:.4g}, "
+            f"  {path.name} {m}: {cpu:.1f} s CPU, F {res.objective:.6g}, "
             f"median |err| m_v {rec['median_abs_err'][0]:.2%} I_v {rec['median_abs_err'][1]:.2%} "
             f"v {rec['median_abs_err'][2]:.3%}",
             file=sys.stderr,
@@ -131,25 +165,20 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
 
 
 def table(results) -> str:
+    """One row per batch and method: CPU s, iterations, F, median |error| of v, m_v, I_v."""
     head = (
-        "| batch | method | runs | wall s | evals | F | conv | m_v med | I_v med | v med | "
-        "m_v, I_v med at site level | m_v mean at site level (site mean) | "
-        "AP 1-25 m (site/true locals) |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| scenario | runs | method | formulation | CPU s | iterations | F | conv | "
+        "v err | m_v err | I_v err |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in results:
-        name = Path(r["batch"]).name
+        name = r.get("scenario") or Path(r["batch"]).name
         for m, d in r["methods"].items():
+            e = d["median_abs_err"]
             rows.append(
-                f"| {name} | {m} | {r['runs']} | {d['seconds']:.1f} | {d['evaluations']} | "
-                f"{d['objective']:.5g} | {'yes' if d['converged'] else 'NO'} | "
-                f"{d['median_abs_err'][0]:.2%} | {d['median_abs_err'][1]:.2%} | "
-                f"{d['median_abs_err'][2]:.3%} | {d['site_level_median_abs_err'][0]:.2%}, "
-                f"{d['site_level_median_abs_err'][1]:.2%} | {d['site_level_mean_abs_err'][0]:.2%} "
-                f"({r['site_mean_abs_err'][0]:.2%}) | {d.get('ap_band_err', float('nan')):.2%} "
-                f"({r.get('ap_band_err_reference', float('nan')):.2%}/"
-                f"{r.get('ap_band_err_true_locals', float('nan')):.2%}) |"
+                f"| {name} | {r['runs']} | {m} | {d['formulation']} | {d['cpu_seconds']:.1f} | "
+                f"{d['iterations']} | {d['objective']:.7g} | {'yes' if d['converged'] else 'NO'} | "
+                f"{e[2]:.3%} | {e[0]:.2%} | {e[1]:.2%} |"
             )
     return head + "\n".join(rows) + "\n"
 
@@ -187,7 +216,7 @@ def figures(results, out: Path) -> None:
             if len(h):
                 ax.semilogy(np.maximum(h[:, 0], 1e-3), h[:, 1], label=m)
         ax.set_xscale("log")
-        ax.set_xlabel("wall time, s")
+        ax.set_xlabel("wall time, s (shared machine)")
         ax.set_ylabel("objective F")
         ax.legend()
         ax.set_title(f"{name}: convergence")
@@ -196,15 +225,16 @@ def figures(results, out: Path) -> None:
         plt.close(fig)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("root", type=Path, help="directory of batch folders (or one batch)")
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--methods", default=",".join(DEFAULT_METHODS))
-    p.add_argument("--max-batches", type=int, default=0)
-    p.add_argument("--population", type=int, default=0, help="CE population (default: CE's)")
-    p.add_argument("--no-ap", action="store_true", help="skip the AP-vs-truth comparison")
-    args = p.parse_args(argv)
+def _batches(args) -> list[tuple[str | None, Path]]:
+    if args.problems:
+        names = args.problems.split(",")
+        if names == ["all"]:
+            files = sorted(
+                p for p in (ROOT / "problems").glob("*.toml") if p.name not in NOT_SCENARIOS
+            )
+        else:
+            files = [Path(n) for n in names]
+        return [(f.stem, scenario_batch(f, args.cache, args.runs)) for f in files]
     roots = (
         [args.root]
         if (args.root / "batch.json").exists()
@@ -212,14 +242,31 @@ def main(argv=None) -> int:
     )
     if args.max_batches:
         roots = roots[: args.max_batches]
+    return [(None, r) for r in roots if (r / "truth.json").exists()]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", type=Path, nargs="?", help="directory of batch folders (or one batch)")
+    p.add_argument("--problems", help="scenario files, comma-separated, or 'all' (problems/)")
+    p.add_argument("--runs", type=int, default=10, help="runs of a scenario's batch (default 10)")
+    p.add_argument("--cache", type=Path, default=Path("/tmp/railopt-compare-solvers"))
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS))
+    p.add_argument("--max-batches", type=int, default=0)
+    p.add_argument("--population", type=int, default=0, help="CE population (default: CE's)")
+    p.add_argument("--ap", action="store_true", help="also compare the APs with truth_ap/")
+    args = p.parse_args(argv)
+    if not args.problems and args.root is None:
+        p.error("give a batch directory or --problems")
     methods = [m for m in args.methods.split(",") if m]
     ce_opts = {"population": args.population} if args.population else {}
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
-    for r in roots:
-        if not (r / "truth.json").exists():
-            continue
-        results.append(compare_batch(r, methods, ce_opts, ap=not args.no_ap))
+    for scenario, path in _batches(args):
+        rec = compare_batch(path, methods, ce_opts, ap=args.ap)
+        rec["scenario"] = scenario
+        results.append(rec)
         (args.out / "compare.json").write_text(json.dumps(results, indent=1))
     md = table(results)
     (args.out / "compare.md").write_text(md)

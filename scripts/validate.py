@@ -12,6 +12,9 @@ Pages:
   sensitivities of the line to the vehicle (``docs/fleet.md``).
 - one page per scenario of :data:`SCENARIOS` (``docs/<name>.md``): the blind test on it
   with the default configuration, the Table 5 analogue and the intervals' coverage.
+- ``solvers``: the calibration's solvers on scenario batches (``docs/solvers.md``): CPU
+  time, iterations, objective and errors per method, and where the Newmark-constrained
+  NLP spends its time (``scripts/compare_solvers.py``).
 - ``coverage``: the intervals' coverage over every scenario page present
   (``docs/coverage.md``; read from the pages' JSON beside them).
 
@@ -326,9 +329,85 @@ def page_coverage(out: Path) -> None:
     (out / "coverage.md").write_text(text)
 
 
+#: The solver page's batches: (scenario, runs, methods).
+SOLVER_BATCHES = (
+    ("blind-test", 10, ("ipopt-constrained", "ipopt-condensed", "lsq", "ce")),
+    ("blind-test", 50, ("ipopt-constrained", "ipopt-condensed", "lsq")),
+    ("blind-test-coach", 10, ("ipopt-constrained", "ipopt-condensed", "lsq")),
+    ("fleet-culvert-6m", 10, ("ipopt-constrained", "ipopt-condensed", "lsq")),
+)
+
+SOLVERS_INTRO = """\
+Every method minimises the objective of `railopt/calibration/problem.py` (Eq 11 with
+the priors). `ipopt-constrained` poses it as the Newmark-constrained CasADi NLP
+(`constrained.py`: body states, body parts, mean profile, nuisances and residuals as
+variables; one SX template per run, its exact sparse Jacobian and Lagrangian Hessian
+generated once and mapped over the runs); `ipopt-condensed` eliminates the states
+(`condensed.py`: IPOPT on the runs' properties, exact gradient, Gauss-Newton Hessian);
+`lsq` is scipy's `least_squares` on the condensed residuals; `ce` the paper's
+Cross-Entropy. CPU seconds (`time.process_time`, the problem's build included) on a
+machine shared with other jobs; errors: medians over the runs against `truth.json`.
+
+"""
+
+
+def _where_time_goes(rows) -> str:
+    """The constrained NLP's CPU split: build, derivative evaluations, IPOPT + MUMPS."""
+    out = [
+        "| batch | runs | total CPU s | build (template, derivatives, sparsity) | "
+        "function + derivative evaluations | IPOPT incl. MUMPS (the KKT factorisations) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, runs, d in rows:
+        fun = sum(v for k, v in (d.get("ipopt_timings") or {}).items() if "nlp" in k)
+        build = d.get("build_cpu_seconds") or 0.0
+        rest = d["cpu_seconds"] - build - fun
+        out.append(
+            f"| {name} | {runs} | {d['cpu_seconds']:.1f} | {build:.1f} | {fun:.1f} | {rest:.1f} |"
+        )
+    return "\n".join(out) + "\n"
+
+
+def page_solvers(out: Path) -> None:
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import compare_solvers as cs
+
+    t0 = time.perf_counter()
+    cache = Path("/tmp/railopt-compare-solvers")
+    results, split, ratios = [], [], []
+    for name, runs, methods in SOLVER_BATCHES:
+        path = cs.scenario_batch(ROOT / "problems" / f"{name}.toml", cache, runs)
+        rec = cs.compare_batch(path, methods, ap=False)
+        rec["scenario"] = name
+        results.append(rec)
+        ms = rec["methods"]
+        split.append((name, runs, ms["ipopt-constrained"]))
+        con, den = ms["ipopt-constrained"], ms["ipopt-condensed"]
+        ratio = con["cpu_seconds"] / den["cpu_seconds"]
+        gap = abs(con["objective"] / den["objective"] - 1)
+        ratios.append(
+            f"- {name}, {runs} runs: constrained / condensed CPU time {ratio:.2f}, "
+            f"objectives {gap:.1e} apart (relative)"
+        )
+        if "ce" in ms:
+            ratios.append(
+                f"- {name}, {runs} runs: CE / condensed IPOPT CPU time "
+                f"{ms['ce']['cpu_seconds'] / ms['ipopt-condensed']['cpu_seconds']:.0f}"
+            )
+    text = header(
+        "The calibration's solvers",
+        "python scripts/validate.py --pages solvers",
+        time.perf_counter() - t0,
+    )
+    text += SOLVERS_INTRO + cs.table(results) + "\n" + "\n".join(ratios) + "\n\n"
+    text += "## Where the constrained NLP's time goes\n\n" + _where_time_goes(split)
+    (out / "solvers.md").write_text(text)
+    (out / "solvers.json").write_text(json.dumps(results, indent=1, default=float))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pages", default=",".join(["fleet", *SCENARIOS, "coverage"]))
+    ap.add_argument("--pages", default=",".join(["fleet", *SCENARIOS, "solvers", "coverage"]))
     args = ap.parse_args(argv)
     DOCS.mkdir(exist_ok=True)
     for page in args.pages.split(","):
@@ -337,6 +416,8 @@ def main(argv=None) -> int:
             page_fleet(DOCS)
         elif page == "coverage":
             page_coverage(DOCS)
+        elif page == "solvers":
+            page_solvers(DOCS)
         elif page in SCENARIOS:
             page_scenario(DOCS, page)
         else:

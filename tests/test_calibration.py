@@ -374,3 +374,26 @@ def test_ipopt_converges_on_a_large_residual_batch(tmp_path):
     assert ip.converged and ls.converged
     assert np.max(np.abs(ip.theta / ls.theta - 1)) < 1e-4
     assert ip.objective == pytest.approx(ls.objective, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_constrained_on_a_two_axle_batch(tmp_path):
+    """A ``halfcar-2axle`` batch (the wagon of problems/vehicles.toml): no body DOF and
+    the speeds the only unknowns; the constrained NLP is then the B-spline alone, at
+    the condensed problem's optimum."""
+    from railopt.simulate.scenarios import simulate_scenario
+
+    root = Path(__file__).resolve().parents[1]
+    problem = tmp_path / "wagon.toml"
+    problem.write_text(
+        f'extends = "{(root / "problems" / "blind-test.toml").as_posix()}"\n'
+        "[scenario]\nruns = 4\n[bridge]\ndamage_percent = [0.0]\n[profile]\ncount = 1\n"
+        "[vehicle]\nparameters = 'wagon-2axle'\nmass_sd = 0.05\ninertia_sd = 0.03\n"
+    )
+    (path,) = simulate_scenario(problem, tmp_path / "out")
+    batch = read_batch(path)
+    con = calibrate(batch, method="ipopt-constrained", analysis="halfcar")
+    den = calibrate(batch, method="ipopt-condensed", analysis="halfcar")
+    assert con.converged and den.converged
+    np.testing.assert_allclose(con.theta[:, 2], den.theta[:, 2], rtol=1e-7)
+    assert con.objective == pytest.approx(den.objective, rel=1e-6)
