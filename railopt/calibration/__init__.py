@@ -53,10 +53,11 @@ __all__ = [
 
 METHODS = ("ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce")
 
-#: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ to 1e-10);
-#: the constrained NLP takes 2-3 times the condensed problem's CPU time on the 10- and
-#: 50-run blind-test batches (most of it MUMPS factorising its KKT system), so the
-#: condensed one stays the default for now (docs/solvers.md, scripts/compare_solvers.py).
+#: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ within 1e-8
+#: of its sd, F to 1e-14); the constrained NLP took 3.0 and 4.3 times the condensed
+#: problem's CPU time on 10- and 50-run blind-test batches (most of it MUMPS factorising
+#: its KKT system, whose mean-profile block every run updates densely), so the condensed
+#: one stays the default (docs/solvers.md; ``scripts/compare_solvers.py`` measures it).
 IPOPT_FORMULATION = "condensed"
 
 #: What each method solves: the same optimum (the objective of :mod:`.problem`), posed

@@ -27,6 +27,15 @@ by one fixed permutation / summation matrix, and handed to IPOPT as ``jac_g`` an
 body-part variables (one MX indexing node), so the template stays the same. Build cost
 is therefore nearly independent of the number of runs, and the derivative evaluation
 linear in it. Variables are scaled to O(1) by their values at the start point.
+
+*Where the time goes* (blind-test batches, CPU): the build (template, its derivatives,
+the global sparsity) about 7 s whatever the runs; the derivative evaluations about 0.1 s
+per run; the rest, 1 s per factorisation at 10 runs and 5 s at 50, is MUMPS. A run's
+Schur complement onto the mean profile (A·K values) is dense, through its speed and
+its nuisances, so every run's elimination updates a front of that size; the mean
+profile is declared a dense block (structural zeros) so that the ordering keeps it
+last: without it the fill joined the runs and grew quadratically with their number
+(20 runs: 9.6 s a factorisation).
 """
 
 from __future__ import annotations
@@ -38,8 +47,9 @@ import numpy as np
 from .problem import CalibrationProblem
 from .solution import best_so_far, iteration_callback
 
-#: IPOPT's linear solver for the KKT system (MUMPS ships with CasADi; on the blind-test
-#: batches SPRAL and MUMPS's other orderings were no faster: ``NOTES`` in docs/solvers.md).
+#: IPOPT's linear solver for the KKT system: MUMPS (it ships with CasADi's IPOPT; the
+#: HSL solvers are not in the registries). Its automatic ordering: on a 10-run batch
+#: METIS was as fast, AMD 20 % and AMF 9 times slower, QAMD and PORD slower still.
 LINEAR_SOLVER = "mumps"
 
 
