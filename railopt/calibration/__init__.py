@@ -13,7 +13,7 @@ residuals as variables, the Newmark discretisation as constraints, exact sparse
 derivatives), ``"ipopt-condensed"`` (IPOPT on the condensed problem, :mod:`.condensed`:
 states, mean profile and nuisances eliminated, exact gradient, Gauss-Newton Hessian),
 ``"ipopt"`` (the default: IPOPT on :data:`IPOPT_FORMULATION`, the condensed problem
-until the constrained one is as fast: docs/solvers.md), ``"lsq"``
+until the constrained one is as fast), ``"lsq"``
 (``scipy.optimize.least_squares`` on the condensed residuals, analytic Jacobian) and
 ``"ce"`` (Cross-Entropy, as the paper, on the condensed objective). All minimise
 the same objective (:mod:`.problem`). ``analysis="halfcar"``: the half-car standing for
@@ -54,10 +54,12 @@ __all__ = [
 METHODS = ("ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce")
 
 #: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ within 1e-8
-#: of its sd, F to 1e-14); the constrained NLP took 3.0 and 4.3 times the condensed
+#: of its sd, F to 1e-14); the constrained NLP took 3.6 and 4.3 times the condensed
 #: problem's CPU time on 10- and 50-run blind-test batches (most of it MUMPS factorising
-#: its KKT system, whose mean-profile block every run updates densely), so the condensed
-#: one stays the default (docs/solvers.md; ``scripts/compare_solvers.py`` measures it).
+#: its KKT system, whose mean-profile block every run updates densely; 1.2 times on the
+#: large-residual coach batch, where its exact Hessian needs 8 iterations to the
+#: Gauss-Newton's 69), so the condensed one stays the default (README, Commands;
+#: ``scripts/compare_solvers.py`` measures it).
 IPOPT_FORMULATION = "condensed"
 
 #: What each method solves: the same optimum (the objective of :mod:`.problem`), posed
