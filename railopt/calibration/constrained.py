@@ -49,7 +49,8 @@ from .solution import best_so_far, iteration_callback
 
 #: IPOPT's linear solver for the KKT system: MUMPS (it ships with CasADi's IPOPT; the
 #: HSL solvers are not in the registries). Its automatic ordering: on a 10-run batch
-#: METIS was as fast, AMD 20 % and AMF 9 times slower, QAMD and PORD slower still.
+#: METIS was as fast, AMD 20 % and AMF 9 times slower, QAMD and PORD slower still;
+#: SPRAL (also in CasADi's IPOPT) had not finished after 7 CPU minutes (MUMPS: 24 s).
 LINEAR_SOLVER = "mumps"
 
 
