@@ -54,12 +54,12 @@ __all__ = [
 METHODS = ("ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce")
 
 #: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ within 1e-8
-#: of its sd, F to 1e-14); the constrained NLP took 3.6 and 4.3 times the condensed
-#: problem's CPU time on 10- and 50-run blind-test batches (most of it MUMPS factorising
-#: its KKT system, whose mean-profile block every run updates densely; 1.2 times on the
-#: large-residual coach batch, where its exact Hessian needs 8 iterations to the
-#: Gauss-Newton's 69), so the condensed one stays the default (README, Commands;
-#: ``scripts/compare_solvers.py`` measures it).
+#: of its sd, F to 1e-14); on an idle machine the constrained NLP took 7.4 and 12 times
+#: the condensed problem's CPU time on 10- and 50-run blind-test batches (most of it
+#: MUMPS factorising its KKT system, whose mean-profile block every run updates
+#: densely; on the large-residual coach batch, where its exact Hessian needs 8
+#: iterations to the Gauss-Newton's 69, 1.2 times under load), so the condensed one
+#: stays the default (README, Commands; ``scripts/compare_solvers.py`` measures it).
 IPOPT_FORMULATION = "condensed"
 
 #: What each method solves: the same optimum (the objective of :mod:`.problem`), posed

@@ -28,9 +28,10 @@ body-part variables (one MX indexing node), so the template stays the same. Buil
 is therefore nearly independent of the number of runs, and the derivative evaluation
 linear in it. Variables are scaled to O(1) by their values at the start point.
 
-*Where the time goes* (blind-test batches, CPU): the build (template, its derivatives,
-the global sparsity) about 7 s whatever the runs; the derivative evaluations about 0.1 s
-per run; the rest, 1 s per factorisation at 10 runs and 5 s at 50, is MUMPS. A run's
+*Where the time goes* (blind-test batches, CPU, idle machine): the build (template, its
+derivatives, the global sparsity) 4-5 s whatever the runs; the derivative evaluations
+about 0.1 s per run; the rest, 0.7 s per factorisation at 10 runs and 3.5 s at 50, is
+MUMPS. A run's
 Schur complement onto the mean profile (A·K values) is dense, through its speed and
 its nuisances, so every run's elimination updates a front of that size; the mean
 profile is declared a dense block (structural zeros) so that the ordering keeps it
