@@ -240,144 +240,144 @@ def analysis_figures(result) -> dict:
         return {p.name: p.read_bytes() for p in sorted((Path(tmp) / "figures").glob("*.png"))}
 
 
-def write_assessment(
-    out: Path, result, truths: dict | None = None, rendered: dict | None = None
-) -> Path:
-    """``out/assessment.json``, the figures and ``out/report.md`` of an assessment.
-
-    ``truths`` optionally maps a batch path to its ``truth.json`` (synthetic batches), to
-    draw the true properties beside the calibrated ones; the analysis never reads it.
-    ``rendered`` maps figure file names to PNG bytes drawn already (elsewhere, from the
-    same data: :func:`analysis_figures`), which are written instead of drawn again.
-    """
-    from .assess import assessment_json
-    from .batch import write_json
-
-    out = Path(out)
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    draw = _drawer(fig_dir, rendered or {})
-    data = assessment_json(result)
-    write_json(out / "assessment.json", data)
-    done = [b for b in result.batches if b.analysis is not None]
+def _line_figures(done, draw) -> list:
+    """(caption, path) of the MR-IL figures: the paper's J⁰, its bridge part, the best
+    estimate and the runs' mid-span values."""
     figs = []
-    if done:
-        il_entries = [
-            (_slug(b.path), b.analysis.influence.x, b.analysis.influence.j0_mean) for b in done
-        ]
+    il_entries = [
+        (_slug(b.path), b.analysis.influence.x, b.analysis.influence.j0_mean) for b in done
+    ]
+    figs.append(
+        (
+            "Mean fundamental MR-IL per batch (paper's J⁰, Figure 8)",
+            draw("mean_mr_il.png", lambda p: fig_mean_il(il_entries, p)),
+        )
+    )
+    bridge = [
+        (_slug(b.path), b.analysis.influence.x, b.analysis.influence.lines["bridge"].value)
+        for b in done
+        if "bridge" in b.analysis.influence.lines
+    ]
+    if bridge:
         figs.append(
             (
-                "Mean fundamental MR-IL per batch (paper's J⁰, Figure 8)",
-                draw("mean_mr_il.png", lambda p: fig_mean_il(il_entries, p)),
+                "Bridge part of J⁰ per batch (track compliance removed)",
+                draw(
+                    "bridge_mr_il.png",
+                    lambda p: fig_mean_il(bridge, p, title="Bridge part of the MR-IL"),
+                ),
             )
         )
-        bridge = [
-            (_slug(b.path), b.analysis.influence.x, b.analysis.influence.lines["bridge"].value)
-            for b in done
-            if "bridge" in b.analysis.influence.lines
-        ]
-        if bridge:
-            figs.append(
-                (
-                    "Bridge part of J⁰ per batch (track compliance removed)",
-                    draw(
-                        "bridge_mr_il.png",
-                        lambda p: fig_mean_il(bridge, p, title="Bridge part of the MR-IL"),
-                    ),
-                )
-            )
-        best = [
-            (_slug(b.path), b.damage.route, b.analysis.influence.lines[b.damage.route])
-            for b in done
-            if b.damage is not None and b.damage.route in b.analysis.influence.lines
-        ]
-        if best:
-            routes = sorted({r for _, r, _ in best})
-            figs.append(
-                (
-                    f"Best-estimate MR-IL per batch (route {', '.join(routes)}: profile and "
-                    "track compliance removed; what D1 and D2 are read on)",
-                    draw(
-                        "best_mr_il.png",
-                        lambda p: fig_mean_il(
-                            [(n, ln.x, ln.value) for n, _, ln in best],
-                            p,
-                            title=f"Best-estimate MR-IL ({', '.join(routes)})",
-                        ),
-                    ),
-                )
-            )
-            runs_mid = [(n, ln.run_mid) for n, _, ln in best if len(ln.run_mid)]
-            if runs_mid:
-                figs.append(
-                    (
-                        "Mid-span value of every run's own best-estimate line per batch",
-                        draw(
-                            "box_best_mid_span.png",
-                            lambda p: fig_box_mid_span(
-                                runs_mid, p, title="Mid-span best-estimate MR-IL per run"
-                            ),
-                        ),
-                    )
-                )
+    best = [
+        (_slug(b.path), b.damage.route, b.analysis.influence.lines[b.damage.route])
+        for b in done
+        if b.damage is not None and b.damage.route in b.analysis.influence.lines
+    ]
+    if best:
+        routes = sorted({r for _, r, _ in best})
         figs.append(
             (
-                "Mid-span MR-IL of every run per batch (Figures 12-13)",
+                f"Best-estimate MR-IL per batch (route {', '.join(routes)}: profile and "
+                "track compliance removed; what D1 and D2 are read on)",
                 draw(
-                    "box_mid_span.png",
-                    lambda p: fig_box_mid_span(
-                        [(_slug(b.path), b.analysis.influence.mid_span_runs) for b in done], p
+                    "best_mr_il.png",
+                    lambda p: fig_mean_il(
+                        [(n, ln.x, ln.value) for n, _, ln in best],
+                        p,
+                        title=f"Best-estimate MR-IL ({', '.join(routes)})",
                     ),
                 ),
             )
         )
-        tracks = [
-            (_slug(b.path), t.grid, t.mean_ap_d1, t.sd_d1_mm)
-            for b in done
-            if (t := b.analysis.track) is not None
-        ]
-        if tracks:
+        runs_mid = [(n, ln.run_mid) for n, _, ln in best if len(ln.run_mid)]
+        if runs_mid:
             figs.append(
                 (
-                    "Track condition: off-bridge batch-mean AP in the 3-25 m band (EN 13848 D1)",
-                    draw("track_condition.png", lambda p: fig_track(tracks, p)),
+                    "Mid-span value of every run's own best-estimate line per batch",
+                    draw(
+                        "box_best_mid_span.png",
+                        lambda p: fig_box_mid_span(
+                            runs_mid, p, title="Mid-span best-estimate MR-IL per run"
+                        ),
+                    ),
                 )
             )
-        first = done[0].analysis
-        prof = first.profiles.runs[0]
-        L = first.batch.site.bridge_length_m
-        sel = (first.profiles.grid > -L) & (first.profiles.grid < 2 * L)
-        ap = {f"axle {h + 1}": prof.ap[h, sel] for h in range(min(2, prof.ap.shape[0]))}
+    figs.append(
+        (
+            "Mid-span MR-IL of every run per batch (Figures 12-13)",
+            draw(
+                "box_mid_span.png",
+                lambda p: fig_box_mid_span(
+                    [(_slug(b.path), b.analysis.influence.mid_span_runs) for b in done], p
+                ),
+            ),
+        )
+    )
+    return figs
+
+
+def _track_figures(done, draw) -> list:
+    """(caption, path) of the track-condition figure and the first run's AP over the bridge."""
+    figs = []
+    tracks = [
+        (_slug(b.path), t.grid, t.mean_ap_d1, t.sd_d1_mm)
+        for b in done
+        if (t := b.analysis.track) is not None
+    ]
+    if tracks:
         figs.append(
             (
-                f"AP over the bridge, {_slug(first.path)} run 1 (Figure 11)",
-                draw(
-                    "ap_bridge.png",
-                    lambda p: fig_ap_bridge(first.profiles.grid[sel], ap, p, bridge_length_m=L),
-                ),
+                "Track condition: off-bridge batch-mean AP in the 3-25 m band (EN 13848 D1)",
+                draw("track_condition.png", lambda p: fig_track(tracks, p)),
             )
         )
-        for b in done:
-            if b.analysis.calibration is None:
-                continue
-            props, batch = b.analysis.properties, b.analysis.batch
-            keys = (*LOCAL[batch.vehicle.model], "speed_mps")  # m_v, I_v or m_s, I_s
-            est = {k: [r.local.get(k) for r in props.runs] for k in keys[:2]}
-            est["speed_mps"] = [r.speed_mps for r in props.runs]
-            start = {k: [batch.vehicle.local_mean.get(k)] * len(props.runs) for k in keys[:2]}
-            start["speed_mps"] = [r.speed_gps_mps for r in batch.runs]
-            truth = (truths or {}).get(b.path)
-            true = None
-            if truth and "runs" in truth:
-                true = {k: [r.get(k) for r in truth["runs"]] for k in keys}
-                true = {k: v for k, v in true.items() if None not in v}
-            name = f"properties_{_slug(b.path)}.png"
-            figs.append(
-                (
-                    f"Calibrated properties per run, {_slug(b.path)} (Figure 10)",
-                    draw(name, partial(fig_properties, est, true=true, start=start)),
-                )
+    first = done[0].analysis
+    prof = first.profiles.runs[0]
+    L = first.batch.site.bridge_length_m
+    sel = (first.profiles.grid > -L) & (first.profiles.grid < 2 * L)
+    ap = {f"axle {h + 1}": prof.ap[h, sel] for h in range(min(2, prof.ap.shape[0]))}
+    figs.append(
+        (
+            f"AP over the bridge, {_slug(first.path)} run 1 (Figure 11)",
+            draw(
+                "ap_bridge.png",
+                lambda p: fig_ap_bridge(first.profiles.grid[sel], ap, p, bridge_length_m=L),
+            ),
+        )
+    )
+    return figs
+
+
+def _property_figures(done, draw, truths) -> list:
+    """(caption, path) of each batch's calibrated properties per run (the truth beside them
+    where given)."""
+    figs = []
+    for b in done:
+        if b.analysis.calibration is None:
+            continue
+        props, batch = b.analysis.properties, b.analysis.batch
+        keys = (*LOCAL[batch.vehicle.model], "speed_mps")  # m_v, I_v or m_s, I_s
+        est = {k: [r.local.get(k) for r in props.runs] for k in keys[:2]}
+        est["speed_mps"] = [r.speed_mps for r in props.runs]
+        start = {k: [batch.vehicle.local_mean.get(k)] * len(props.runs) for k in keys[:2]}
+        start["speed_mps"] = [r.speed_gps_mps for r in batch.runs]
+        truth = (truths or {}).get(b.path)
+        true = None
+        if truth and "runs" in truth:
+            true = {k: [r.get(k) for r in truth["runs"]] for k in keys}
+            true = {k: v for k, v in true.items() if None not in v}
+        name = f"properties_{_slug(b.path)}.png"
+        figs.append(
+            (
+                f"Calibrated properties per run, {_slug(b.path)} (Figure 10)",
+                draw(name, partial(fig_properties, est, true=true, start=start)),
             )
+        )
+    return figs
+
+
+def _summary_md(result, data) -> list[str]:
+    """The report's title, its one-paragraph key and the table of D per batch."""
     rows = []
     for r in data["batches"]:
         ci1, ci2 = r.get("D1_ci95"), r.get("D2_ci95")
@@ -421,6 +421,13 @@ def write_assessment(
         markdown_table(header, rows),
         "",
     ]
+    return md
+
+
+def _refinement_md(data, draw) -> tuple[list[str], list]:
+    """The refinement and track-compliance section and its figure (none without
+    refinement records)."""
+    md, figs = [], []
     ref_rows = [
         [
             r["path"],
@@ -471,6 +478,38 @@ def write_assessment(
                 ),
             )
         )
+    return md, figs
+
+
+def write_assessment(
+    out: Path, result, truths: dict | None = None, rendered: dict | None = None
+) -> Path:
+    """``out/assessment.json``, the figures and ``out/report.md`` of an assessment.
+
+    ``truths`` optionally maps a batch path to its ``truth.json`` (synthetic batches), to
+    draw the true properties beside the calibrated ones; the analysis never reads it.
+    ``rendered`` maps figure file names to PNG bytes drawn already (elsewhere, from the
+    same data: :func:`analysis_figures`), which are written instead of drawn again.
+    """
+    from .assess import assessment_json
+    from .batch import write_json
+
+    out = Path(out)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    draw = _drawer(fig_dir, rendered or {})
+    data = assessment_json(result)
+    write_json(out / "assessment.json", data)
+    done = [b for b in result.batches if b.analysis is not None]
+    figs = []
+    if done:
+        figs += _line_figures(done, draw)
+        figs += _track_figures(done, draw)
+        figs += _property_figures(done, draw, truths)
+    md = _summary_md(result, data)
+    ref_md, ref_figs = _refinement_md(data, draw)
+    md += ref_md
+    figs += ref_figs
     for caption, path in figs:
         md += [f"## {caption}", "", f"![{caption}](figures/{Path(path).name})", ""]
     (out / "report.md").write_text("\n".join(md), encoding="utf-8")
