@@ -192,136 +192,34 @@ def calibrate_fleet_globals(
         ``prior_sd``, ``batches`` (their count)
     """
     batches = list(batches)
-    if not batches:
-        raise CalibrationError("no batch to calibrate the global properties on")
-    properties = list(properties) if properties is not None else [None] * len(batches)
-    for batch in batches:
-        if batch.vehicle.model != CARRIAGE or analysis != "carriage":
-            raise CalibrationError(
-                f"{batch.path}: global calibration needs a carriage batch and analysis"
-            )
-    bad = [k for k in keys if k not in GLOBAL_KEYS]
-    if bad:
-        raise CalibrationError(f"cannot calibrate global(s) {bad}: one of {GLOBAL_KEYS}")
-    if mass_level not in ("site-mean", "data"):
-        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
+    g_ref = _check_fleet(batches, keys, analysis, mass_level)
     t0 = time.perf_counter()
-    first = batches[0]
-    g_ref = {k: float(first.vehicle.global_[k]) for k in keys}
-    for batch in batches[1:]:
-        if any(abs(batch.vehicle.global_[k] - g_ref[k]) > 1e-9 * abs(g_ref[k]) for k in keys):
-            raise CalibrationError(
-                f"{batch.path}: other reference globals than {first.path}: not one vehicle"
-            )
     if problem_options is None:
         problem_options = global_band_options(batches)
-    parts = []
-    for batch, pr in zip(batches, properties, strict=True):
-        props0 = pr or default_properties(batch)
-        problem = build_problem(batch, analysis, problem_options)
-        theta0 = problem.start()
-        by_file = {r.file: r for r in props0.runs}
-        for i, f in enumerate(problem.files):
-            r = by_file.get(f)
-            if r is not None:
-                theta0[i] = [r.local["m_v"], r.local["I_v"], r.speed_mps]
-        theta0 = np.clip(theta0, problem.lower, problem.upper)
-        parts.append((batch, props0, problem, theta0))
-    props_first = parts[0][1]
-    y_g0 = np.array([np.log(float(props_first.global_.get(k, g_ref[k])) / g_ref[k]) for k in keys])
-    ng = len(keys)
-    sizes = [int(pt[2].free.sum()) * pt[2].n_runs for pt in parts]
-    offs = np.concatenate([[ng], ng + np.cumsum(sizes)])
-    cache: dict = {}
-
-    def glob(batch, yg):
-        g = {k: g_ref[k] * float(np.exp(v)) for k, v in zip(keys, yg, strict=True)}
-        return dict(batch.vehicle.global_) | g
-
-    def probs_at(yg):
-        key = tuple(np.round(yg, 12))
-        if key not in cache:
-            if len(cache) > 16:
-                cache.clear()
-            cache[key] = [rebuild(pb, b, glob(b, yg)) for b, _, pb, _ in parts]
-        return cache[key]
-
-    def unpack(p, j):
-        _, _, problem, theta0 = parts[j]
-        free, ref = problem.free, problem.theta_ref
-        th = theta0.copy()
-        th[:, free] = p[offs[j] : offs[j + 1]].reshape(problem.n_runs, -1) * ref[:, free]
-        return th
-
-    def fun(p):
-        probs = probs_at(p[:ng])
-        res = [pb.residuals(unpack(p, j)) for j, pb in enumerate(probs)]
-        return np.concatenate(res + [p[:ng] / prior_sd])
-
-    def jac(p):
-        probs = probs_at(p[:ng])
-        blocks = []
-        for j, pb in enumerate(probs):
-            b, _, problem, _ = parts[j]
-            th = unpack(p, j)
-            r0, Jt = pb.residuals(th, jacobian=True)
-            Jg = np.zeros((len(r0), ng))
-            for k in range(ng):
-                yg = p[:ng].copy()
-                yg[k] += _FD_STEP
-                Jg[:, k] = (rebuild(problem, b, glob(b, yg)).residuals(th) - r0) / _FD_STEP
-            row = np.zeros((len(r0), len(p)))
-            row[:, :ng] = Jg
-            row[:, offs[j] : offs[j + 1]] = Jt * problem.theta_ref[:, problem.free].ravel()[None]
-            blocks.append(row)
-        prior = np.zeros((ng, len(p)))
-        prior[:, :ng] = np.eye(ng) / prior_sd
-        return np.vstack(blocks + [prior])
-
-    p0 = np.concatenate(
-        [y_g0] + [(th / pb.theta_ref)[:, pb.free].ravel() for _, _, pb, th in parts]
-    )
-    lo = np.concatenate(
-        [np.full(ng, -bound)]
-        + [(pb.lower / pb.theta_ref)[:, pb.free].ravel() for *_, pb, _ in parts]
-    )
-    hi = np.concatenate(
-        [np.full(ng, bound)]
-        + [(pb.upper / pb.theta_ref)[:, pb.free].ravel() for *_, pb, _ in parts]
-    )
-    p0 = np.clip(p0, lo + 1e-9, hi - 1e-9)
-    f0 = 0.5 * float(np.sum(fun(p0) ** 2))
+    properties = list(properties) if properties is not None else [None] * len(batches)
+    parts = _fleet_parts(batches, properties, analysis, problem_options)
+    fit = _JointFit(keys, g_ref, parts, prior_sd)
+    p0, lo, hi = fit.start_and_bounds(bound)
+    f0 = 0.5 * float(np.sum(fit.fun(p0) ** 2))
     res = least_squares(
-        fun,
+        fit.fun,
         p0,
-        jac=jac,
+        jac=fit.jac,
         bounds=(lo, hi),
         x_scale="jac",
         method="trf",
         max_nfev=max_nfev,
         **lsq_options,
     )
+    ng = len(keys)
     try:
-        H = res.jac.T @ res.jac
-        cov = np.linalg.pinv(H)
+        cov = np.linalg.pinv(res.jac.T @ res.jac)
         post = np.sqrt(np.clip(np.diag(cov)[:ng], 0, None))
     except np.linalg.LinAlgError:
         cov = np.full((len(res.x), len(res.x)), np.nan)
         post = np.full(ng, np.nan)
-    joint = _phi_joint(cov, keys, prior_sd, parts, res.x, offs)
-    phi_cov = [phi_block(joint, j, j) for j in range(len(parts))]
-    out = []
-    for j, (batch, props0, problem, _) in enumerate(parts):
-        theta = unpack(res.x, j)
-        if mass_level == "site-mean":
-            theta = problem.anchor(theta)
-        runs = tuple(
-            RunProperties(f, {"m_v": float(th[0]), "I_v": float(th[1])}, float(th[2]))
-            for f, th in zip(problem.files, theta, strict=True)
-        )
-        out.append(
-            Properties(batch.vehicle.model, glob(batch, res.x[:ng]), runs, dict(props0.extra))
-        )
+    joint = _phi_joint(cov, keys, prior_sd, parts, res.x, fit.offs)
+    out = [fit.properties(res.x, j, mass_level) for j in range(len(parts))]
     g = out[0].global_
     info = {
         "ratio": {k: g[k] / g_ref[k] for k in keys},
@@ -334,10 +232,155 @@ def calibrate_fleet_globals(
         "prior_sd": prior_sd,
         "batches": len(parts),
         "phi_keys": PHI_KEYS,
-        "phi_cov": phi_cov,
+        "phi_cov": [phi_block(joint, j, j) for j in range(len(parts))],
         "phi_joint": joint,
     }
     return out, info
+
+
+def _check_fleet(batches, keys, analysis: str, mass_level: str) -> dict:
+    """The reference globals of ``keys`` that the batches share (CalibrationError unless
+    they are carriage batches of one vehicle, the keys globals and the level known)."""
+    if not batches:
+        raise CalibrationError("no batch to calibrate the global properties on")
+    for batch in batches:
+        if batch.vehicle.model != CARRIAGE or analysis != "carriage":
+            raise CalibrationError(
+                f"{batch.path}: global calibration needs a carriage batch and analysis"
+            )
+    bad = [k for k in keys if k not in GLOBAL_KEYS]
+    if bad:
+        raise CalibrationError(f"cannot calibrate global(s) {bad}: one of {GLOBAL_KEYS}")
+    if mass_level not in ("site-mean", "data"):
+        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
+    first = batches[0]
+    g_ref = {k: float(first.vehicle.global_[k]) for k in keys}
+    for batch in batches[1:]:
+        if any(abs(batch.vehicle.global_[k] - g_ref[k]) > 1e-9 * abs(g_ref[k]) for k in keys):
+            raise CalibrationError(
+                f"{batch.path}: other reference globals than {first.path}: not one vehicle"
+            )
+    return g_ref
+
+
+def _fleet_parts(batches, properties, analysis: str, problem_options) -> list:
+    """Per batch: (batch, start properties, its problem, its start θ from those
+    properties' locals and speeds, clipped to the problem's box)."""
+    parts = []
+    for batch, pr in zip(batches, properties, strict=True):
+        props0 = pr or default_properties(batch)
+        problem = build_problem(batch, analysis, problem_options)
+        theta0 = problem.start()
+        by_file = {r.file: r for r in props0.runs}
+        for i, f in enumerate(problem.files):
+            r = by_file.get(f)
+            if r is not None:
+                theta0[i] = [r.local["m_v"], r.local["I_v"], r.speed_mps]
+        theta0 = np.clip(theta0, problem.lower, problem.upper)
+        parts.append((batch, props0, problem, theta0))
+    return parts
+
+
+class _JointFit:
+    """The joint least-squares problem of :func:`calibrate_fleet_globals`.
+
+    Unknowns ``p = [ln(g / g_ref) (one per key), θ/θ_ref of every batch's free locals]``;
+    residuals: every batch's own (its problem rebuilt at the trial g) and the prior's
+    ``ln(g / g_ref) / prior_sd``.
+    """
+
+    def __init__(self, keys, g_ref: dict, parts: list, prior_sd: float):
+        self.keys, self.g_ref, self.parts, self.prior_sd = keys, g_ref, parts, prior_sd
+        self.ng = len(keys)
+        sizes = [int(pt[2].free.sum()) * pt[2].n_runs for pt in parts]
+        self.offs = np.concatenate([[self.ng], self.ng + np.cumsum(sizes)])
+        self._cache: dict = {}
+
+    def glob(self, batch, yg) -> dict:
+        g = {k: self.g_ref[k] * float(np.exp(v)) for k, v in zip(self.keys, yg, strict=True)}
+        return dict(batch.vehicle.global_) | g
+
+    def problems_at(self, yg) -> list:
+        """Every batch's problem at the trial ln g (the last 17 kept)."""
+        key = tuple(np.round(yg, 12))
+        if key not in self._cache:
+            if len(self._cache) > 16:
+                self._cache.clear()
+            self._cache[key] = [rebuild(pb, b, self.glob(b, yg)) for b, _, pb, _ in self.parts]
+        return self._cache[key]
+
+    def unpack(self, p, j) -> np.ndarray:
+        """Batch ``j``'s θ (runs × [m_v, I_v, v]) from the unknowns."""
+        _, _, problem, theta0 = self.parts[j]
+        free, ref = problem.free, problem.theta_ref
+        th = theta0.copy()
+        th[:, free] = p[self.offs[j] : self.offs[j + 1]].reshape(problem.n_runs, -1) * ref[:, free]
+        return th
+
+    def fun(self, p) -> np.ndarray:
+        probs = self.problems_at(p[: self.ng])
+        res = [pb.residuals(self.unpack(p, j)) for j, pb in enumerate(probs)]
+        return np.concatenate(res + [p[: self.ng] / self.prior_sd])
+
+    def jac(self, p) -> np.ndarray:
+        """Analytic in θ (each problem's own), forward differences in ln g."""
+        ng = self.ng
+        probs = self.problems_at(p[:ng])
+        blocks = []
+        for j, pb in enumerate(probs):
+            b, _, problem, _ = self.parts[j]
+            th = self.unpack(p, j)
+            r0, Jt = pb.residuals(th, jacobian=True)
+            Jg = np.zeros((len(r0), ng))
+            for k in range(ng):
+                yg = p[:ng].copy()
+                yg[k] += _FD_STEP
+                Jg[:, k] = (rebuild(problem, b, self.glob(b, yg)).residuals(th) - r0) / _FD_STEP
+            row = np.zeros((len(r0), len(p)))
+            row[:, :ng] = Jg
+            lo, hi = self.offs[j], self.offs[j + 1]
+            row[:, lo:hi] = Jt * problem.theta_ref[:, problem.free].ravel()[None]
+            blocks.append(row)
+        prior = np.zeros((ng, len(p)))
+        prior[:, :ng] = np.eye(ng) / self.prior_sd
+        return np.vstack(blocks + [prior])
+
+    def start_and_bounds(self, bound: float):
+        """The start (the first batch's globals and every batch's θ) and the box:
+        ``|ln(g / g_ref)| <= bound`` and each problem's own bounds on θ."""
+        parts, ng = self.parts, self.ng
+        props_first = parts[0][1]
+        y_g0 = np.array(
+            [np.log(float(props_first.global_.get(k, self.g_ref[k])) / self.g_ref[k])
+             for k in self.keys]
+        )  # fmt: skip
+        p0 = np.concatenate(
+            [y_g0] + [(th / pb.theta_ref)[:, pb.free].ravel() for _, _, pb, th in parts]
+        )
+        lo = np.concatenate(
+            [np.full(ng, -bound)]
+            + [(pb.lower / pb.theta_ref)[:, pb.free].ravel() for *_, pb, _ in parts]
+        )
+        hi = np.concatenate(
+            [np.full(ng, bound)]
+            + [(pb.upper / pb.theta_ref)[:, pb.free].ravel() for *_, pb, _ in parts]
+        )
+        return np.clip(p0, lo + 1e-9, hi - 1e-9), lo, hi
+
+    def properties(self, x, j: int, mass_level: str) -> Properties:
+        """Batch ``j``'s properties at the solution ``x`` (its masses scaled to the site
+        mean with ``mass_level="site-mean"``)."""
+        batch, props0, problem, _ = self.parts[j]
+        theta = self.unpack(x, j)
+        if mass_level == "site-mean":
+            theta = problem.anchor(theta)
+        runs = tuple(
+            RunProperties(f, {"m_v": float(th[0]), "I_v": float(th[1])}, float(th[2]))
+            for f, th in zip(problem.files, theta, strict=True)
+        )
+        return Properties(
+            batch.vehicle.model, self.glob(batch, x[: self.ng]), runs, dict(props0.extra)
+        )
 
 
 def _phi_rows(keys, problem, x, off) -> np.ndarray:
