@@ -153,42 +153,12 @@ def _check_length(batch: Batch, x_start, opt: ProblemOptions) -> float:
     return float(x_start[k])
 
 
-def build_problem(
-    batch: Batch,
-    analysis: str = "carriage",
-    options: ProblemOptions | None = None,
-    speeds_prior: np.ndarray | None = None,
-) -> CalibrationProblem:
-    """Build the calibration problem of a batch (off-bridge data only).
+def _speed_priors(batch: Batch, props, analysis: str, opt, speeds_prior):
+    """Each run's delay-based speed (sd, correlation), the prior's centre, sd and box.
 
-    Parameters
-    ----------
-    batch : Batch
-    analysis : {"carriage", "halfcar"}
-        ``"halfcar"``: the half-car standing for bogie 1 (Section 6.2) has no local
-        mass unknowns (its masses are the bogie's, global); only the speeds are found.
-    options : ProblemOptions
-    speeds_prior : ndarray (n,), optional
-        Centre of the speed prior (default: the delay-based speeds of :mod:`.speed`).
-
-    Raises
-    ------
-    CalibrationError
-        If the common off-bridge stretch is too short, or the priors are unusable.
+    Returns ``gps, t_entry, (dspeed, dsd, corr), (v_prior, v_sd, v_lo, v_hi)``.
     """
-    opt = options or ProblemOptions()
-    props = default_properties(batch)
     n = len(batch.runs)
-    if batch.vehicle.model != CARRIAGE:
-        # A 2-axle batch: its local masses are those of the measured body itself; they
-        # enter the AP linearly, but the objective of Eq 11 with two axles determines
-        # little beyond the speed, so the site means are kept (as for the half-car).
-        local_keys: tuple[str, ...] = ()
-    else:
-        local_keys = LOCAL_KEYS[CARRIAGE] if analysis == "carriage" else ()
-    fs = batch.sample_rate_hz
-
-    # --- speeds: delay-based estimates, the prior centre
     gps = np.array([r.speed_gps_mps for r in batch.runs])
     t_entry = np.array([r.bridge_entry_time_s for r in batch.runs])
     # Records too short even at the fastest speed a GPS reading allows are refused before
@@ -204,25 +174,18 @@ def build_problem(
             dspeed[i], dsd[i], corr[i] = gps[i], 0.05 * gps[i], 0.0
         else:
             dspeed[i], dsd[i], corr[i] = best.speed_mps, best.sd_mps, best.correlation
-    bad = corr < MIN_CORRELATION  # the runs on their GPS reading
     v_prior = dspeed if speeds_prior is None else np.asarray(speeds_prior)
     v_sd = np.maximum(dsd, opt.speed_prior_sd_min * v_prior)
     bound = np.maximum(opt.speed_bound, 3 * v_sd / v_prior)
     v_lo, v_hi = v_prior * (1 - bound), v_prior * (1 + bound)
+    return gps, t_entry, (dspeed, dsd, corr), (v_prior, v_sd, v_lo, v_hi)
 
-    # --- band and rates
-    f_cut = float(v_prior.min() / opt.min_wavelength_m)
-    fs_base_target = min(opt.base_oversampling * f_cut, fs)
-    dx = opt.dx_m or opt.min_wavelength_m / 4
 
-    # --- grid: every axle of every run inside [t_skip, its own bridge entry - margin]
-    sys0 = props.vehicle(0, analysis).system()
-    offsets = np.asarray(sys0.axle_offsets_m, float)
-    x_lo = _check_length(batch, v_lo * (opt.t_skip_s - t_entry), opt)  # axle 1 at t_skip
-    x_hi = -opt.margin_m
-    grid = np.arange(np.ceil(x_lo / dx), np.floor(x_hi / dx) + 1) * dx
-
-    # --- per run: base and body forcing
+def _run_operators(batch: Batch, props, analysis: str, opt, t_entry, offsets, v_lo, f_cut,
+                   fs_base_target):  # fmt: skip
+    """Every run's AP operator off the bridge, low-passed, decimated and as B-spline
+    coefficients: ``base_coef, dt_base, body_force, dt_body, body_c, body_k, Pc, Pk``."""
+    n, fs = len(batch.runs), batch.sample_rate_hz
     bases, forces = [], []
     Pc = Pk = None
     body_c = body_k = np.zeros(0)
@@ -259,10 +222,84 @@ def build_problem(
         dt_body = dt_base
         Pc = np.zeros((len(offsets), 0))
         Pk = np.zeros((len(offsets), 0))
+    return base_coef, dt_base, body_force, dt_body, body_c, body_k, Pc, Pk
+
+
+def _with_sigma(prob: CalibrationProblem, dx: float, opt) -> CalibrationProblem:
+    """The problem with its σ set from the misfit at its start point."""
+    n, offsets, grid = len(prob.files), prob.offsets, prob.grid
+    # σ: RMS misfit per grid point at the start point, inflated so that the K correlated
+    # grid points of an axle count as the L / (λ_min / 2) independent samples they hold.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        raw = float(prob.data_misfit(prob.grid_aps(prob.start())))
+    per_point = raw / (n * len(offsets) * len(grid))
+    independence = min(2 * dx / opt.min_wavelength_m, 1.0)
+    sigma = float(np.sqrt(per_point / independence)) if per_point > 0 else 1e-9
+    return replace(prob, sigma=sigma, info=prob.info | {"sigma_start_m": np.sqrt(per_point)})
+
+
+def build_problem(
+    batch: Batch,
+    analysis: str = "carriage",
+    options: ProblemOptions | None = None,
+    speeds_prior: np.ndarray | None = None,
+) -> CalibrationProblem:
+    """Build the calibration problem of a batch (off-bridge data only).
+
+    Parameters
+    ----------
+    batch : Batch
+    analysis : {"carriage", "halfcar"}
+        ``"halfcar"``: the half-car standing for bogie 1 (Section 6.2) has no local
+        mass unknowns (its masses are the bogie's, global); only the speeds are found.
+    options : ProblemOptions
+    speeds_prior : ndarray (n,), optional
+        Centre of the speed prior (default: the delay-based speeds of :mod:`.speed`).
+
+    Raises
+    ------
+    CalibrationError
+        If the common off-bridge stretch is too short, or the priors are unusable.
+    """
+    opt = options or ProblemOptions()
+    props = default_properties(batch)
+    n = len(batch.runs)
+    if batch.vehicle.model != CARRIAGE:
+        # A 2-axle batch: its local masses are those of the measured body itself; they
+        # enter the AP linearly, but the objective of Eq 11 with two axles determines
+        # little beyond the speed, so the site means are kept (as for the half-car).
+        local_keys: tuple[str, ...] = ()
+    else:
+        local_keys = LOCAL_KEYS[CARRIAGE] if analysis == "carriage" else ()
+    fs = batch.sample_rate_hz
+
+    # --- speeds: delay-based estimates, the prior centre
+    gps, t_entry, (dspeed, dsd, corr), (v_prior, v_sd, v_lo, v_hi) = _speed_priors(
+        batch, props, analysis, opt, speeds_prior
+    )
+    bad = corr < MIN_CORRELATION  # the runs on their GPS reading
+
+    # --- band and rates
+    f_cut = float(v_prior.min() / opt.min_wavelength_m)
+    fs_base_target = min(opt.base_oversampling * f_cut, fs)
+    dx = opt.dx_m or opt.min_wavelength_m / 4
+
+    # --- grid: every axle of every run inside [t_skip, its own bridge entry - margin]
+    sys0 = props.vehicle(0, analysis).system()
+    offsets = np.asarray(sys0.axle_offsets_m, float)
+    x_lo = _check_length(batch, v_lo * (opt.t_skip_s - t_entry), opt)  # axle 1 at t_skip
+    x_hi = -opt.margin_m
+    grid = np.arange(np.ceil(x_lo / dx), np.floor(x_hi / dx) + 1) * dx
+
+    # --- per run: base and body forcing
+    base_coef, dt_base, body_force, dt_body, body_c, body_k, Pc, Pk = _run_operators(
+        batch, props, analysis, opt, t_entry, offsets, v_lo, f_cut, fs_base_target
+    )
     # the grid must stay inside every run's samples at every allowed speed
     tmax = np.max(t_entry + (grid[-1] + offsets[-1]) / v_lo)
     body_short = len(body_c) and tmax / dt_body + 3 > body_force.shape[-1]
-    if tmax / dt_base + 3 > N or body_short:
+    if tmax / dt_base + 3 > base_coef.shape[-1] or body_short:
         raise CalibrationError(f"{batch.path}: a run record ends before its last off-bridge axle")
 
     # --- scaling, priors, box
@@ -303,15 +340,7 @@ def build_problem(
         options=opt,
         info={"f_cut_hz": f_cut, "delay_correlation": corr, "delay_failed": bad},
     )
-    # σ: RMS misfit per grid point at the start point, inflated so that the K correlated
-    # grid points of an axle count as the L / (λ_min / 2) independent samples they hold.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        raw = float(prob.data_misfit(prob.grid_aps(prob.start())))
-    per_point = raw / (n * len(offsets) * len(grid))
-    independence = min(2 * dx / opt.min_wavelength_m, 1.0)
-    sigma = float(np.sqrt(per_point / independence)) if per_point > 0 else 1e-9
-    return replace(prob, sigma=sigma, info=prob.info | {"sigma_start_m": np.sqrt(per_point)})
+    return _with_sigma(prob, dx, opt)
 
 
 def _operator_parts(sysm, signals, dt):
