@@ -116,148 +116,18 @@ def ipopt_condensed(
     """
     import casadi as ca
 
+    from .callbacks import CondensedEvaluator, Grad, Hess, Obj
+
     pb = problem
     free = pb.free
     n, nf = pb.n_runs, int(free.sum())
     ref = pb.theta_ref
     theta0 = pb.anchored_if_asked(np.asarray(start if start is not None else pb.start(), float))
-    cache = {}
-    history = []
-    t0, c0 = time.perf_counter(), time.process_time()
-
-    def theta_of(z):
-        th = theta0.copy()
-        th[:, free] = np.asarray(z).reshape(n, nf) * ref[:, free]
-        return th
-
-    def evaluate(z, need_jac):
-        key = (np.asarray(z).tobytes(), need_jac)
-        if key not in cache:
-            if len(cache) > 8:
-                cache.clear()
-            if need_jac:
-                r, J = pb.residuals(theta_of(z), jacobian=True)
-                cache[key] = (r, J * ref[:, free].ravel()[None, :])
-            else:
-                cache[key] = (pb.residuals(theta_of(z)), None)
-        return cache[key]
-
+    c0 = time.process_time()
+    ev = CondensedEvaluator(pb, theta0)
+    t0, theta_of, history = ev.t0, ev.theta_of, ev.history
     N = n * nf
-
-    class Hess(ca.Callback):
-        def __init__(self):
-            ca.Callback.__init__(self)
-            self.construct("gn_hess", {})
-
-        def get_n_in(self):
-            return 4
-
-        def get_n_out(self):
-            return 1
-
-        def get_name_in(self, i):
-            return ("x", "p", "lam_f", "lam_g")[i]
-
-        def get_name_out(self, i):
-            return "triu_hess_gamma_x_x"
-
-        def get_sparsity_in(self, i):
-            return [
-                ca.Sparsity.dense(N),
-                ca.Sparsity(0, 0),
-                ca.Sparsity.scalar(),
-                ca.Sparsity.dense(pb.n_anchor),
-            ][i]
-
-        def get_sparsity_out(self, i):
-            return ca.Sparsity.upper(N)
-
-        def eval(self, arg):
-            z = np.asarray(arg[0]).ravel()
-            _, J = evaluate(z, True)
-            H = float(arg[2]) * (J.T @ J)
-            return [ca.triu(ca.DM(H))]
-
-    class Grad(ca.Callback):
-        def __init__(self):
-            ca.Callback.__init__(self)
-            self.construct("grad_f", {})
-
-        def get_n_in(self):
-            return 2
-
-        def get_n_out(self):
-            return 2
-
-        def get_name_in(self, i):
-            return ("x", "p")[i]
-
-        def get_name_out(self, i):
-            return ("f", "grad_f_x")[i]
-
-        def get_sparsity_in(self, i):
-            return [ca.Sparsity.dense(N), ca.Sparsity(0, 0)][i]
-
-        def get_sparsity_out(self, i):
-            return [ca.Sparsity.scalar(), ca.Sparsity.dense(N)][i]
-
-        def eval(self, arg):
-            z = np.asarray(arg[0]).ravel()
-            r, J = evaluate(z, True)
-            return [0.5 * float(r @ r), J.T @ r]
-
-    class Obj(ca.Callback):
-        def __init__(self):
-            ca.Callback.__init__(self)
-            self.construct("f", {})
-
-        def get_n_in(self):
-            return 1
-
-        def get_n_out(self):
-            return 1
-
-        def get_sparsity_in(self, i):
-            return ca.Sparsity.dense(N)
-
-        def get_sparsity_out(self, i):
-            return ca.Sparsity.scalar()
-
-        def eval(self, arg):
-            r, _ = evaluate(np.asarray(arg[0]).ravel(), False)
-            f = 0.5 * float(r @ r)
-            history.append((time.perf_counter() - t0, f))
-            return [f]
-
-        def has_jacobian(self):
-            return True
-
-        def get_jacobian(self, name, inames, onames, opts):
-            self._jac = Jac(name, opts)
-            return self._jac
-
-    class Jac(ca.Callback):
-        def __init__(self, name, opts):
-            ca.Callback.__init__(self)
-            self.construct(name, opts)
-
-        def get_n_in(self):
-            return 2
-
-        def get_n_out(self):
-            return 1
-
-        def get_sparsity_in(self, i):
-            return [ca.Sparsity.dense(N), ca.Sparsity.scalar()][i]
-
-        def get_sparsity_out(self, i):
-            return ca.Sparsity.dense(1, N)
-
-        def eval(self, arg):
-            r, J = evaluate(np.asarray(arg[0]).ravel(), True)
-            return [ca.DM(J.T @ r).T]
-
-    obj, grad, hess = Obj(), Grad(), Hess()
+    obj, grad, hess = Obj(ev, N), Grad(ev, N), Hess(ev, N, pb.n_anchor)
     x = ca.MX.sym("z", N)
     g = []
     for j in range(pb.n_anchor):
