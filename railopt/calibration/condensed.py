@@ -18,7 +18,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .problem import CalibrationProblem
-from .solution import best_so_far
+from .solution import best_so_far, ipopt_report
 
 
 def least_squares_condensed(problem: CalibrationProblem, start=None, max_nfev: int = 100, **kw):
@@ -157,13 +157,4 @@ def ipopt_condensed(
         ubg=np.zeros(pb.n_anchor),
     )
     stats = solver.stats()
-    return theta_of(np.asarray(sol["x"]).ravel()), {
-        "objective": float(sol["f"]),
-        "converged": bool(stats.get("success", False)),
-        "history": best_so_far(history),
-        "evaluations": int(stats.get("n_call_nlp_f", 0)),
-        "iterations": int(stats.get("iter_count", 0)),
-        "status": stats.get("return_status", ""),
-        "seconds": time.perf_counter() - t0,
-        "cpu_seconds": time.process_time() - c0,
-    }
+    return theta_of(np.asarray(sol["x"]).ravel()), ipopt_report(sol, stats, history, t0, c0)

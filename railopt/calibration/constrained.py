@@ -46,7 +46,7 @@ import time
 import numpy as np
 
 from .problem import CalibrationProblem
-from .solution import best_so_far, iteration_callback
+from .solution import ipopt_report, iteration_callback
 
 #: IPOPT's linear solver for the KKT system: MUMPS (it ships with CasADi's IPOPT; the
 #: HSL solvers are not in the registries). Its automatic ordering: on a 10-run batch
@@ -492,15 +492,7 @@ def ipopt_constrained(
     build_cpu = time.process_time() - c0
     sol = solver(x0=nlp.x0(), lbx=lbx, ubx=ubx, lbg=0, ubg=0)
     stats = solver.stats()
-    return nlp.theta(sol["x"]), {
-        "objective": float(sol["f"]),
-        "converged": bool(stats.get("success", False)),
-        "history": best_so_far(history),
-        "evaluations": int(stats.get("n_call_nlp_f", 0)),
-        "iterations": int(stats.get("iter_count", 0)),
-        "status": stats.get("return_status", ""),
-        "seconds": time.perf_counter() - t0,
-        "cpu_seconds": time.process_time() - c0,
+    return nlp.theta(sol["x"]), ipopt_report(sol, stats, history, t0, c0) | {
         "build_cpu_seconds": build_cpu,
         "n_variables": nx,
         "n_constraints": int(gg.shape[0]),

@@ -13,6 +13,21 @@ def best_so_far(history):
     return best
 
 
+def ipopt_report(sol, stats: dict, history, t0: float, c0: float) -> dict:
+    """The report of an IPOPT solve through CasADi: objective, convergence, history,
+    evaluations, iterations, status, wall and CPU seconds since ``t0`` / ``c0``."""
+    return {
+        "objective": float(sol["f"]),
+        "converged": bool(stats.get("success", False)),
+        "history": best_so_far(history),
+        "evaluations": int(stats.get("n_call_nlp_f", 0)),
+        "iterations": int(stats.get("iter_count", 0)),
+        "status": stats.get("return_status", ""),
+        "seconds": time.perf_counter() - t0,
+        "cpu_seconds": time.process_time() - c0,
+    }
+
+
 def iteration_callback(nx: int, ng: int, history: list, t0: float):
     """A CasADi ``iteration_callback`` appending (wall seconds since ``t0``, objective)."""
     import casadi as ca
