@@ -96,9 +96,14 @@ def _truth(path: Path) -> dict:
     return json.loads((path / "truth.json").read_text())
 
 
-def _sample_rows(pairs, label, sens):
+def _sample_rows(pairs, label, sens, props=None):
+    """The page's rows of D for the batch pairs (``props``, if given, receives each batch's
+    analysed properties by path)."""
     rows = []
-    for b in assessment_json(assess(pairs, workers=2))["batches"]:
+    result = assess(pairs, workers=2)
+    if props is not None:
+        props.update({b.path: b.analysis.properties for b in result.batches if b.analysis})
+    for b in assessment_json(result)["batches"]:
         if b.get("vehicle"):
             sens.append((f"{label}: {Path(b['path']).name}", b["vehicle"]))
         t = _truth(Path(b["path"]))
@@ -189,23 +194,22 @@ def _sensitivity_rows(sens):
     return rows
 
 
-def _offbridge_fit(path: Path) -> list:
+def _offbridge_fit(path: Path, props) -> list:
     """What the axles' off-bridge difference adds: ``r_A − r_B = c (q_f + m_w q_w)``.
 
     ``q_f`` is the two wheels' primary-force difference and ``q_w`` minus their
     acceleration difference (:func:`railopt.apparent_profile.dynamic_wheel_loads`, linear
     in m_w): least squares for ``c`` and ``c m_w`` over the off-bridge rows of every run,
-    on the batch's own fitted globals. Returns the row of the page's table.
+    on the properties the batch was assessed with (its own fitted globals). Returns the
+    row of the page's table.
     """
     from dataclasses import replace
 
-    from railopt.assess import batch_properties
     from railopt.influence.references import offbridge_differences, offbridge_references
     from railopt.profiles import profile_batch
 
     batch = read_batch(path)
     truth = json.loads((path / "truth.json").read_text())
-    _, props, _, _ = batch_properties(batch, calibrate_globals=True)
     L, g = batch.site.bridge_length_m, dict(props.global_)
     y, q = {}, {}
     for m_w in (g["m_w"], 0.0):
@@ -224,10 +228,10 @@ def page_fleet(out: Path) -> None:
     t0 = time.perf_counter()
     tmp = ROOT / "out" / "validate"
     tmp.mkdir(parents=True, exist_ok=True)
-    rows, sens = [], []
+    rows, sens, analysed = [], [], {}
     for site, label in (("short-culvert", "two units"), ("sample-bridge", "one unit, unnamed")):
         pairs = [(str(DATA / site / b), read_batch(DATA / site / b)) for b in ("healthy", "later")]
-        rows += _sample_rows(pairs, f"{site} ({label})", sens)
+        rows += _sample_rows(pairs, f"{site} ({label})", sens, analysed)
     named = [_named(DATA / "sample-bridge" / b, "unit-7", tmp) for b in ("healthy", "later")]
     pairs = [(str(p), read_batch(p)) for p in named]
     rows += _sample_rows(pairs, "sample-bridge (unit named)", sens)
@@ -262,8 +266,8 @@ def page_fleet(out: Path) -> None:
         + OFFBRIDGE_TEXT
         + markdown_table(
             ["batch", "m_w true", "m_w prior", "m_w from the difference", "c (m/N)", "R²"],
-            [_offbridge_fit(DATA / s / b) for s in ("short-culvert", "sample-bridge")
-             for b in ("healthy", "later")],
+            [_offbridge_fit(DATA / s / b, analysed[str(DATA / s / b)])
+             for s in ("short-culvert", "sample-bridge") for b in ("healthy", "later")],
         )  # fmt: skip
         + "\n"
     )
