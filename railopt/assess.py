@@ -177,10 +177,9 @@ def analyse_batch(
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
     if joint is not None and (model == "carriage" or halfcar_masses == "calibrated"):
-        from .vehicle_uncertainty import VehicleUncertainty, load_gradient
+        from .vehicle_uncertainty import for_batch
 
-        vu = VehicleUncertainty(joint, unit, member, load_gradient(props))
-        il = replace(il, vehicle=vu)
+        il = replace(il, vehicle=for_batch(joint, unit, member, props))
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
     try:
@@ -479,6 +478,12 @@ def assessment_json(result: Assessment) -> dict:
             row["route"] = b.damage.route
             sd = b.damage.vehicle_sd_percent
             row["vehicle_sd_percent"] = list(sd)
+            if b.damage.one_unit_rms_percent is not None:
+                row["one_unit"] = (
+                    "the batch and its baselines name no unit, but their global properties "
+                    f"differ by one factor only (the rest {b.damage.one_unit_rms_percent:.2f} % "
+                    "RMS): taken as one unit and put at one load level (docs/fleet.md)"
+                )
             if sd[0] is not None and max(sd) > VEHICLE_NOTE_SD_PERCENT:
                 row["vehicle_note"] = (
                     f"the vehicles' uncertainty alone moves D1 / D2 by ±{1.96 * sd[0]:.1f} / "

@@ -38,6 +38,7 @@ import numpy as np
 
 from .errors import InputError, RailoptError
 from .influence import InfluenceLine
+from .unit_match import match_levels
 from .vehicle_uncertainty import ratio_variance
 
 #: How ``route="auto"`` picks the best estimate. The profile-free cross MR-IL when the
@@ -128,6 +129,10 @@ class DamageIndicators:
     #: Sd of ln(1 − D) from the vehicles of the batch and its baselines, % (D1, D2),
     #: included in the intervals; None where no batch carried its vehicle uncertainty.
     vehicle_sd_percent: tuple = (None, None)
+    #: Where the batch and its baselines named no unit but their globals differ by one
+    #: factor only (:mod:`railopt.unit_match`): that difference's residual RMS, %, and
+    #: they were put at one load level; None otherwise.
+    one_unit_rms_percent: float | None = None
 
     def to_json(self) -> dict:
         """The fields of ``assessment.json`` (issue 6) plus the per-route values."""
@@ -143,6 +148,7 @@ class DamageIndicators:
             "route": self.route,
             "by_route": {k: list(v) for k, v in self.by_route.items()},
             "vehicle_sd_percent": list(self.vehicle_sd_percent),
+            "one_unit_rms_percent": self.one_unit_rms_percent,
         }
 
 
@@ -260,9 +266,11 @@ def speed_slope(ils: Sequence[InfluenceLine], route: str, what: str, shared=None
     return num / den
 
 
-def _adjusted(il, route, what, beta, v_ref, shared=None):
-    """A batch's statistic and its replicates, compliance shared, at the reference speed."""
+def _adjusted(il, route, what, beta, v_ref, shared=None, factor=1.0):
+    """A batch's statistic and its replicates, compliance shared, at the reference speed,
+    times ``factor`` (its load level's correction, :mod:`railopt.unit_match`)."""
     value, boot, _ = _stats(il, route, what, shared)
+    value, boot = value * factor, boot * factor
     if beta == 0.0:
         return value, boot
     vb = il.boot_speed_mps[: len(boot)]
@@ -272,10 +280,14 @@ def _adjusted(il, route, what, beta, v_ref, shared=None):
     )
 
 
-def _pooled(baselines: Sequence[InfluenceLine], route, what, beta=0.0, v_ref=0.0, shared=None):
+def _pooled(baselines, route, what, beta=0.0, v_ref=0.0, shared=None, factors=None):
     """Run-weighted mean over the baselines of a statistic and of its replicates."""
     w = np.array([b.n_runs for b in baselines], float)
-    adj = [_adjusted(b, route, what, beta, v_ref, shared) for b in baselines]
+    factors = factors or [1.0] * len(baselines)
+    adj = [
+        _adjusted(b, route, what, beta, v_ref, shared, f)
+        for b, f in zip(baselines, factors, strict=True)
+    ]
     value = float(w @ np.array([a[0] for a in adj]) / w.sum())
     reps = [a[1] for a in adj]
     nb = min(len(r) for r in reps)
@@ -314,8 +326,16 @@ def _indicator(il, baselines, route, what, adjust=False):
         shared = _shared_offset(group, route)
         beta = speed_slope(group, route, what, shared)
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
-    h, hb = _pooled(baselines, route, what, beta, v_ref, shared)
-    dvalue, db = _adjusted(il, route, what, beta, v_ref, shared)
+    match = (
+        match_levels(
+            il.vehicle, [b.vehicle for b in baselines], [il.n_runs] + [b.n_runs for b in baselines]
+        )
+        if adjust
+        else None
+    )
+    f = match.factors if match is not None else [1.0] * (len(baselines) + 1)
+    h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
+    dvalue, db = _adjusted(il, route, what, beta, v_ref, shared, f[0])
     dval = float(_equal_alpha(h, dvalue, beta, v_ref))
     nb = min(len(db), len(hb))
     if nb >= 10:
@@ -323,10 +343,13 @@ def _indicator(il, baselines, route, what, adjust=False):
         ci = (float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5)))
     else:
         ci = (float("nan"), float("nan"))
-    var = ratio_variance(
-        il.vehicle, [b.vehicle for b in baselines], [b.n_runs for b in baselines], what
-    )
-    return dval, widened(dval, ci, var), beta, var
+    if match is not None:
+        var = match.var_log
+    else:
+        var = ratio_variance(
+            il.vehicle, [b.vehicle for b in baselines], [b.n_runs for b in baselines], what
+        )
+    return dval, widened(dval, ci, var), beta, var, match
 
 
 def widened(d: float, ci, var_log: float | None):
@@ -418,8 +441,8 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    d1, c1, b1, v1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
-    d2, c2, b2, v2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
+    d1, c1, b1, v1, match = _indicator(il, baseline_ils, route, "mid", speed_adjust)
+    d2, c2, b2, v2, _ = _indicator(il, baseline_ils, route, "area", speed_adjust)
     p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
     p2, pc2, *_ = _indicator(il, baseline_ils, "paper", "area")
     by_route = {}
@@ -448,4 +471,5 @@ def damage(
         speed_slope_per_mps=(b1, b2),
         same_track_baselines=track_matched,
         vehicle_sd_percent=tuple(None if v is None else 100 * float(np.sqrt(v)) for v in (v1, v2)),
+        one_unit_rms_percent=None if match is None else 100 * match.rms,
     )

@@ -27,7 +27,7 @@ little of it; one from another unit keeps it all.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -61,6 +61,11 @@ class VehicleUncertainty:
     member: int | None
     grad: dict
     keys: tuple = PHI_KEYS
+    #: ``{key: ln θ}`` of the batch's globals (:data:`railopt.unit_match.UNIT_KEYS`) and
+    #: its mean static axle load in parts (``m_v / 4``, ``m_b / 2``, ``m_w``, kg), for
+    #: :func:`railopt.unit_match.match_levels`; empty in analyses stored before them.
+    log_globals: dict = field(default_factory=dict)
+    load_parts: dict = field(default_factory=dict)
 
     @property
     def cov(self) -> np.ndarray:
@@ -119,12 +124,28 @@ def load_gradient(props: Properties) -> dict:
     of D follow the batches' load levels with a correlation of 0.95-0.99 (docs/). The
     line's differences along each property alone were tried: large and erratic on short
     spans (intervals ±20 points on a 6 m culvert whose errors stayed under 1)."""
-    g = props.global_
-    m_v = float(np.mean([r.local["m_v"] for r in props.runs]))
-    parts = {"m_v": m_v / 4, "m_b": g["m_b"] / 2, "m_w": g["m_w"]}
+    parts = load_parts(props)
     total = sum(parts.values())
     grad = np.array([-parts.get(k, 0.0) / total for k in PHI_KEYS])
     return {w: grad for w in STATS}
+
+
+def load_parts(props: Properties) -> dict:
+    """The mean static axle load in its mass parts, kg: ``m_v / 4`` (the runs' mean
+    body mass), ``m_b / 2`` and ``m_w``."""
+    g = props.global_
+    m_v = float(np.mean([r.local["m_v"] for r in props.runs]))
+    return {"m_v": m_v / 4, "m_b": g["m_b"] / 2, "m_w": g["m_w"]}
+
+
+def for_batch(joint, unit, member, props: Properties) -> VehicleUncertainty:
+    """A batch's :class:`VehicleUncertainty` from its fit's covariance and properties."""
+    from .unit_match import UNIT_KEYS
+
+    logs = {k: float(np.log(props.global_[k])) for k in UNIT_KEYS if k in props.global_}
+    return VehicleUncertainty(
+        joint, unit, member, load_gradient(props), log_globals=logs, load_parts=load_parts(props)
+    )
 
 
 def ratio_variance(
@@ -147,6 +168,8 @@ def ratio_variance(
 
 __all__ = [
     "VehicleUncertainty",
+    "for_batch",
+    "load_parts",
     "load_gradient",
     "perturbed",
     "ratio_variance",

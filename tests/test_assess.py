@@ -119,14 +119,15 @@ def test_assess_bad_input_one_line_exit_2(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_assess_samples_within_one_point(sample_assessment):
+def test_assess_samples_within_half_a_point(sample_assessment):
     """The damaged independent sample batch, calibrated (each batch its own globals: the
     batches name no unit), refined on the within-bogie agreement and assessed with the
-    dynamic loads: the intervals hold the truth and D1, D2 are within 2 points of it (6
-    runs; measured 10.05 / 10.18 against 9.27 / 9.05: the two fits' load levels, which
-    only the priors fix, do not cancel; with the unit named, tests/test_fleet.py). The
-    refinement must have raised the share of the off-bridge axle difference that the
-    track compliance explains."""
+    dynamic loads: D1, D2 within half a point of the truth (the issue's target; measured
+    9.36 / 9.50 against 9.27 / 9.05), with intervals that hold it. One unit recorded
+    both batches: their fitted globals differ by one factor (the rest 0.22 % RMS), which
+    :mod:`railopt.unit_match` sees and cancels (without it 10.05 / 10.18: the fits' load
+    levels, fixed only by the priors). The refinement must have raised the share of the
+    off-bridge axle difference that the track compliance explains."""
     status, out = sample_assessment
     assert status == 0
     rows = {
@@ -135,10 +136,11 @@ def test_assess_samples_within_one_point(sample_assessment):
     }
     truth = json.loads((SAMPLES / "later" / "truth.json").read_text())
     later = rows["later"]
-    assert abs(later["D1_percent"] - truth["d1_true"]) < 2.0
-    assert abs(later["D2_percent"] - truth["d2_true"]) < 2.0
+    assert abs(later["D1_percent"] - truth["d1_true"]) < 0.5
+    assert abs(later["D2_percent"] - truth["d2_true"]) < 0.5
     assert later["D1_ci95"][0] <= truth["d1_true"] <= later["D1_ci95"][1]
     assert later["D2_ci95"][0] <= truth["d2_true"] <= later["D2_ci95"][1]
+    assert "one_unit" in later and "vehicle_note" not in later
     for r in rows.values():
         ref = r["refinement"]
         assert ref["applied"] and ref["r2_after"] > max(ref["r2_before"], 0.5)

@@ -197,3 +197,66 @@ def test_a_failed_unit_fit_is_said_not_swallowed(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "joint calibration failed" in err and "no off-bridge track" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def _unit_vu(log_globals, parts):
+    return VehicleUncertainty(
+        np.zeros((9, 9)), None, 0, {}, log_globals=dict(log_globals), load_parts=dict(parts)
+    )
+
+
+_GLOBALS = {"k_p": 2.5e6, "c_p": 7e3, "k_s": 8.5e5, "c_s": 1.6e4, "m_b": 2.6e3, "I_b": 1.4e3}
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-0.05, 0.05), st.floats(0.6, 1.6), st.floats(2e4, 4.5e4), st.floats(2e4, 4.5e4))
+def test_one_unit_at_two_levels_compares_deflections(ln_s, ratio, mv_d, mv_h):
+    """A batch whose fit is its baseline's vehicle scaled by s (every global, the body
+    masses with it; the wheelsets the prior's in both) is taken as one unit, and after
+    the level match the ratio of the two lines is that of the deflections (line × P): s
+    is gone, whatever the body masses of the two batches."""
+    from railopt.unit_match import UNIT_KEYS, match_levels
+
+    logs = {k: float(np.log(_GLOBALS[k])) for k in UNIT_KEYS}
+    m_w = 1800.0
+    h = _unit_vu(logs, {"m_v": mv_h / 4, "m_b": _GLOBALS["m_b"] / 2, "m_w": m_w})
+    s = np.exp(ln_s)
+    d = _unit_vu({k: v + ln_s for k, v in logs.items()},
+                 {"m_v": s * mv_d / 4, "m_b": s * _GLOBALS["m_b"] / 2, "m_w": m_w})  # fmt: skip
+    match = match_levels(d, [h], [10, 8])
+    assert match is not None and match.rms == pytest.approx(0.0, abs=1e-12)
+    # true deflections δ; the fits' lines are δ / P_fit; the true loads are one unit's
+    p_true_d, p_true_h = mv_d / 4 + _GLOBALS["m_b"] / 2 + m_w, mv_h / 4 + _GLOBALS["m_b"] / 2 + m_w
+    line_d = ratio * p_true_d / sum(d.load_parts.values())
+    line_h = 1.0 * p_true_h / sum(h.load_parts.values())
+    corrected = (line_d * match.factors[0]) / (line_h * match.factors[1])
+    # What is left: the common level's error (the baseline's fit, moved by the batch's
+    # share of the runs) acts on both lines, but not on their wheelsets, whose share of
+    # the load differs with the body masses.
+    share = [(p - m_w) / p for p in (p_true_d, p_true_h)]
+    bound = 10 / 18 * abs(ln_s) * abs(share[0] - share[1]) * 1.05 + 1e-12
+    assert abs(np.log(corrected / ratio)) <= bound
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.float64, 6, elements=st.floats(-1.0, 1.0)))
+def test_two_units_are_not_one(eps):
+    """Two units whose globals differ property by property by a few per cent (an RMS of
+    2 % or more about their common factor) are never taken as one; named units never."""
+    from railopt.unit_match import SAME_UNIT_RMS, UNIT_KEYS, level_gap, match_levels
+
+    dev = eps - eps.mean()
+    if np.sqrt(np.mean(dev**2)) < 1e-3:
+        return
+    dev = 0.02 * dev / np.sqrt(np.mean(dev**2))
+    logs = {k: float(np.log(_GLOBALS[k])) for k in UNIT_KEYS}
+    other = {k: logs[k] + 0.01 + float(e) for k, e in zip(UNIT_KEYS, dev, strict=True)}
+    parts = {"m_v": 8000.0, "m_b": 1300.0, "m_w": 1800.0}
+    u, rho = level_gap(other, logs)
+    assert u == pytest.approx(0.01, abs=1e-12) and rho == pytest.approx(0.02, rel=1e-9)
+    assert (
+        rho > SAME_UNIT_RMS
+        and match_levels(_unit_vu(other, parts), [_unit_vu(logs, parts)], [5, 5]) is None
+    )
+    named = replace(_unit_vu(logs, parts), unit="u1")
+    assert match_levels(named, [_unit_vu(logs, parts)], [5, 5]) is None
