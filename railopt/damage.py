@@ -318,7 +318,8 @@ def _indicator(il, baselines, route, what, adjust=False):
     """Eq 24 on one statistic with its bootstrap interval (and the slope used).
 
     With ``adjust`` the batch and its baselines share one track compliance (it is the
-    track's, not the deck's) and are compared at one reference speed.
+    track's, not the deck's), are compared at one reference speed and, where they are one
+    unnamed unit, at one load level.
     """
     beta, v_ref, shared = 0.0, 0.0, None
     if adjust:
@@ -326,13 +327,14 @@ def _indicator(il, baselines, route, what, adjust=False):
         shared = _shared_offset(group, route)
         beta = speed_slope(group, route, what, shared)
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
-    match = (
-        match_levels(
-            il.vehicle, [b.vehicle for b in baselines], [il.n_runs] + [b.n_runs for b in baselines]
-        )
-        if adjust
-        else None
-    )
+    # One unit, unnamed (railopt.unit_match): the batches are put at one load level. Not
+    # for an analysis model that lacks part of the vehicle (a half-car standing for a
+    # carriage's bogie): its own model error, several points, is not in its interval,
+    # which without the match the load levels' uncertainty widens to hold the truth.
+    match = None
+    if adjust and il.complete_model and all(b.complete_model for b in baselines):
+        weights = [il.n_runs] + [b.n_runs for b in baselines]
+        match = match_levels(il.vehicle, [b.vehicle for b in baselines], weights)
     f = match.factors if match is not None else [1.0] * (len(baselines) + 1)
     h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
     dvalue, db = _adjusted(il, route, what, beta, v_ref, shared, f[0])

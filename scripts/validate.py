@@ -43,6 +43,7 @@ from railopt.blindtest import coverage, run_blind_test  # noqa: E402
 from railopt.calibration import calibrate  # noqa: E402
 from railopt.calibration.globals import GLOBAL_KEYS, UNIT_SD, calibrate_globals  # noqa: E402
 from railopt.report import markdown_table  # noqa: E402
+from railopt.unit_match import SAME_UNIT_RMS, UNIT_KEYS, level_gap  # noqa: E402
 
 DOCS = ROOT / "docs"
 DATA = ROOT / "tests" / "data"
@@ -80,6 +81,13 @@ levels. `railopt/vehicle_uncertainty.py` propagates each batch's posterior covar
 (the fit's Gauss-Newton covariance, m_w from its prior) through the line's sensitivities
 into the interval; batches that name one unit (`vehicle.unit_id`) share its fit, and the
 shared part cancels.
+
+Batches that name no unit may still be one unit's: then the level errors of their fits
+are the whole difference of their fitted globals, one factor for every property, while
+two units differ property by property. `railopt/unit_match.py` takes a batch and its
+baselines as one unit when that difference, less its mean, is at most `SAME_UNIT_RMS`
+RMS (the table "One unit, unnamed" below is where that threshold comes from), puts them
+at one load level and keeps only what is left of the difference in the interval.
 
 """
 
@@ -263,15 +271,57 @@ def page_fleet(out: Path) -> None:
         + markdown_table(
             ["batch", "property", "∂ mid", "∂ area", "sd %", "|∂ mid| sd"], _sensitivity_rows(sens)
         )  # fmt: skip
+        + ONE_UNIT_TEXT
+        + markdown_table(
+            [
+                "batch",
+                "against",
+                "same unit (truth)",
+                "level gap %",
+                "rest RMS %",
+                "taken as one unit",
+            ],
+            _one_unit_rows(analysed),
+        )  # fmt: skip
         + OFFBRIDGE_TEXT
         + markdown_table(
             ["batch", "m_w true", "m_w prior", "m_w from the difference", "c (m/N)", "R²"],
-            [_offbridge_fit(DATA / s / b, analysed[str(DATA / s / b)])
-             for s in ("short-culvert", "sample-bridge") for b in ("healthy", "later")],
+            [
+                _offbridge_fit(DATA / s / b, analysed[str(DATA / s / b)])
+                for s in ("short-culvert", "sample-bridge")
+                for b in ("healthy", "later")
+            ],
         )  # fmt: skip
         + "\n"
     )
     (out / "fleet.md").write_text(text)
+
+
+ONE_UNIT_TEXT = f"""
+
+## One unit, unnamed
+
+Every pair of the sample batches: the mean (level gap) and the RMS of the rest of the
+difference of their fitted ln-globals ({", ".join(UNIT_KEYS)}), against
+`SAME_UNIT_RMS` = {100 * SAME_UNIT_RMS:.1f} %. The units are the truth's
+(`global_actual`).
+
+"""
+
+
+def _one_unit_rows(analysed: dict) -> list:
+    """Level gap and rest of every pair of analysed sample batches."""
+    import itertools
+
+    rows = []
+    for a, b in itertools.combinations(sorted(analysed), 2):
+        la, lb = ({k: float(np.log(analysed[p].global_[k])) for k in UNIT_KEYS} for p in (a, b))
+        u, rho = level_gap(la, lb)
+        ga, gb = (_truth(Path(p))["global_actual"] for p in (a, b))
+        name = lambda p: f"{Path(p).parent.name}/{Path(p).name}"  # noqa: E731
+        rows.append([name(a), name(b), "yes" if ga == gb else "no", 100 * u, 100 * rho,
+                     "yes" if rho <= SAME_UNIT_RMS else "no"])  # fmt: skip
+    return rows
 
 
 def page_scenario(out: Path, name: str) -> None:
@@ -329,6 +379,9 @@ def load_level_section(result) -> str:
         rows.append([Path(b.path).name, 100 * (r[b.path] - 1), 100 * (r_h - 1), err[-2], pred[-2]])
     err, pred = np.array(err), np.array(pred)
     res = err - pred
+    one = [b for b in ok if b.damage is not None and not b.healthy
+           and b.damage.one_unit_rms_percent is not None]  # fmt: skip
+    n_dam = sum(1 for b in ok if b.damage is not None and not b.healthy)
     return (
         "## What the errors are made of\n\n"
         "Each batch's estimated mean static axle load against the truth (r − 1, %), its "
@@ -338,6 +391,8 @@ def load_level_section(result) -> str:
         + f"\n\nOver D1 and D2: RMS error {np.sqrt(np.mean(err**2)):.2f} points, of which "
         f"the load levels predict {np.sqrt(np.mean(pred**2)):.2f} (correlation "
         f"{np.corrcoef(err, pred)[0, 1]:.2f}); what is left: {np.sqrt(np.mean(res**2)):.2f}.\n"
+        f"\nDamaged batches taken as one unit with their baselines (`railopt/unit_match.py`): "
+        f"{len(one)} of {n_dam}.\n"
     )
 
 
