@@ -38,7 +38,7 @@ import numpy as np
 
 from .errors import InputError, RailoptError
 from .influence import InfluenceLine
-from .unit_match import match_levels
+from .unit_match import match_levels, one_unit
 from .vehicle_uncertainty import ratio_variance
 
 #: How ``route="auto"`` picks the best estimate. The profile-free cross MR-IL when the
@@ -386,7 +386,8 @@ def damage(
         The batch's MR-ILs (:func:`railopt.influence.mr_il`).
     baseline_ils : sequence of InfluenceLine
         MR-ILs of the healthy baseline batches of the same site; those on the batch's own
-        track (:func:`same_track`) are used if any, pooled by run count.
+        track (:func:`same_track`) are used if any, and of them those of its own unit
+        (:func:`railopt.unit_match.one_unit`) if any, pooled by run count.
     route : str
         ``"auto"`` (:data:`BEST_ROUTE_RULE`) or a route the lines have (``"cross"``,
         ``"cross-gls"``, ``"weights"``, ``"bridge"``, ``"profile"``, ``"paper"``).
@@ -422,6 +423,11 @@ def damage(
         track_matched = True
     else:
         track_matched = False
+    # And of those, the baselines of the batch's own unit when it names none but one of
+    # them is its unit's (railopt.unit_match): their load levels then cancel.
+    if il.complete_model and all(b.complete_model for b in baseline_ils):
+        own_unit = [b for b in baseline_ils if one_unit(il.vehicle, b.vehicle)]
+        baseline_ils = own_unit or baseline_ils
     route = best_route(il, baseline_ils) if route == "auto" else route
     if route == "bridge" and "cross" not in il.lines and il.spacing_m >= il.bridge_length_m:
         # Eq 16 then compares the profile at points d apart: on a rough track that

@@ -19,7 +19,9 @@ alike). Each part is moved by its key's gap to the group's run-weighted mean
 which scales as ``1 / P``, by ``P / P'``. What is left of the level is one key's scatter,
 ``ρ √(n / (n − 1))`` (n keys), times the moved share of ``P``.
 
-Batches that name their units (``vehicle.unit_id``) are left to the names: their globals
+Of a site's baselines, those of the batch's own unit are used when there are any
+(:func:`railopt.damage.damage`), as those on its own track are. Batches that name their
+units (``vehicle.unit_id``) are left to the names: their globals
 come from one joint fit per unit (:func:`railopt.assess.fleet_globals`).
 """
 
@@ -92,6 +94,14 @@ def _factor(vu, common: dict) -> float:
     return p / (moved + vu.load_parts.get("m_w", 0.0))
 
 
+def one_unit(a, b) -> bool:
+    """True when two batches' vehicles (VehicleUncertainty) name no unit and their fitted
+    globals differ by one factor only (ρ ≤ :data:`SAME_UNIT_RMS`)."""
+    if any(v is None or not getattr(v, "log_globals", None) or v.unit for v in (a, b)):
+        return False
+    return bool(level_gap(a.log_globals, b.log_globals)[1] <= SAME_UNIT_RMS)
+
+
 def match_levels(batch, baselines: Sequence, weights: Sequence[float]) -> UnitMatch | None:
     """Put a batch and its baselines at one load level when they are one unit.
 
@@ -110,12 +120,9 @@ def match_levels(batch, baselines: Sequence, weights: Sequence[float]) -> UnitMa
         batch is one unit with every baseline (ρ ≤ :data:`SAME_UNIT_RMS`).
     """
     group = [batch, *baselines]
-    if any(v is None or not getattr(v, "log_globals", None) or v.unit for v in group):
+    if not baselines or not all(one_unit(batch, b) for b in baselines):
         return None
-    gaps = [level_gap(batch.log_globals, b.log_globals) for b in baselines]
-    rho = max((g[1] for g in gaps), default=float("nan"))
-    if not rho <= SAME_UNIT_RMS:
-        return None
+    rho = max(level_gap(batch.log_globals, b.log_globals)[1] for b in baselines)
     w = np.asarray(weights, float)
     keys = set(LOAD_KEYS.values())
     if any(not keys <= v.log_globals.keys() for v in group):
@@ -128,4 +135,12 @@ def match_levels(batch, baselines: Sequence, weights: Sequence[float]) -> UnitMa
     return UnitMatch(factors, rho, float((share * rho) ** 2 * n / (n - 1)))
 
 
-__all__ = ["LOAD_KEYS", "SAME_UNIT_RMS", "UNIT_KEYS", "UnitMatch", "level_gap", "match_levels"]
+__all__ = [
+    "LOAD_KEYS",
+    "SAME_UNIT_RMS",
+    "UNIT_KEYS",
+    "UnitMatch",
+    "level_gap",
+    "match_levels",
+    "one_unit",
+]

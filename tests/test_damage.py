@@ -170,3 +170,43 @@ def test_short_span_keeps_the_profile_free_route(span):
     assert res.route in ("cross", "cross-gls")
     assert res.D1_percent == pytest.approx(10, abs=1.0)
     assert res.D2_percent == pytest.approx(10, abs=1.0)
+
+
+def test_baselines_of_the_batchs_own_unit_are_used_at_its_load_level():
+    """Two baselines, one recorded by the batch's unit (its fit at another load level:
+    every global and the body masses 1.5 % higher) and one by another unit: only the
+    first is used, and the batch's line is moved by the ratio of its static axle loads
+    at one level (railopt.unit_match), nothing else."""
+    from dataclasses import replace
+
+    from railopt.unit_match import UNIT_KEYS
+    from railopt.vehicle_uncertainty import VehicleUncertainty
+
+    h, d = pair(0.08)
+    base = {"k_p": 2.5e6, "c_p": 7e3, "k_s": 8.5e5, "c_s": 1.6e4, "m_b": 2.6e3, "I_b": 1.4e3}
+    rng = np.random.default_rng(3)
+
+    def vu(logs, parts):
+        grad = {"mid": np.zeros(9), "area": np.zeros(9)}
+        return VehicleUncertainty(np.zeros((9, 9)), None, 0, grad, log_globals=logs,
+                                  load_parts=parts)  # fmt: skip
+
+    logs_a = {k: float(np.log(base[k])) for k in UNIT_KEYS}
+    logs_b = {k: v + 0.05 * rng.standard_normal() for k, v in logs_a.items()}
+    parts = {"m_v": 8000.0, "m_b": 1300.0, "m_w": 1800.0}
+    s = 1.015
+    d_parts = {"m_v": s * 8000.0, "m_b": s * 1300.0, "m_w": 1800.0}
+    d_vu = vu({k: v + np.log(s) for k, v in logs_a.items()}, d_parts)
+    own, other = replace(h, vehicle=vu(logs_a, parts)), replace(h, vehicle=vu(logs_b, parts))
+    res = damage(replace(d, vehicle=d_vu), [other, own])
+    assert res.n_baseline_runs == h.n_runs and res.one_unit_rms_percent == pytest.approx(
+        0, abs=1e-9
+    )
+    plain = damage(d, [h])
+    # at one level (the run-weighted mean: equal runs, half way) the batch's loads are
+    # s^½ (m_v + m_b) + m_w and the baseline's s^½ (...) + m_w: the lines' ratio moves by
+    f_d = sum(d_parts.values()) / (np.sqrt(s) * 9300.0 + 1800.0)
+    f_h = sum(parts.values()) / (np.sqrt(s) * 9300.0 + 1800.0)
+    expect = 100 * (1 - (1 - plain.D1_percent / 100) * f_h / f_d)
+    assert res.D1_percent == pytest.approx(expect, abs=0.05)
+    assert abs(res.D1_percent - plain.D1_percent) > 0.5  # the correction is there
