@@ -57,6 +57,7 @@ SCENARIOS = {
     "fleet-bearings": "fleet-bearings.toml",
     "fleet-culvert-6m": "fleet-culvert-6m.toml",
     "fleet-culvert-8m-noisy": "fleet-culvert-8m-noisy.toml",
+    "fleet-units-unnamed": "fleet-units-unnamed.toml",
 }
 
 

@@ -299,7 +299,7 @@ def test_defaults_resolve_to_the_old_parameters(name):
         assert (getattr(s_new, which) != getattr(s_old, which)).nnz == 0
 
 
-@pytest.mark.parametrize("name", _bridge_scenarios("fleet-"))
+@pytest.mark.parametrize("name", [n for n in _bridge_scenarios("fleet-") if "units" not in n])
 def test_fleet_scenarios_plan_small(name):
     plan = plan_scenario(PROBLEMS / f"{name}.toml")
     assert [b.damage_percent for b in plan.batches] == [5.0, 10.0, 0.0]
@@ -320,6 +320,32 @@ def test_fleet_scenarios_say_what_they_are():
         assert br.first_frequency_hz() == pytest.approx(f1, abs=0.1)
     noisy = load_scenario(PROBLEMS / "fleet-culvert-8m-noisy.toml")
     assert noisy["noise"]["relative_rms"] == 0.02
+
+
+def test_a_fleet_of_unnamed_units_recurs():
+    """``units = 2``, ``name_units = false``: every batch is one of two units (their own
+    globals, each within the noise of the reference), and batch.json names none."""
+    from railopt.simulate.scenarios import _batch_meta
+
+    plan = plan_scenario(PROBLEMS / "fleet-units-unnamed.toml")
+    units = {tuple(sorted(b.actual.items())) for b in plan.batches}
+    assert len(units) == 2 and all(b.unit_id is None for b in plan.batches)
+    assert all("unit_id" not in _batch_meta(plan, b)["vehicle"] for b in plan.batches)
+    for b in plan.batches:
+        dev = [b.actual[k] / plan.reference[k] - 1 for k in ("k_p", "k_s", "m_b")]
+        assert max(map(abs, dev)) < 6 * load_scenario(PROBLEMS / "blind-test.toml")[
+            "vehicle"]["global_noise_sd"]  # fmt: skip
+    named = plan_scenario(PROBLEMS / "blind-test.toml")
+    assert [b.unit_id for b in named.batches][:3] == ["unit-1", "unit-2", "unit-3"]
+
+
+@pytest.mark.parametrize("units", ['"some"', "0", "true", "2.5"])
+def test_bad_units_give_one_line_errors(tmp_path, units):
+    p = tmp_path / "bad.toml"
+    p.write_text(f'extends = "{PROBLEMS / "blind-test.toml"}"\n[vehicle]\nunits = {units}\n')
+    with pytest.raises(InputError, match="vehicle.units must be") as exc:
+        load_scenario(p)
+    assert "\n" not in str(exc.value)
 
 
 def test_deck_overrides_merge_along_extends(tmp_path):

@@ -37,7 +37,9 @@ optional and defaults as shown in :data:`DEFAULTS`):
   per speed), ``same_fleet`` (the same vehicles in every batch), ``units`` (``"one"``:
   one unit of the class, its globals drawn once, records every batch; ``"per-batch"``:
   each batch recorded by another unit, its globals drawn anew with
-  ``global_noise_sd``, as batches of a fleet come; written as ``vehicle.unit_id``).
+  ``global_noise_sd``, as batches of a fleet come; an integer N: a fleet of N units,
+  each batch recorded by one of them drawn at random, so units recur), ``name_units``
+  (write the unit as ``vehicle.unit_id``; false: the records do not say which unit ran).
 - ``[gps]`` ``sd`` (relative speed error), ``large_probability``, ``large_range``
   (relative size of an occasional large error).
 - ``[noise]`` ``relative_rms`` (white noise, fraction of each channel's RMS),
@@ -99,6 +101,7 @@ DEFAULTS = {
         "speeds_mps": None,
         "same_fleet": False,
         "units": "one",
+        "name_units": True,
     },
     "gps": {"sd": 0.0, "large_probability": 0.0, "large_range": [0.05, 0.10]},
     "noise": {"relative_rms": 0.0, "acc_bias_mps2": 0.0, "rate_bias_radps": 0.0},
@@ -298,6 +301,15 @@ def _validate_vehicle(veh: dict, path: Path) -> None:
             raise InputError(f"{path}: vehicle.speeds_mps must be a non-empty list")
         for s in speeds:
             positive("vehicle.speeds_mps entries", s)
+    units = veh["units"]
+    fleet = isinstance(units, int) and not isinstance(units, bool) and units >= 1
+    if units not in ("one", "per-batch") and not fleet:
+        raise InputError(
+            f"{path}: vehicle.units must be 'one', 'per-batch' or a fleet size (an integer "
+            f">= 1), got {units!r}"
+        )
+    if not isinstance(veh["name_units"], bool):
+        raise InputError(f"{path}: vehicle.name_units must be true or false")
     rng = veh["speed_range_mps"]
     if not isinstance(rng, list) or len(rng) != 2 or rng[0] > rng[1]:
         raise InputError(f"{path}: vehicle.speed_range_mps must be [low, high]")

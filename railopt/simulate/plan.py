@@ -23,7 +23,7 @@ from .irregularity import Profile, synthesize
 from .track import TrackFields, TrackParams, track_fields
 
 # Purposes of the random streams (the first entry of every spawn key).
-_GLOBAL, _PROFILE, _STATE, _RUN, _NOISE = range(5)
+_GLOBAL, _PROFILE, _STATE, _RUN, _NOISE, _FLEET = range(6)
 
 
 def _rng(seed: int, *key: int) -> np.random.Generator:
@@ -65,8 +65,9 @@ class BatchPlan:
     damage_percent: float
     healthy: bool | None
     runs: tuple[RunPlan, ...]
-    #: The unit that records the batch and its actual globals (every key of the model).
-    unit_id: str = "unit-1"
+    #: The unit that records the batch (None: not written) and its actual globals (every
+    #: key of the model).
+    unit_id: str | None = "unit-1"
     actual: dict | None = None
 
 
@@ -103,6 +104,16 @@ def _unit_globals(seed: int, unit: int, vehicle, sd: float) -> dict:
     }
     # The simulator's wheelsets are part of the global properties too.
     return actual if model == CARRIAGE else actual | {"m_w": float(vehicle.m_w)}
+
+
+def _unit_of(units, b: int, seed: int) -> int:
+    """The unit that records batch ``b``: 0 (the one unit), ``b + 1`` (a unit per batch)
+    or, for a fleet of N units, one of 1..N drawn from the fleet's own stream."""
+    if units == "one":
+        return 0
+    if units == "per-batch":
+        return b + 1
+    return 1 + int(_rng(seed, _FLEET, b).integers(int(units)))
 
 
 def _track_realisations(cfg: dict, track, x_min: float, x_max: float, seed: int):
@@ -174,9 +185,7 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
         raise InputError(f"--runs must be at least 1, got {n_runs}")
     vehicle = parameter_sets()[veh_cfg["parameters"]]
     model = vehicle.model
-    if veh_cfg["units"] not in ("one", "per-batch"):
-        raise InputError(f"{problem}: vehicle.units must be 'one' or 'per-batch'")
-    sd, per_batch = veh_cfg["global_noise_sd"], veh_cfg["units"] == "per-batch"
+    sd = veh_cfg["global_noise_sd"]
     actual_full = _unit_globals(seed, 0, vehicle, sd)
     local_mean = {k: float(getattr(vehicle, k)) for k in LOCAL_KEYS[model]}
     length = float(vehicle.system().axle_offsets_m[-1])
@@ -199,6 +208,7 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
         for v_fixed in speed_axis:
             for s, d in enumerate(damage):
                 b = len(batches)
+                unit = _unit_of(veh_cfg["units"], b, seed)
                 parts = ([f"profile-{p + 1}"] if with_profile else []) + (
                     [f"speed-{v_fixed:g}"] if v_fixed is not None else []
                 )
@@ -218,10 +228,8 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
                         damage_percent=d,
                         healthy=True if d == 0 else None,
                         runs=plans,
-                        unit_id=f"unit-{b + 1}" if per_batch else "unit-1",
-                        actual=_unit_globals(seed, b + 1, vehicle, sd)
-                        if per_batch
-                        else actual_full,
+                        unit_id=f"unit-{max(unit, 1)}" if veh_cfg["name_units"] else None,
+                        actual=_unit_globals(seed, unit, vehicle, sd) if unit else actual_full,
                     )
                 )
     return Plan(

@@ -81,7 +81,7 @@ def _batch_meta(plan: Plan, bp: BatchPlan) -> dict:
         "sample_rate_hz": 1.0 / plan.dt_out,
         "vehicle": {
             "model": plan.model,
-            "unit_id": bp.unit_id,
+            **({"unit_id": bp.unit_id} if bp.unit_id is not None else {}),
             "global": dict(plan.reference),
             "local_mean": dict(plan.local_mean),
         },
