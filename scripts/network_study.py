@@ -86,13 +86,15 @@ def network(n_sites: int, weeks: int, baselines: int, n_degrading: int, seed: in
     return sites
 
 
-def scenario_toml(site: SiteSpec, weeks: int, runs: int) -> str:
+def scenario_toml(site: SiteSpec, weeks: int, runs: int, units: str = "per-batch") -> str:
     loss = [round(float(x), 4) for x in site.loss(weeks)]
     names = [f"week-{w + 1:02d}" for w in range(weeks)]
+    fleet = "" if units == "per-batch" else f"\n[vehicle]\nunits = {int(units)}\n"
     return (
         f'extends = "{BASE}"\n\n[scenario]\nseed = {site.seed}\nruns = {runs}\n\n'
         f'[site]\nid = "{site.id}"\n\n[bridge]\nspan_m = {site.span_m}\n'
         f"damage_percent = {loss}\nstate_names = {json.dumps(names)}\n\n[profile]\ncount = 1\n"
+        + fleet
     )
 
 
@@ -101,11 +103,13 @@ def period(week: int) -> dict:
     return {"start": start.isoformat(), "end": (start + timedelta(days=6)).isoformat()}
 
 
-def simulate_site(site: SiteSpec, weeks: int, runs: int, baselines: int, out: Path) -> list[Path]:
-    """The site's batches (cached), each with its period, flag and a unit id of its own."""
+def simulate_site(
+    site: SiteSpec, weeks: int, runs: int, baselines: int, out: Path, units: str = "per-batch"
+) -> list[Path]:
+    """The site's batches (cached), each with its period, flag and its unit's id."""
     folder = out / site.id
     toml = out / f"{site.id}.toml"
-    text = scenario_toml(site, weeks, runs)
+    text = scenario_toml(site, weeks, runs, units)
     paths = [folder / f"profile-1_week-{w + 1:02d}" for w in range(weeks)]  # the simulator's
     cached = toml.exists() and toml.read_text() == text
     if not (cached and all((p / "truth.json").is_file() for p in paths)):
@@ -261,10 +265,16 @@ def parse(argv):
     ap.add_argument("--baselines", type=int, default=2, help="healthy weeks marked as such")
     ap.add_argument("--degrading", type=int, help="degrading sites (default: half, at least 1)")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--units", default="per-batch",
+                    help="each site's fleet: 'per-batch' (a new unit every batch) or its size N "
+                         "(each batch by one of N units, so units recur)")  # fmt: skip
     ap.add_argument("--dask", help="ingest on Dask (local, local:N, tcp://...)")
     ap.add_argument("--speedup-batches", type=int, default=0, help="0: no speed-up run")
     ap.add_argument("--speedup-only", action="store_true", help="simulate (cached), speed-up")
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if args.units != "per-batch" and not (args.units.isdigit() and int(args.units) >= 1):
+        ap.error(f"--units must be 'per-batch' or a fleet size >= 1, got {args.units!r}")
+    return args
 
 
 def main(argv=None) -> int:
@@ -273,7 +283,10 @@ def main(argv=None) -> int:
     sites = network(args.sites, args.weeks, args.baselines, n_deg, args.seed)
     t0 = time.perf_counter()
     out_b = args.out / "batches"
-    paths = {s.id: simulate_site(s, args.weeks, args.runs, args.baselines, out_b) for s in sites}
+    paths = {
+        s.id: simulate_site(s, args.weeks, args.runs, args.baselines, out_b, args.units)
+        for s in sites
+    }
     t_sim = time.perf_counter() - t0
     print(f"simulated {len(sites)} sites × {args.weeks} weeks × {args.runs} runs in {t_sim:.0f} s")
     if args.speedup_only:
