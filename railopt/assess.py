@@ -179,7 +179,11 @@ def analyse_batch(
     if joint is not None and (model == "carriage" or halfcar_masses == "calibrated"):
         from .vehicle_uncertainty import for_batch
 
-        il = replace(il, vehicle=for_batch(joint, unit, member, props))
+        # A half-car standing for a carriage's bogie has its own model error, several
+        # points, which the load levels' uncertainty covers: it is not put at one level
+        # with its baselines (railopt.unit_match).
+        own_model = model == batch.vehicle.model
+        il = replace(il, vehicle=for_batch(joint, unit, member, props, matchable=own_model))
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
     try:

@@ -327,12 +327,10 @@ def _indicator(il, baselines, route, what, adjust=False):
         shared = _shared_offset(group, route)
         beta = speed_slope(group, route, what, shared)
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
-    # One unit, unnamed (railopt.unit_match): the batches are put at one load level. Not
-    # for an analysis model that lacks part of the vehicle (a half-car standing for a
-    # carriage's bogie): its own model error, several points, is not in its interval,
-    # which without the match the load levels' uncertainty widens to hold the truth.
+    # One unit, unnamed (railopt.unit_match): the batches are put at one load level
+    # (never a half-car standing for a carriage's bogie: railopt.assess.analyse_batch).
     match = None
-    if adjust and il.complete_model and all(b.complete_model for b in baselines):
+    if adjust:
         weights = [il.n_runs] + [b.n_runs for b in baselines]
         match = match_levels(il.vehicle, [b.vehicle for b in baselines], weights)
     f = match.factors if match is not None else [1.0] * (len(baselines) + 1)
@@ -425,9 +423,8 @@ def damage(
         track_matched = False
     # And of those, the baselines of the batch's own unit when it names none but one of
     # them is its unit's (railopt.unit_match): their load levels then cancel.
-    if il.complete_model and all(b.complete_model for b in baseline_ils):
-        own_unit = [b for b in baseline_ils if one_unit(il.vehicle, b.vehicle)]
-        baseline_ils = own_unit or baseline_ils
+    own_unit = [b for b in baseline_ils if one_unit(il.vehicle, b.vehicle)]
+    baseline_ils = own_unit or baseline_ils
     route = best_route(il, baseline_ils) if route == "auto" else route
     if route == "bridge" and "cross" not in il.lines and il.spacing_m >= il.bridge_length_m:
         # Eq 16 then compares the profile at points d apart: on a rough track that

@@ -138,11 +138,14 @@ def load_parts(props: Properties) -> dict:
     return {"m_v": m_v / 4, "m_b": g["m_b"] / 2, "m_w": g["m_w"]}
 
 
-def for_batch(joint, unit, member, props: Properties) -> VehicleUncertainty:
-    """A batch's :class:`VehicleUncertainty` from its fit's covariance and properties."""
+def for_batch(joint, unit, member, props: Properties, matchable=True) -> VehicleUncertainty:
+    """A batch's :class:`VehicleUncertainty` from its fit's covariance and properties
+    (without its log-globals unless ``matchable``: then never put at one load level with
+    another batch, :func:`railopt.unit_match.match_levels`)."""
     from .unit_match import UNIT_KEYS
 
-    logs = {k: float(np.log(props.global_[k])) for k in UNIT_KEYS if k in props.global_}
+    glob = props.global_ if matchable else {}
+    logs = {k: float(np.log(glob[k])) for k in UNIT_KEYS if k in glob}
     return VehicleUncertainty(
         joint, unit, member, load_gradient(props), log_globals=logs, load_parts=load_parts(props)
     )

@@ -195,6 +195,7 @@ def d_rows(store_dir: Path) -> dict:
 def speedup(paths: list[Path], out: Path) -> dict:
     """Wall time of one ingest of ``paths`` on 1 and on 2 local Dask workers."""
     times, rows = {}, {}
+    load_before = os.getloadavg()[0]  # other jobs on the cores make this no measurement
     for n in (1, 2):
         store = out / f"speedup-{n}"
         shutil.rmtree(store, ignore_errors=True)
@@ -209,6 +210,7 @@ def speedup(paths: list[Path], out: Path) -> dict:
         "seconds_2": times[2],
         "speedup": times[1] / times[2],
         "same_numbers": rows[1] == rows[2],
+        "load_before": load_before,
     }
 
 
@@ -218,10 +220,11 @@ def first_batches(paths: dict, sites, args) -> list[Path]:
     return order[: args.speedup_batches or 10]
 
 
-def print_speedup(sp: dict) -> None:
-    print(
+def speedup_line(sp: dict) -> str:
+    return (
         f"speed-up of 2 Dask workers over 1 on {sp['batches']} batches: {sp['speedup']:.2f} "
-        f"({sp['seconds_1']:.0f} s → {sp['seconds_2']:.0f} s); same D: {sp['same_numbers']}"
+        f"({sp['seconds_1']:.0f} s → {sp['seconds_2']:.0f} s; load average before: "
+        f"{sp['load_before']:.1f}); same D: {sp['same_numbers']}"
     )
 
 
@@ -229,12 +232,13 @@ def _cell(v, fmt="{}"):
     return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
 
 
-def print_scores(sites: list[SiteSpec], scores: list[dict]) -> None:
-    print(
-        "\n| site | degradation | onset | loss ≥ 3 % | alarm | delay | false alarm | median σ "
-        "| MC delay (median) | MC P(0 ≤ delay ≤ 4) |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+def scores_table(sites: list[SiteSpec], scores: list[dict]) -> str:
+    """The per-site table (markdown)."""
+    lines = [
+        "| site | degradation | onset | loss ≥ 3 % | alarm | delay | false alarm | median σ "
+        "| MC delay (median) | MC P(0 ≤ delay ≤ 4) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for sc, s in zip(scores, sites, strict=True):
         deg = "healthy" if s.kind is None else f"{s.kind} {s.size:g} %"
         deg += "/week" if s.kind == "gradual" else ""
@@ -244,7 +248,34 @@ def print_scores(sites: list[SiteSpec], scores: list[dict]) -> None:
         cells += [_cell(float(np.median(sc["sd"])) if sc["sd"] else None, "{:.2f}")]
         cells += [_cell(sc.get("mc_delay_median"), "{:.1f}")]
         cells += [_cell(sc.get("mc_within_4"), "{:.2f}")]
-        print("| " + " | ".join(cells) + " |")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+PAGE_INTRO = """\
+Each site is a scenario of `problems/blind-test.toml` with its own seed (its own track
+and vehicles) and span, recorded week by week by its fleet (`--units`); the first
+`--baselines` weeks are marked healthy, the degrading sites lose EI from an onset week
+on, sudden or gradual. One `ingest` per week into one store, then each site's alarm
+against the truth: the delay in batches from the week its loss reaches 3 % to the alarm,
+and false alarms (healthy sites, or before onset). The MC columns are what the alarm
+rule gives where D1 is the loss plus N(0, σ²) noise at the site's median σ
+(`railopt.monitor.detection_delays`). The rule and the store: `docs/network.md`.
+
+"""
+
+
+def write_page(path: Path, argv: list[str], seconds: float, table: str, notes: list[str]):
+    """The measurement page: the command that regenerates it, the table, the notes."""
+    import platform
+
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    text = (
+        f"# A network over time: measured\n\nMeasured {date.today().isoformat()} on {machine} "
+        f"in {seconds:.0f} s.\nRegenerate: `python scripts/network_study.py {' '.join(argv)}`."
+        f"\n\n{PAGE_INTRO}{table}\n\n" + "".join(f"- {n}\n" for n in notes)
+    )
+    path.write_text(text)
 
 
 def in_control_z(sites, scores, baselines: int) -> list[float]:
@@ -271,6 +302,7 @@ def parse(argv):
     ap.add_argument("--dask", help="ingest on Dask (local, local:N, tcp://...)")
     ap.add_argument("--speedup-batches", type=int, default=0, help="0: no speed-up run")
     ap.add_argument("--speedup-only", action="store_true", help="simulate (cached), speed-up")
+    ap.add_argument("--page", type=Path, help="write the measurement page (docs/network-study.md)")
     args = ap.parse_args(argv)
     if args.units != "per-batch" and not (args.units.isdigit() and int(args.units) >= 1):
         ap.error(f"--units must be 'per-batch' or a fleet size >= 1, got {args.units!r}")
@@ -290,7 +322,7 @@ def main(argv=None) -> int:
     t_sim = time.perf_counter() - t0
     print(f"simulated {len(sites)} sites × {args.weeks} weeks × {args.runs} runs in {t_sim:.0f} s")
     if args.speedup_only:
-        print_speedup(speedup(first_batches(paths, sites, args), args.out))
+        print(speedup_line(speedup(first_batches(paths, sites, args), args.out)))
         return 0
     store_dir = args.out / "store"
     shutil.rmtree(store_dir, ignore_errors=True)
@@ -300,7 +332,8 @@ def main(argv=None) -> int:
     store = Store.open(store_dir)
     scores = [score_site(s, args.weeks, store) for s in sites]
     store.close()
-    print_scores(sites, scores)
+    table = scores_table(sites, scores)
+    print("\n" + table)
     z_in = in_control_z(sites, scores, args.baselines)
     summary = {
         "args": {k: str(v) for k, v in vars(args).items()},
@@ -315,18 +348,26 @@ def main(argv=None) -> int:
         "in_control_z_sd": float(np.std(z_in, ddof=1)) if len(z_in) > 1 else None,
         "in_control_z_n": len(z_in),
     }
-    print(
-        f"\ningest: {n_batches} batches in {sum(seconds):.0f} s on {cores} cores: "
-        f"{summary['batches_per_hour_per_core']:.0f} batches per hour per core"
-    )
+    notes = [
+        f"ingest: {n_batches} batches in {sum(seconds):.0f} s on {cores} cores: "
+        f"{summary['batches_per_hour_per_core']:.0f} batches per hour per core (simulation "
+        f"{t_sim:.0f} s before it, not counted)"
+    ]
     if summary["in_control_z_sd"] is not None:
-        print(
+        notes.append(
             f"in-control charted batches: sd of z {summary['in_control_z_sd']:.2f} (n = "
             f"{len(z_in)}; 1 if the intervals are right, below 1 if they are wide)"
         )
+    false = [sc["site"] for sc in scores if sc["false_alarm"]]
+    notes.append(f"false alarms: {', '.join(false) if false else 'none'}")
     if args.speedup_batches:
         summary["speedup"] = speedup(first_batches(paths, sites, args), args.out)
-        print_speedup(summary["speedup"])
+        notes.append(speedup_line(summary["speedup"]))
+    for n in notes:
+        print(n)
+    if args.page:
+        write_page(args.page, argv if argv is not None else sys.argv[1:],
+                   time.perf_counter() - t0, table, notes)  # fmt: skip
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"wrote {args.out / 'summary.json'}; railopt status --store {store_dir}")
     return 0

@@ -260,3 +260,17 @@ def test_two_units_are_not_one(eps):
     )
     named = replace(_unit_vu(logs, parts), unit="u1")
     assert match_levels(named, [_unit_vu(logs, parts)], [5, 5]) is None
+
+
+def test_a_halfcar_standing_for_a_carriage_is_never_put_at_one_level():
+    """for_batch without ``matchable`` (a half-car analysing a carriage's bogie: its own
+    model error is several points) carries no log-globals, so no level match."""
+    from railopt.properties import Properties, RunProperties
+    from railopt.unit_match import match_levels
+    from railopt.vehicle_uncertainty import for_batch
+
+    glob = dict(_GLOBALS, m_w=1800.0)
+    props = Properties("carriage", glob, (RunProperties("r", {"m_v": 3.2e4, "I_v": 2e6}, 30.0),))
+    a, b = (for_batch(np.zeros((9, 9)), None, 0, props, matchable=m) for m in (True, False))
+    assert a.log_globals and not b.log_globals and a.load_parts == b.load_parts
+    assert match_levels(a, [a], [5, 5]) is not None and match_levels(b, [a], [5, 5]) is None
