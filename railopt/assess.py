@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
 
-from .batch import CARRIAGE, Batch
+from .batch import CARRIAGE, HALFCAR, Batch
 from .errors import RailoptError
 from .parallel import default_workers, process_pool
 from .profiles import BatchProfiles, profile_batch
@@ -182,7 +182,7 @@ def analyse_batch(
         # A half-car standing for a carriage's bogie has its own model error, several
         # points, which the load levels' uncertainty covers: it is not put at one level
         # with its baselines (railopt.unit_match).
-        own_model = model == batch.vehicle.model
+        own_model = {"carriage": CARRIAGE, "halfcar": HALFCAR}.get(model) == batch.vehicle.model
         il = replace(il, vehicle=for_batch(joint, unit, member, props, matchable=own_model))
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.

@@ -71,6 +71,10 @@ GLS_ABOVE = 0.1
 SAME_TRACK_CORRELATION = 0.8
 #: Below this pooled within-batch SD of speed (m/s) no speed adjustment is made.
 MIN_SPEED_SD_MPS = 0.5
+#: Sd of ln(1 − D) that the best estimates keep beyond the runs and the vehicles (the
+#: separation of deck and track, the deck's dynamics): the RMS over the clean scenarios of
+#: what their errors keep after the load levels (docs/coverage.md), in every interval.
+METHOD_SD_LOG = 0.004
 
 
 class NoBaselineError(RailoptError):
@@ -349,7 +353,8 @@ def _indicator(il, baselines, route, what, adjust=False):
         var = ratio_variance(
             il.vehicle, [b.vehicle for b in baselines], [b.n_runs for b in baselines], what
         )
-    return dval, widened(dval, ci, var), beta, var, match
+    floor = METHOD_SD_LOG**2 if adjust else 0.0
+    return dval, widened(dval, ci, (var or 0.0) + floor), beta, var, match
 
 
 def widened(d: float, ci, var_log: float | None):

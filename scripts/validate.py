@@ -42,7 +42,9 @@ from railopt.batch import read_batch  # noqa: E402
 from railopt.blindtest import coverage, run_blind_test  # noqa: E402
 from railopt.calibration import calibrate  # noqa: E402
 from railopt.calibration.globals import GLOBAL_KEYS, UNIT_SD, calibrate_globals  # noqa: E402
+from railopt.damage import METHOD_SD_LOG  # noqa: E402
 from railopt.report import markdown_table  # noqa: E402
+from railopt.simulate.config import load_scenario  # noqa: E402
 from railopt.unit_match import SAME_UNIT_RMS, UNIT_KEYS, level_gap  # noqa: E402
 
 DOCS = ROOT / "docs"
@@ -339,14 +341,22 @@ def page_scenario(out: Path, name: str) -> None:
     body = header(f"Blind test: {name}", f"python scripts/validate.py --pages {name}",
                   time.perf_counter() - t0)  # fmt: skip
     body += f"Scenario `problems/{SCENARIOS[name]}`, carriage, default configuration.\n\n"
-    text += "\n\n" + load_level_section(results["carriage"])
+    levels, left = load_level_section(results["carriage"])
+    text += "\n\n" + levels
     figure(scores, out / f"{name}.png", name)
     body += f"![D against the truth](./{name}.png)\n\n"
     (out / f"{name}.md").write_text(body + text + "\n")
     errs = [abs(x) for s in scores for x in (s.err1, s.err2) if x is not None]
     (out / f"{name}.json").write_text(
         json.dumps(
-            {"held": held, "n": n, "median_width": width, "max_error": max(errs) if errs else None}
+            {
+                "held": held,
+                "n": n,
+                "median_width": width,
+                "max_error": max(errs) if errs else None,
+                "left_rms": left,
+                "noise": load_scenario(problem)["noise"]["relative_rms"],
+            }
         )  # fmt: skip
     )
 
@@ -359,9 +369,10 @@ def load_level(props, truth: dict) -> float:
     return float((m_v / 4 + g["m_b"] / 2 + g["m_w"]) / (m_t / 4 + ga["m_b"] / 2 + ga["m_w"]))
 
 
-def load_level_section(result) -> str:
+def load_level_section(result) -> tuple[str, float]:
     """How much of each D error the batch's and its baseline's load levels explain:
-    ``D_pred = 1 − (1 − D_true) r_d / r_h`` with r the estimated / true axle load."""
+    ``D_pred = 1 − (1 − D_true) r_d / r_h`` with r the estimated / true axle load; the
+    text and the RMS of what is left (points)."""
     ok = [b for b in result.batches if b.analysis is not None]
     r = {b.path: load_level(b.analysis.properties, _truth(Path(b.path))) for b in ok}
     rows, err, pred = [], [], []
@@ -394,7 +405,7 @@ def load_level_section(result) -> str:
         f"{np.corrcoef(err, pred)[0, 1]:.2f}); what is left: {np.sqrt(np.mean(res**2)):.2f}.\n"
         f"\nDamaged batches taken as one unit with their baselines (`railopt/unit_match.py`): "
         f"{len(one)} of {n_dam}.\n"
-    )
+    ), float(np.sqrt(np.mean(res**2)))
 
 
 def figure(scores, path: Path, title: str) -> None:
@@ -429,11 +440,11 @@ def figure(scores, path: Path, title: str) -> None:
 
 
 def page_coverage(out: Path) -> None:
-    rows, held, n = [], 0, 0
+    rows, held, n, found = [], 0, 0, {}
     for name in SCENARIOS:
         f = out / f"{name}.json"
         if f.exists():
-            d = json.loads(f.read_text())
+            d = found[name] = json.loads(f.read_text())
             rows.append([name, d["max_error"], f"{d['held']} / {d['n']}", d["median_width"]])
             held, n = held + d["held"], n + d["n"]
     text = header(
@@ -442,6 +453,22 @@ def page_coverage(out: Path) -> None:
     text += markdown_table(["scenario", "largest |error|", "held", "median width"], rows)
     if n:
         text += f"\n\nOver all: {held} of {n} damaged indicators ({100 * held / n:.0f} %).\n"
+    left = {k: v for k, v in found.items() if v.get("left_rms") is not None}
+    clean = [v["left_rms"] for v in left.values() if not v.get("noise")]
+    if clean:
+        text += (
+            "\n## The method's floor in every interval\n\n"
+            "What each scenario's errors keep after its batches' load levels (RMS over D1 "
+            "and D2, points; the scenario pages' last table): the separation of deck and "
+            "track and the deck's dynamics, which no run bootstrap sees once the load "
+            "levels cancel (one unit). `railopt.damage.METHOD_SD_LOG` is their RMS over "
+            "the clean scenarios, as a sd of ln(1 − D): "
+            f"{np.sqrt(np.mean(np.square(clean))):.2f} points, set at "
+            f"{100 * METHOD_SD_LOG:.2f} %.\n\n"
+            + markdown_table(["scenario", "sensor noise", "what is left (points)"],
+                             [[k, v.get("noise"), v["left_rms"]] for k, v in left.items()])
+            + "\n"
+        )  # fmt: skip
     (out / "coverage.md").write_text(text)
 
 
