@@ -383,9 +383,10 @@ def load_level_section(result) -> tuple[str, float]:
         base = [h.path for h in ok if h.site_id == b.site_id and h.healthy]
         same = [h for h in base if _truth(Path(h))["profile_id"] == t["profile_id"]] or base
         r_h = float(np.mean([r[h] for h in same]))
+        one_unit = b.damage.one_unit_rms_percent is not None  # the levels were matched
         for k, tk in (("D1_percent", "d1_true"), ("D2_percent", "d2_true")):
             d = getattr(b.damage, k)
-            p = 100 * (1 - (1 - t[tk] / 100) * r[b.path] / r_h)
+            p = t[tk] if one_unit else 100 * (1 - (1 - t[tk] / 100) * r[b.path] / r_h)
             err.append(d - t[tk])
             pred.append(p - t[tk])
         rows.append([Path(b.path).name, 100 * (r[b.path] - 1), 100 * (r_h - 1), err[-2], pred[-2]])
@@ -398,7 +399,8 @@ def load_level_section(result) -> tuple[str, float]:
         "## What the errors are made of\n\n"
         "Each batch's estimated mean static axle load against the truth (r − 1, %), its "
         "baseline's, the D1 error and the error those load levels alone predict, "
-        "D_pred = 1 − (1 − D_true) r_d / r_h:\n\n"
+        "D_pred = 1 − (1 − D_true) r_d / r_h (D_true where the batch and its baseline were "
+        "taken as one unit and put at one level):\n\n"
         + markdown_table(["batch", "load level %", "baseline's %", "D1 error", "predicted"], rows)
         + f"\n\nOver D1 and D2: RMS error {np.sqrt(np.mean(err**2)):.2f} points, of which "
         f"the load levels predict {np.sqrt(np.mean(pred**2)):.2f} (correlation "
@@ -462,7 +464,7 @@ def page_coverage(out: Path) -> None:
             "and D2, points; the scenario pages' last table): the separation of deck and "
             "track and the deck's dynamics, which no run bootstrap sees once the load "
             "levels cancel (one unit). `railopt.damage.METHOD_SD_LOG` is their RMS over "
-            "the clean scenarios, as a sd of ln(1 − D): "
+            "the clean scenarios, as a sd of ln(1 − D) (a point of D is about a per cent of it): "
             f"{np.sqrt(np.mean(np.square(clean))):.2f} points, set at "
             f"{100 * METHOD_SD_LOG:.2f} %.\n\n"
             + markdown_table(["scenario", "sensor noise", "what is left (points)"],
