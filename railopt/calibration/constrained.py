@@ -1,42 +1,36 @@
-"""The calibration as a Newmark-constrained NLP in CasADi, solved by IPOPT (the default).
+"""The calibration as a Newmark-constrained NLP in CasADi (multiple shooting), by IPOPT.
 
-Decision variables: shared by all runs, the mean profile R̄_h on the grid; per run i,
-the scaled local properties z = θ/θ_ref, the body states (displacement, velocity,
-acceleration of each body DOF at every body sample, from rest), the body part of each
-axle's AP at the body samples, the nuisance polynomial coefficients of every axle and
-the residuals. Constraints per run: the body's equation of motion at every sample
-(m ü + c u̇ + k u = q, Appendix A9-A16; bilinear in the mass), the two Newmark updates
-(average acceleration), the body part of each axle (linear in the states) and the
-residual definition ``e = (R_ih − R̄_h − Q c_ih)/σ``. Objective ``½ Σ e² + priors``;
-minimising over c and R̄ gives exactly the projected Eq 11 of :mod:`.problem`, the
-objective of every other solver. Run 0's nuisances are fixed at zero (the gauge).
+*Transcription* (multiple shooting, as rockit names it; the condensed problem of
+:mod:`.condensed` is single shooting): the body states (displacement and velocity of
+each body DOF) are decision variables at the shooting nodes, every
+``segment``-th body sample (:data:`SEGMENT_SAMPLES`; ``segment=1``: at every sample,
+the collocation-like full transcription). Inside a segment the Newmark steps (average
+acceleration, the equation of motion m ü + c u̇ + k u = q at every sample, Appendix
+A9-A16) are composed symbolically from the node's state; the continuity of the states at
+every node is the constraint. Shared by all runs: the mean profile R̄_h on the grid;
+per run i: the scaled local properties z = θ/θ_ref, the node states and the nuisance
+polynomial coefficients c_ih (run 0's fixed at zero, the gauge). The residuals
+``e = (R_ih − R̄_h − Q c_ih)/σ`` go straight into the objective ``½ Σ e² + priors``
+instead of being variables and constraints; minimising over c and R̄ gives exactly the
+projected Eq 11 of :mod:`.problem`, the objective of every other solver.
 
 The AP on the grid is the problem's own cubic B-spline interpolation, written exactly:
 the weight of a sample is the cardinal cubic B-spline B(s − tap) of the fractional
-sample position ``s = (t_e + (x_k + offset_h)/v)/Δt``, over the taps that the run's speed
-box can reach (a window per grid point), so the NLP and the condensed problem are the
-same function of θ inside the box.
+sample position ``s = (t_e + (x_k + offset_h)/v)/Δt`` (zero outside its support).
 
-*Structure.* Every run is one block with the same layout (the records are padded to
-one length), coupled to the others only through R̄. The block is one SX template
-(``Function``), its exact sparse Jacobian and Lagrangian Hessian are generated once
-from it symbolically, and the three are evaluated over the runs by ``Function.map``;
-the global sparse Jacobian and (upper) Hessian are assembled from the mapped nonzeros
-by one fixed permutation / summation matrix, and handed to IPOPT as ``jac_g`` and
-``hess_lag``. The window of taps differs between runs; it enters as a gather of the
-body-part variables (one MX indexing node), so the template stays the same. Build cost
-is therefore nearly independent of the number of runs, and the derivative evaluation
-linear in it. Variables are scaled to O(1) by their values at the start point.
+*Structure.* Every run is one block with the same layout, coupled to the others only
+through R̄. The block is one SX template (``Function``); its exact sparse constraint
+Jacobian, gradient and Lagrangian Hessian are generated once from it symbolically and
+evaluated over the runs by ``Function.map``; the global sparse Jacobian and (upper)
+Hessian are assembled from the mapped nonzeros by one fixed permutation / summation
+matrix. For one template to serve every run, the runs' body samples are aligned: each
+run's record is preceded by zero-force samples (from rest it stays at rest, exactly) so
+that its taps fall near the other runs', and a grid point's B-spline runs over the
+union of the runs' tap windows (the taps outside a run's own window weigh zero). The
+residuals are linear in everything but z, so the Hessian is ``JᵀJ`` of the residuals
+outside the rows and columns of z, and those rows are the Jacobian of ∂L/∂z.
 
-*Where the time goes* (blind-test batches, CPU, idle machine): the build (template, its
-derivatives, the global sparsity) 4-5 s whatever the runs; the derivative evaluations
-about 0.1 s per run; the rest, 0.7 s per factorisation at 10 runs and 3.5 s at 50, is
-MUMPS. A run's
-Schur complement onto the mean profile (A·K values) is dense, through its speed and
-its nuisances, so every run's elimination updates a front of that size; the mean
-profile is declared a dense block (structural zeros) so that the ordering keeps it
-last: without it the fill joined the runs and grew quadratically with their number
-(20 runs: 9.6 s a factorisation).
+*Where the time goes* (blind-test batches, CPU): see :data:`SEGMENT_SAMPLES`.
 """
 
 from __future__ import annotations
@@ -54,15 +48,42 @@ from .solution import ipopt_report, iteration_callback
 #: SPRAL (also in CasADi's IPOPT) had not finished after 7 CPU minutes (MUMPS: 24 s).
 LINEAR_SOLVER = "mumps"
 
+#: Body samples per shooting segment (module doc; measured in docs/solvers.md).
+SEGMENT_SAMPLES = 50
 
-def _bspline(u):
-    """Cardinal cubic B-spline B(u) (support [−2, 2], C²) of an SX expression."""
+
+def _spline(s, length, tap):
+    """Σ_t B(s − t) y_t over each point's window of taps t = 0 … length − 1 (SX).
+
+    The cardinal cubic B-spline B weighs only the four taps floor(s) − 1 … floor(s) + 2
+    (inside the window wherever the speed box lets s go): their weights are the cubic
+    polynomials of the fraction of s, computed once per point, and the four tap values
+    are picked by comparing floor(s) with each place it can take. So derivatives in the
+    speed pass through four weights per point instead of a B-spline per tap.
+
+    Parameters
+    ----------
+    s : SX (P,)
+        Positions, in taps of each point's window.
+    length : ndarray (P,) of int
+        Window lengths.
+    tap : callable
+        ``tap(t, sel)``: the SX values y_t of the points ``sel`` (index list).
+    """
     import casadi as ca
 
-    a = ca.fabs(u)
-    inner = 2.0 / 3.0 - a * a + a * a * a / 2
-    outer = (2 - a) * (2 - a) * (2 - a) / 6
-    return ca.if_else(a < 1, inner, ca.if_else(a < 2, outer, 0))
+    fl = ca.floor(s)
+    u = s - fl
+    u2, u3 = u * u, u * u * u
+    w = ((1 - u) * (1 - u) * (1 - u) / 6, (3 * u3 - 6 * u2 + 4) / 6,
+         (-3 * u3 + 3 * u2 + 3 * u + 1) / 6, u3 / 6)  # fmt: skip
+    picked = [ca.SX.zeros(s.shape[0]) for _ in range(4)]
+    for q in range(1, int(np.max(length)) - 2):
+        sel = np.flatnonzero(length - 3 >= q).tolist()
+        hit = ca.eq(fl[sel], q)
+        for j in range(4):
+            picked[j][sel] = picked[j][sel] + hit * tap(q - 1 + j, sel)
+    return sum(w[j] * picked[j] for j in range(4))
 
 
 def tap_windows(pb: CalibrationProblem, dt: float):
@@ -78,6 +99,30 @@ def tap_windows(pb: CalibrationProblem, dt: float):
     first = np.floor(np.minimum(s_a, s_b)).astype(int) - 1
     last = np.floor(np.maximum(s_a, s_b)).astype(int) + 2
     return first, int(np.max(last - first)) + 1
+
+
+def aligned_windows(first, T: int):
+    """Zero-force samples before each run and the union tap windows of the template.
+
+    Parameters
+    ----------
+    first : ndarray (n, A, K)
+        Each run's first tap (:func:`tap_windows`), in its own samples.
+    T : int
+        Length of a run's window.
+
+    Returns
+    -------
+    pad : ndarray (n,)
+        Samples put before run i's record (template sample = own sample + pad_i).
+    ufirst, length : ndarray (A, K)
+        First template sample and length of each grid point's union window.
+    """
+    shift = np.round((first - first[0]).mean(axis=(1, 2))).astype(int)
+    pad = shift.max() - shift
+    tf = first + pad[:, None, None]
+    ufirst = tf.min(axis=0)
+    return pad, ufirst, tf.max(axis=0) + T - ufirst
 
 
 class _Layout:
@@ -104,6 +149,24 @@ class _Layout:
         buf[sl] = np.asarray(value, float).reshape(shape, order="F").ravel(order="F")
 
 
+def newmark_states(m, c, k, f, dt):
+    """Newmark (average acceleration) response from rest, numpy: u, v of f (..., Nt).
+
+    ``m``, ``c``, ``k`` broadcast against ``f[..., 0]``; the template's recursion.
+    """
+    u = np.zeros(f.shape)
+    v = np.zeros(f.shape)
+    a = f[..., 0] / m
+    meff = m + c * dt / 2 + k * dt * dt / 4
+    for t in range(1, f.shape[-1]):
+        u0, v0 = u[..., t - 1], v[..., t - 1]
+        a1 = (f[..., t] - c * (v0 + dt / 2 * a) - k * (u0 + dt * v0 + dt * dt / 4 * a)) / meff
+        u[..., t] = u0 + dt * v0 + dt * dt / 4 * (a + a1)
+        v[..., t] = v0 + dt / 2 * (a + a1)
+        a = a1
+    return u, v
+
+
 class ConstrainedNLP:
     """The NLP of one problem: layout, start point, template functions, global sparsity.
 
@@ -112,55 +175,56 @@ class ConstrainedNLP:
     problem : CalibrationProblem
     start : ndarray (n, 3), optional
         Initial properties (default the prior centre: site means, delay-based speeds);
-        states, body parts, residuals, mean profile and nuisances start at their values
-        for it.
+        node states, mean profile and nuisances start at their values for it.
+    segment : int
+        Body samples per shooting segment (1: every sample is a node).
     """
 
-    def __init__(self, problem: CalibrationProblem, start=None):
+    def __init__(self, problem: CalibrationProblem, start=None, segment: int = SEGMENT_SAMPLES):
         pb = self.pb = problem
         self.nf = int(pb.free.sum())
         self.n, self.A, self.K = pb.n_runs, pb.n_axles, len(pb.grid)
         self.J = len(pb.body_c)
         self.deg1 = pb.Q.shape[1]
+        self.segment = max(int(segment), 1)
         th = np.asarray(start if start is not None else pb.start(), float)
         self.theta0 = pb.anchored_if_asked(th)
         self.first_b, self.Tb = tap_windows(pb, pb.dt_base)
+        self.Nt = self.S = 0
         if self.J:
-            self.first, self.T = tap_windows(pb, pb.dt_body)
-            self.Nb = int(np.max(self.first) + self.T)
-        else:
-            self.first, self.T, self.Nb = None, 0, 0
+            first, T = tap_windows(pb, pb.dt_body)
+            self.pad, self.ufirst, self.Tu = aligned_windows(first, T)
+            self.Nt = int(np.max(self.ufirst + self.Tu))
+            self.S = -(-self.Nt // self.segment)  # segments; nodes at s·segment, s ≥ 1
         self._layouts()
         self._start_and_data()
 
     # ------------------------------------------------------------------ layout
     def _layouts(self):
-        J, A, K, Nb = self.J, self.A, self.K, self.Nb
+        J, A, K = self.J, self.A, self.K
         x = _Layout()
         x.add("z", (self.nf,))
         if J:
-            for name in ("U", "V", "Acc"):
-                x.add(name, (Nb, J))
-            x.add("B", (Nb, A))
+            x.add("U", (self.S - 1, J))
+            x.add("V", (self.S - 1, J))
         x.add("c", (self.deg1, A))
-        x.add("e", (K, A))
         d = _Layout()
         if J:
-            d.add("f", (Nb, J))
-            for name in ("su", "sv", "sa", "sf", "m_ref"):
+            d.add("f", (self.Nt, J))
+            for name in ("su", "sv", "m_ref"):
                 d.add(name, (J,))
-            d.add("sb", (A,))
             d.add("alpha", (K, A))
             d.add("beta", (K, A))
         d.add("alpha_b", (K, A))
         d.add("beta_b", (K, A))
         d.add("Gb", (K * self.Tb, A))
+        d.add("prior_c", (self.nf,))
+        d.add("prior_w", (self.nf,))
         self.xl, self.dl = x, d
         self.nR = K * A
-        self.nBg = K * self.T * A
 
     def _start_and_data(self):
-        pb, n, J, A, K, Nb = self.pb, self.n, self.J, self.A, self.K, self.Nb
+        pb, n, A, K = self.pb, self.n, self.A, self.K
         th0 = self.theta0
         R0 = pb.grid_aps(th0)  # (n, A, K)
         Rbar0 = pb.project(R0.mean(axis=0))
@@ -172,121 +236,127 @@ class ConstrainedNLP:
         D = np.zeros((self.dl.size, n))
         lo = np.full((self.xl.size, n), -np.inf)
         hi = np.full((self.xl.size, n), np.inf)
-        ref = pb.theta_ref
-        free = pb.free
+        ref, free = pb.theta_ref, pb.free
         d_all = pb.grid[None, :] + pb.offsets[:, None]  # (A, K)
-        E0 = pb.project(R0 - R0.mean(axis=0)) / pb.sigma
-        if J:
-            u0, v0 = (a[0, :, :, :Nb] for a in pb.body_states(th0[None, :, :J]))
+        zsl, csl = self.xl.slices["z"][0], self.xl.slices["c"][0]
         for i in range(n):
-            sl = self.xl.slices["z"][0]
-            X0[sl, i] = (th0[i] / ref[i])[free]
-            lo[sl, i] = (pb.lower[i] / ref[i])[free]
-            hi[sl, i] = (pb.upper[i] / ref[i])[free]
+            X0[zsl, i] = (th0[i] / ref[i])[free]
+            lo[zsl, i] = (pb.lower[i] / ref[i])[free]
+            hi[zsl, i] = (pb.upper[i] / ref[i])[free]
             self.xl.put(X0[:, i], "c", ((C0[i] - C0[0]) / self.s_C).T)
-            if i == 0:
-                lo[self.xl.slices["c"][0], 0] = hi[self.xl.slices["c"][0], 0] = 0.0
-            self.xl.put(X0[:, i], "e", E0[i].T)
+            self.dl.put(D[:, i], "prior_c", (pb.prior_mean[i] / ref[i])[free])
+            self.dl.put(D[:, i], "prior_w", (ref[i] / pb.prior_sd[i])[free])
             v_ref = ref[i, 2]
             self.dl.put(D[:, i], "alpha_b", (pb.t_entry[i] / pb.dt_base - self.first_b[i]).T)
             self.dl.put(D[:, i], "beta_b", np.broadcast_to(d_all / (v_ref * pb.dt_base), (A, K)).T)
             taps = self.first_b[i][:, :, None] + np.arange(self.Tb)  # (A, K, Tb)
             gb = pb.base_coef[i][np.arange(A)[:, None, None], taps]  # (A, K, Tb)
             self.dl.put(D[:, i], "Gb", gb.transpose(2, 1, 0).reshape(self.Tb * K, A))
-            if J:
-                self._body_start(i, X0[:, i], D[:, i], lo[:, i], hi[:, i], u0[i], v0[i], d_all)
+        lo[csl, 0] = hi[csl, 0] = 0.0
+        if self.J:
+            self._body_start(X0, D, d_all)
         self.X0, self.D, self.lo, self.hi = X0, D, lo, hi
         self.Rbar0 = (Rbar0 / self.s_R).T  # (K, A)
 
-    def _body_start(self, i, x0, d, lo, hi, u0, v0, d_all):
-        """Start values, scales and forcing of run ``i``'s body states and body parts."""
-        pb, J, Nb = self.pb, self.J, self.Nb
-        th0 = self.theta0[i]
-        f = pb.body_force[i][:, :Nb]
-        a0 = (f - pb.body_c[:, None] * v0 - pb.body_k[:, None] * u0) / th0[:J, None]
-        scale = {
-            name: np.maximum(np.sqrt(np.mean(arr**2, axis=-1)), 1e-12)
-            for name, arr in (("su", u0), ("sv", v0), ("sa", a0), ("sf", f))
-        }
-        b0 = np.einsum("hj,jk->hk", pb.Pc, v0) + np.einsum("hj,jk->hk", pb.Pk, u0)
-        sb = np.sqrt(np.mean(b0**2, axis=-1))
-        sb = np.where(sb > 0, sb, 1.0)
-        for name, arr, s in (("U", u0, "su"), ("V", v0, "sv"), ("Acc", a0, "sa")):
-            self.xl.put(x0, name, (arr / scale[s][:, None]).T)
-        self.xl.put(x0, "B", (b0 / sb[:, None]).T)
-        for name in ("U", "V"):  # from rest
-            sl = self.xl.slices[name][0]
-            for j in range(J):
-                lo[sl.start + j * Nb] = hi[sl.start + j * Nb] = 0.0
-        self.dl.put(d, "f", f.T)
-        for name, s in scale.items():
-            self.dl.put(d, name, s)
-        self.dl.put(d, "m_ref", pb.theta_ref[i, :J])
-        self.dl.put(d, "sb", sb)
-        v_ref = pb.theta_ref[i, 2]
-        self.dl.put(d, "alpha", (pb.t_entry[i] / pb.dt_body - self.first[i]).T)
-        self.dl.put(d, "beta", np.broadcast_to(d_all / (v_ref * pb.dt_body), d_all.shape).T)
+    def template_force(self):
+        """Each run's body forcing on the template's samples (n, J, Nt): zero before its
+        record (``pad``), its last value after."""
+        pb, Nt = self.pb, self.Nt
+        Nb = pb.body_force.shape[-1]
+        f = np.zeros((self.n, self.J, Nt))
+        for i, p in enumerate(self.pad):
+            m = min(Nt - p, Nb)
+            f[i, :, p : p + m] = pb.body_force[i][:, :m]
+            f[i, :, p + m :] = pb.body_force[i][:, m - 1 : m]
+        return f
+
+    def _body_start(self, X0, D, d_all):
+        """Start values and scales of the node states; forcing and tap positions."""
+        pb, J, seg = self.pb, self.J, self.segment
+        f = self.template_force()
+        u0, v0 = newmark_states(self.theta0[:, :J], pb.body_c, pb.body_k, f, pb.dt_body)
+        su = np.maximum(np.sqrt(np.mean(u0**2, axis=-1)), 1e-12)  # (n, J)
+        sv = np.maximum(np.sqrt(np.mean(v0**2, axis=-1)), 1e-12)
+        nodes = np.arange(1, self.S) * seg
+        for i in range(self.n):
+            x0, d = X0[:, i], D[:, i]
+            self.xl.put(x0, "U", (u0[i][:, nodes] / su[i][:, None]).T)
+            self.xl.put(x0, "V", (v0[i][:, nodes] / sv[i][:, None]).T)
+            self.dl.put(d, "f", f[i].T)
+            self.dl.put(d, "su", su[i])
+            self.dl.put(d, "sv", sv[i])
+            self.dl.put(d, "m_ref", pb.theta_ref[i, :J])
+            s0 = pb.t_entry[i] / pb.dt_body + self.pad[i]
+            self.dl.put(d, "alpha", (s0 - self.ufirst).T)
+            v_ref = pb.theta_ref[i, 2]
+            self.dl.put(d, "beta", (d_all / (v_ref * pb.dt_body)).T)
 
     # ------------------------------------------------------------------ template
-    def template(self):
-        """The constraints of one run block: (x_run, Bg, R̄, data) → g (SX, exact)."""
+    def _body_part(self, z, P, X, g):
+        """The body part of every axle's AP at every template sample (Nt·A, axle-major),
+        the Newmark steps composed from the nodes; the continuity rows go into ``g``."""
         import casadi as ca
 
-        pb, J, A, K = self.pb, self.J, self.A, self.K
+        pb, dt, seg = self.pb, self.pb.dt_body, self.segment
+        states = []
+        for j in range(self.J):
+            m = z[j] * P["m_ref"][j]
+            c, k = float(pb.body_c[j]), float(pb.body_k[j])
+            meff = m + c * dt / 2 + k * dt * dt / 4
+            f, su, sv = P["f"][:, j], P["su"][j], P["sv"][j]
+            u, v, a = ca.SX(0), ca.SX(0), f[0] / m  # from rest
+            us, vs = [u], [v]
+            for t in range(1, self.Nt):
+                a1 = (f[t] - c * (v + dt / 2 * a) - k * (u + dt * v + dt * dt / 4 * a)) / meff
+                u1, v1 = u + dt * v + dt * dt / 4 * (a + a1), v + dt / 2 * (a + a1)
+                if t % seg:
+                    u, v, a = u1, v1, a1
+                else:  # a node: its state is a variable, the step's end must meet it
+                    un, vn = su * X["U"][t // seg - 1, j], sv * X["V"][t // seg - 1, j]
+                    g += [(u1 - un) / su, (v1 - vn) / sv]
+                    u, v, a = un, vn, (f[t] - c * vn - k * un) / m
+                us.append(u)
+                vs.append(v)
+            states.append((ca.vertcat(*us), ca.vertcat(*vs)))
+        return ca.vertcat(
+            *(
+                sum(pb.Pc[h, j] * states[j][1] + pb.Pk[h, j] * states[j][0] for j in range(self.J))
+                for h in range(self.A)
+            )
+        )
+
+    def template(self):
+        """One run block: (x_run, R̄, data) → (constraints g, residuals r, objective f)."""
+        import casadi as ca
+
+        pb, A, K = self.pb, self.A, self.K
         x = ca.SX.sym("x", self.xl.size)
-        bg = ca.SX.sym("bg", self.nBg)
         rbar = ca.SX.sym("rbar", self.nR)
         d = ca.SX.sym("d", self.dl.size)
         X = {k: self.xl.view(x, k) for k in self.xl.slices}
         P = {k: self.dl.view(d, k) for k in self.dl.slices}
-        rho = 1 / X["z"][self.nf - 1]  # v_ref / v
+        z = X["z"]
+        rho = 1 / z[self.nf - 1]  # v_ref / v
         g = []
-        R = ca.SX.zeros(K, A)
-        s_b = P["alpha_b"] + P["beta_b"] * rho
-        for t in range(self.Tb):
-            R += _bspline(s_b - t) * P["Gb"][t * K : (t + 1) * K, :]
-        if J:
-            dt = pb.dt_body
-            U, V, Acc = X["U"], X["V"], X["Acc"]
-            su, sv, sa, sf = P["su"], P["sv"], P["sa"], P["sf"]
-            for j in range(J):
-                m = X["z"][j] * P["m_ref"][j]
-                u, v, a = su[j] * U[:, j], sv[j] * V[:, j], sa[j] * Acc[:, j]
-                g.append((m * a + pb.body_c[j] * v + pb.body_k[j] * u - P["f"][:, j]) / sf[j])
-                asum = a[:-1] + a[1:]
-                g.append((u[1:] - u[:-1] - dt * v[:-1] - dt * dt / 4 * asum) / su[j])
-                g.append((v[1:] - v[:-1] - dt / 2 * asum) / sv[j])
-            sb = P["sb"]
-            for h in range(A):
-                bh = sum(
-                    pb.Pc[h, j] * sv[j] * V[:, j] + pb.Pk[h, j] * su[j] * U[:, j] for j in range(J)
-                )
-                g.append((bh - sb[h] * X["B"][:, h]) / sb[h])
-            s = P["alpha"] + P["beta"] * rho
-            Bg = ca.reshape(bg, K * self.T, A)
-            for t in range(self.T):
-                R += _bspline(s - t) * ca.mtimes(Bg[t * K : (t + 1) * K, :], ca.diag(sb))
-        resid = R - self.s_R * ca.reshape(rbar, K, A) - self.s_C * ca.mtimes(ca.DM(pb.Q), X["c"])
-        g.append(ca.vec(resid / pb.sigma - X["e"]))
-        return x, bg, rbar, d, ca.vertcat(*g)
-
-    def gather_index(self):
-        """Global index of every Bg entry (nBg, n): the body part at each run's taps."""
-        if not self.J:
-            return np.zeros((0, self.n), int)
-        K, T, A, Nb = self.K, self.T, self.A, self.Nb
-        b0 = self.xl.slices["B"][0].start
-        t = np.arange(T)
-        # Bg is (K T, A) column-major: entry h (K T) + t K + k
-        idx = np.empty((self.n, A, T, K), int)
-        for i in range(self.n):
-            start = self.nR + i * self.xl.size + b0
-            idx[i] = (
-                start
-                + np.arange(A)[:, None, None] * Nb
-                + (self.first[i][:, None, :] + t[None, :, None])
+        # grid point k of axle h at h K + k
+        Gb = P["Gb"]  # tap t of grid point k, axle h at (t K + k, h)
+        R = _spline(
+            ca.vec(P["alpha_b"] + P["beta_b"] * rho),
+            np.full(K * A, self.Tb),
+            lambda t, sel: ca.vec(Gb[t * K : (t + 1) * K, :])[sel],
+        )
+        if self.J:
+            b = self._body_part(z, P, X, g)
+            first = self.ufirst.ravel() + np.repeat(np.arange(A), K) * self.Nt
+            R += _spline(
+                ca.vec(P["alpha"] + P["beta"] * rho),
+                self.Tu.ravel(),
+                lambda t, sel: b[(first[sel] + t).tolist()],
             )
-        return idx.reshape(self.n, -1).T
+        resid = R - self.s_R * rbar - self.s_C * ca.vec(ca.mtimes(ca.DM(pb.Q), X["c"]))
+        r = resid / pb.sigma
+        f = 0.5 * (ca.sumsqr(r) + ca.sumsqr((z - P["prior_c"]) * P["prior_w"]))
+        return x, rbar, d, (ca.vertcat(*g) if g else ca.SX(0, 1)), r, f
 
     def x0(self):
         return np.concatenate([self.Rbar0.ravel(order="F"), self.X0.ravel(order="F")])
@@ -306,27 +376,47 @@ class ConstrainedNLP:
         th[:, pb.free] = X[self.xl.slices["z"][0]].T * pb.theta_ref[:, pb.free]
         return th
 
+    def col_map(self):
+        """Global index (nrun + nR, n) of each run's local variables (x_run, R̄)."""
+        n, nrun = self.n, self.xl.size
+        return np.vstack(
+            [
+                self.nR + np.arange(n)[None, :] * nrun + np.arange(nrun)[:, None],
+                np.repeat(np.arange(self.nR)[:, None], n, axis=1),
+            ]
+        )
 
-def _jacobian_map(nlp: ConstrainedNLP, funcs):
-    """Global constraint-Jacobian sparsity and the order of its mapped nonzeros."""
+
+def _derivatives(nlp: ConstrainedNLP, funcs):
+    """The template's exact derivatives: constraint Jacobian, gradient, Lagrangian Hessian.
+
+    Given z, the residuals are linear in every other variable (the node states through
+    the Newmark steps, the nuisances, R̄) and so are the constraints: outside the rows and
+    columns of z the Hessian of L = λ_f f + λᵀg is λ_f JᵀJ of the residuals, and those
+    rows are the Jacobian of ∂L/∂z (a few dense rows).
+    """
     import casadi as ca
 
-    x, bg, rbar, d, g = funcs
-    w = ca.vertcat(x, bg, rbar)
-    jac = ca.jacobian(g, w)
+    x, rbar, d, g, r, f = funcs
+    nf = nlp.nf
+    w = ca.vertcat(x, rbar)
+    lam_f, lam = ca.SX.sym("lam_f"), ca.SX.sym("lam", g.shape[0])
+    Hz = ca.jacobian(ca.gradient(lam_f * f + ca.dot(lam, g), x[:nf]), w)
+    Jo = ca.jacobian(r, ca.vertcat(x[nf:], rbar))
+    H = ca.blockcat([[Hz[:, :nf], Hz[:, nf:]], [Hz[:, nf:].T, lam_f * ca.mtimes(Jo.T, Jo)]])
+    return ca.jacobian(g, x), ca.gradient(f, w), H, lam_f, lam
+
+
+def _jacobian_map(nlp: ConstrainedNLP, jac, ng: int):
+    """Global constraint-Jacobian sparsity, the order of its mapped nonzeros, the constant
+    nonzeros of the anchoring rows."""
+    import casadi as ca
+
     r, c = (np.asarray(a, int) for a in jac.sparsity().get_triplet())
-    n, ng, nrun = nlp.n, g.shape[0], nlp.xl.size
-    col_map = np.vstack(
-        [
-            nlp.nR + np.arange(n)[None, :] * nrun + np.arange(nrun)[:, None],
-            nlp.gather_index(),
-            np.repeat(np.arange(nlp.nR)[:, None], n, axis=1),
-        ]
-    )  # (len(w), n)
+    n, nrun, pb = nlp.n, nlp.xl.size, nlp.pb
     rows = (r[:, None] + ng * np.arange(n)[None, :]).ravel(order="F")
-    cols = col_map[c].ravel(order="F")
+    cols = nlp.col_map()[c].ravel(order="F")
     consts = []
-    pb = nlp.pb
     zsl = nlp.xl.slices["z"][0]
     for j in range(pb.n_anchor):  # batch mean of each scaled mass = 1 (linear)
         rows = np.append(rows, np.full(n, n * ng + j))
@@ -336,56 +426,37 @@ def _jacobian_map(nlp: ConstrainedNLP, funcs):
     sp = ca.Sparsity.triplet(
         n * ng + pb.n_anchor, nlp.nR + n * nrun, rows[order].tolist(), cols[order].tolist()
     )
-    if sp.nnz() != len(rows):
-        raise AssertionError("duplicate Jacobian entries")
-    return jac, sp, order, np.concatenate(consts) if consts else np.zeros(0)
+    return sp, order, np.concatenate(consts) if consts else np.zeros(0)
 
 
-def _hessian_map(nlp: ConstrainedNLP, funcs, lam, dense_rbar=True):
+def _hessian_map(nlp: ConstrainedNLP, H, dense_rbar: bool):
     """Global upper-Hessian sparsity and the summation matrix of the mapped nonzeros."""
     import casadi as ca
     from scipy import sparse
 
-    x, bg, rbar, d, g = funcs
-    # Given the properties z the constraints are linear in every other variable (the
-    # mass times the acceleration, the B-spline weights of the speed times the body
-    # part), so the Lagrangian's Hessian has nonzeros only in the rows and columns of z:
-    # the Jacobian of ∂L/∂z, a few dense rows, is all of it (z comes first in a block).
-    w = ca.vertcat(x, bg)  # and linear in R̄
-    z = x[nlp.xl.slices["z"][0]]
-    hess = ca.jacobian(ca.jacobian(ca.dot(lam, g), z).T, w)
-    r, c = (np.asarray(a, int) for a in hess.sparsity().get_triplet())
-    n, nrun, pb = nlp.n, nlp.xl.size, nlp.pb
-    col_map = np.vstack(
-        [nlp.nR + np.arange(n)[None, :] * nrun + np.arange(nrun)[:, None], nlp.gather_index()]
-    )
-    R, C = col_map[r].ravel(order="F"), col_map[c].ravel(order="F")
-    src = np.arange(len(R))
-    keep = R <= C
-    R, C, src = R[keep], C[keep], src[keep]
-    # the objective's Hessian: ½ Σ e² + ½ Σ priors², times λ_f (one more input column)
-    esl, zsl = nlp.xl.slices["e"][0], nlp.xl.slices["z"][0]
-    base = nlp.nR + np.arange(n)[:, None] * nrun
-    e_idx = (base + np.arange(esl.start, esl.stop)[None, :]).ravel()
-    z_idx = (base + np.arange(zsl.start, zsl.stop)[None, :]).ravel()
-    wz = ((pb.theta_ref / pb.prior_sd)[:, pb.free] ** 2).ravel()
-    diag = np.concatenate([e_idx, z_idx])
-    # The mean profile as one dense block of structural zeros: the runs' Schur
-    # complements onto it are dense anyway (through each run's speed and nuisances), and
-    # so the KKT ordering eliminates it last instead of joining the runs early through it.
-    rb_r, rb_c = np.triu_indices(nlp.nR) if dense_rbar else (np.zeros(0, int),) * 2
-    R = np.concatenate([R, diag, rb_r])
-    C = np.concatenate([C, diag, rb_c])
-    n_in = len(r) * n + 1
-    src = np.concatenate([src, np.full(len(diag) + len(rb_r), n_in - 1)])
-    vals = np.concatenate([np.ones(int(keep.sum())), np.ones(len(e_idx)), wz, np.zeros(len(rb_r))])
-    nx = nlp.nR + n * nrun
+    r, c = (np.asarray(a, int) for a in H.sparsity().get_triplet())
+    n, nx = nlp.n, nlp.nR + nlp.n * nlp.xl.size
+    cm = nlp.col_map()
+    R, C = cm[r].ravel(order="F"), cm[c].ravel(order="F")
+    src = np.flatnonzero(R <= C)  # the full local block, its upper half globally
+    R, C = R[src], C[src]
+    if dense_rbar:
+        # R̄ as one dense block of structural zeros: so the KKT ordering eliminates it
+        # last (each run's Schur complement onto it is dense anyway, through its speed
+        # and nuisances) instead of joining the runs early through it.
+        rb_r, rb_c = np.triu_indices(nlp.nR)
+        R, C = np.concatenate([R, rb_r]), np.concatenate([C, rb_c])
+    n_in = len(r) * n
+    vals = np.ones(len(R))
+    if dense_rbar:
+        vals[len(src) :] = 0.0
+        src = np.concatenate([src, np.zeros(len(rb_r), int)])
     key, inv = np.unique(C * nx + R, return_inverse=True)  # column-major order
     Cu, Ru = np.divmod(key, nx)
     sp = ca.Sparsity.triplet(nx, nx, Ru.tolist(), Cu.tolist())
     M = sparse.csc_matrix((vals, (inv, src)), shape=(len(key), n_in))
     M.eliminate_zeros()
-    return hess, sp, M
+    return sp, M
 
 
 def _dm_sparse(M):
@@ -397,6 +468,53 @@ def _dm_sparse(M):
     return ca.DM(sp, M.data)
 
 
+def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = True):
+    """The global NLP in MX: x, f, g and IPOPT's grad_f, jac_g, hess_lag Functions."""
+    import casadi as ca
+
+    pb, n, nrun, nR = nlp.pb, nlp.n, nlp.xl.size, nlp.nR
+    funcs = nlp.template()
+    xs, rbar, d, g, r, f = funcs
+    ng = g.shape[0]
+    jac, grad, H, lam_f, lam = _derivatives(nlp, funcs)
+    sp_j, order_j, const_j = _jacobian_map(nlp, jac, ng)
+    sp_h, M_h = _hessian_map(nlp, H, dense_rbar)
+    args = [xs, rbar, d]
+    Fg = ca.Function("g_run", args, [g, f]).map(n)
+    Fj = ca.Function("jac_run", args, [jac.nz[:]]).map(n)
+    Fd = ca.Function("grad_run", args, [f, grad]).map(n)
+    Fh = ca.Function("hess_run", [*args, lam_f, lam], [H.nz[:]]).map(n)
+
+    X, Pm = ca.MX.sym("x", nR + n * nrun), ca.MX.sym("p", 0)
+    Xr, Rb, D = ca.reshape(X[nR:], nrun, n), X[:nR], ca.DM(nlp.D)
+    z_all = Xr[nlp.xl.slices["z"][0], :]
+    anchor = [ca.sum2(z_all[j, :]) / n - 1 for j in range(pb.n_anchor)]
+    g_runs, f_runs = Fg(Xr, Rb, D)
+    gg = ca.vertcat(ca.vec(g_runs), *anchor)
+    f_val, G = Fd(Xr, Rb, D)
+    grad_f = ca.Function(
+        "grad_f",
+        [X, Pm],
+        [ca.sum2(f_val), ca.vertcat(ca.sum2(G[nrun:, :]), ca.vec(G[:nrun, :]))],
+        ["x", "p"],
+        ["f", "grad_f_x"],
+    )
+    nz_j = ca.vertcat(ca.vec(Fj(Xr, Rb, D)), ca.DM(const_j))
+    jac_g = ca.Function(
+        "jac_g", [X, Pm], [gg, ca.MX(sp_j, nz_j[order_j.tolist()])], ["x", "p"], ["g", "jac_g_x"]
+    )
+    lf, lg = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", gg.shape[0])
+    nz_h = ca.mtimes(_dm_sparse(M_h), ca.vec(Fh(Xr, Rb, D, lf, ca.reshape(lg[: n * ng], ng, n))))
+    hess_lag = ca.Function(
+        "hess_lag",
+        [X, Pm, lf, lg],
+        [ca.MX(sp_h, nz_h)],
+        ["x", "p", "lam_f", "lam_g"],
+        ["triu_hess_gamma_x_x"],
+    )
+    return X, ca.sum2(f_runs), gg, {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
+
+
 def ipopt_constrained(
     problem: CalibrationProblem,
     start=None,
@@ -405,6 +523,7 @@ def ipopt_constrained(
     acceptable_tol: float = 1e-6,
     print_level: int = 0,
     linear_solver: str = LINEAR_SOLVER,
+    segment: int = SEGMENT_SAMPLES,
     extra_ipopt: dict | None = None,
 ):
     """IPOPT on the Newmark-constrained NLP (module doc), exact sparse derivatives.
@@ -416,6 +535,8 @@ def ipopt_constrained(
         Initial properties (default the prior centre).
     max_iter, tol, acceptable_tol, print_level, linear_solver, extra_ipopt
         IPOPT options.
+    segment : int
+        Body samples per shooting segment (:data:`SEGMENT_SAMPLES`; 1: every sample).
 
     Returns
     -------
@@ -423,60 +544,17 @@ def ipopt_constrained(
     report : dict
         objective, converged, history, evaluations, iterations, status, seconds and
         cpu_seconds (build + solve), build_cpu_seconds, n_variables, n_constraints,
-        ``timings`` (IPOPT's CPU seconds per part: derivatives, linear algebra).
+        segment_samples, ``timings`` (IPOPT's CPU seconds per part: derivatives, linear
+        algebra).
     """
     import casadi as ca
 
     t0, c0 = time.perf_counter(), time.process_time()
-    nlp = ConstrainedNLP(problem, start)
-    pb, n, nrun = problem, nlp.n, nlp.xl.size
-    funcs = nlp.template()
-    xs, bg, rbar, d, g = funcs
-    ng = g.shape[0]
-    lam = ca.SX.sym("lam", ng)
-    jac, sp_j, order_j, const_j = _jacobian_map(nlp, funcs)
-    hess, sp_h, M_h = _hessian_map(nlp, funcs, lam)
-    args = [xs, bg, rbar, d]
-    Fg = ca.Function("g_run", args, [g]).map(n)
-    Fj = ca.Function("jac_run", args, [jac.nz[:]]).map(n)
-    Fh = ca.Function("hess_run", args + [lam], [hess.nz[:]]).map(n)
-
-    nx = nlp.nR + n * nrun
-    X = ca.MX.sym("x", nx)
-    Pm = ca.MX.sym("p", 0)
-    Xr = ca.reshape(X[nlp.nR :], nrun, n)
-    Rb = X[: nlp.nR]
-    Bg = (
-        ca.reshape(X[nlp.gather_index().ravel(order="F").tolist()], nlp.nBg, n)
-        if nlp.J
-        else ca.MX(0, n)
-    )
-    D = ca.DM(nlp.D)
-    zsl, esl = nlp.xl.slices["z"][0], nlp.xl.slices["e"][0]
-    z_all = Xr[zsl.start : zsl.stop, :]
-    prior_c = ca.DM(((pb.prior_mean / pb.theta_ref)[:, pb.free]).T)
-    prior_w = ca.DM(((pb.theta_ref / pb.prior_sd)[:, pb.free]).T)
-    anchor = [ca.sum2(z_all[j, :]) / n - 1 for j in range(pb.n_anchor)]
-    gg = ca.vertcat(ca.vec(Fg(Xr, Bg, Rb, D)), *anchor)
-    f = 0.5 * (ca.sumsqr(Xr[esl.start : esl.stop, :]) + ca.sumsqr((z_all - prior_c) * prior_w))
-    nz_j = ca.vertcat(ca.vec(Fj(Xr, Bg, Rb, D)), ca.DM(const_j))
-    jac_g = ca.Function(
-        "jac_g", [X, Pm], [gg, ca.MX(sp_j, nz_j[order_j.tolist()])], ["x", "p"], ["g", "jac_g_x"]
-    )
-    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", gg.shape[0])
-    Lg = ca.reshape(lam_g[: n * ng], ng, n)
-    nz_h = ca.mtimes(_dm_sparse(M_h), ca.vertcat(ca.vec(Fh(Xr, Bg, Rb, D, Lg)), lam_f))
-    hess_lag = ca.Function(
-        "hess_lag",
-        [X, Pm, lam_f, lam_g],
-        [ca.MX(sp_h, nz_h)],
-        ["x", "p", "lam_f", "lam_g"],
-        ["triu_hess_gamma_x_x"],
-    )
+    nlp = ConstrainedNLP(problem, start, segment)
+    X, f, gg, derivs = _nlp_functions(nlp)
     history = []
     opts = {
-        "jac_g": jac_g,
-        "hess_lag": hess_lag,
+        **derivs,
         "print_time": 0,
         "ipopt.print_level": print_level,
         "ipopt.max_iter": max_iter,
@@ -484,7 +562,7 @@ def ipopt_constrained(
         "ipopt.acceptable_tol": acceptable_tol,
         "ipopt.linear_solver": linear_solver,
         "ipopt.sb": "yes",
-        "iteration_callback": iteration_callback(nx, gg.shape[0], history, t0),
+        "iteration_callback": iteration_callback(X.shape[0], gg.shape[0], history, t0),
         **(extra_ipopt or {}),
     }
     solver = ca.nlpsol("calib_constrained", "ipopt", {"x": X, "f": f, "g": gg}, opts)
@@ -494,7 +572,8 @@ def ipopt_constrained(
     stats = solver.stats()
     return nlp.theta(sol["x"]), ipopt_report(sol, stats, history, t0, c0) | {
         "build_cpu_seconds": build_cpu,
-        "n_variables": nx,
+        "n_variables": int(X.shape[0]),
         "n_constraints": int(gg.shape[0]),
+        "segment_samples": nlp.segment,
         "timings": {k: round(v, 3) for k, v in stats.items() if k.startswith("t_proc")},
     }
