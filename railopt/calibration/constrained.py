@@ -48,6 +48,9 @@ from .solution import ipopt_report, iteration_callback
 #: SPRAL (also in CasADi's IPOPT) had not finished after 7 CPU minutes (MUMPS: 24 s).
 LINEAR_SOLVER = "mumps"
 
+#: Declare the mean profile's Hessian block dense (see :func:`_hessian_map`).
+DENSE_RBAR = False
+
 #: Body samples per shooting segment (module doc; measured in docs/solvers.md).
 SEGMENT_SAMPLES = 50
 
@@ -185,7 +188,6 @@ class ConstrainedNLP:
         self.nf = int(pb.free.sum())
         self.n, self.A, self.K = pb.n_runs, pb.n_axles, len(pb.grid)
         self.J = len(pb.body_c)
-        self.deg1 = pb.Q.shape[1]
         self.segment = max(int(segment), 1)
         th = np.asarray(start if start is not None else pb.start(), float)
         self.theta0 = pb.anchored_if_asked(th)
@@ -207,7 +209,6 @@ class ConstrainedNLP:
         if J:
             x.add("U", (self.S - 1, J))
             x.add("V", (self.S - 1, J))
-        x.add("c", (self.deg1, A))
         d = _Layout()
         if J:
             d.add("f", (self.Nt, J))
@@ -218,6 +219,7 @@ class ConstrainedNLP:
         d.add("alpha_b", (K, A))
         d.add("beta_b", (K, A))
         d.add("Gb", (K * self.Tb, A))
+        d.add("proj", (1,))
         d.add("prior_c", (self.nf,))
         d.add("prior_w", (self.nf,))
         self.xl, self.dl = x, d
@@ -230,7 +232,6 @@ class ConstrainedNLP:
         Rbar0 = pb.project(R0.mean(axis=0))
         C0 = np.einsum("nak,kd->nad", R0 - Rbar0[None], pb.Q)
         self.s_R = float(np.sqrt(np.mean(Rbar0**2))) or pb.sigma
-        self.s_C = float(np.sqrt(np.mean(C0**2))) or self.s_R
         Rbar0 = Rbar0 + np.einsum("kd,ad->ak", pb.Q, C0[0])  # absorbs run 0's polynomial
         X0 = np.zeros((self.xl.size, n))
         D = np.zeros((self.dl.size, n))
@@ -238,12 +239,12 @@ class ConstrainedNLP:
         hi = np.full((self.xl.size, n), np.inf)
         ref, free = pb.theta_ref, pb.free
         d_all = pb.grid[None, :] + pb.offsets[:, None]  # (A, K)
-        zsl, csl = self.xl.slices["z"][0], self.xl.slices["c"][0]
+        zsl = self.xl.slices["z"][0]
         for i in range(n):
             X0[zsl, i] = (th0[i] / ref[i])[free]
             lo[zsl, i] = (pb.lower[i] / ref[i])[free]
             hi[zsl, i] = (pb.upper[i] / ref[i])[free]
-            self.xl.put(X0[:, i], "c", ((C0[i] - C0[0]) / self.s_C).T)
+            self.dl.put(D[:, i], "proj", float(i > 0))  # run 0's nuisances: zero, the gauge
             self.dl.put(D[:, i], "prior_c", (pb.prior_mean[i] / ref[i])[free])
             self.dl.put(D[:, i], "prior_w", (ref[i] / pb.prior_sd[i])[free])
             v_ref = ref[i, 2]
@@ -252,7 +253,6 @@ class ConstrainedNLP:
             taps = self.first_b[i][:, :, None] + np.arange(self.Tb)  # (A, K, Tb)
             gb = pb.base_coef[i][np.arange(A)[:, None, None], taps]  # (A, K, Tb)
             self.dl.put(D[:, i], "Gb", gb.transpose(2, 1, 0).reshape(self.Tb * K, A))
-        lo[csl, 0] = hi[csl, 0] = 0.0
         if self.J:
             self._body_start(X0, D, d_all)
         self.X0, self.D, self.lo, self.hi = X0, D, lo, hi
@@ -292,38 +292,48 @@ class ConstrainedNLP:
             self.dl.put(d, "beta", (d_all / (v_ref * pb.dt_body)).T)
 
     # ------------------------------------------------------------------ template
+    def _newmark_step(self):
+        """One Newmark step (average acceleration) of the J body DOFs, an SX Function:
+        ((u, v, ü) at a sample, the force q at the next, the masses) → (u, v, ü) there."""
+        import casadi as ca
+
+        J, dt = self.J, self.pb.dt_body
+        s, q, m = ca.SX.sym("s", 3 * J), ca.SX.sym("q", J), ca.SX.sym("m", J)
+        u, v, a = s[:J], s[J : 2 * J], s[2 * J :]
+        c, k = ca.DM(self.pb.body_c), ca.DM(self.pb.body_k)
+        a1 = (q - c * (v + dt / 2 * a) - k * (u + dt * v + dt * dt / 4 * a)) / (
+            m + c * dt / 2 + k * dt * dt / 4
+        )
+        nxt = ca.vertcat(u + dt * v + dt * dt / 4 * (a + a1), v + dt / 2 * (a + a1), a1)
+        return ca.Function("newmark_step", [s, q, m], [nxt])
+
     def _body_part(self, z, P, X, g):
         """The body part of every axle's AP at every template sample (Nt·A, axle-major),
         the Newmark steps composed from the nodes; the continuity rows go into ``g``."""
         import casadi as ca
 
-        pb, dt, seg = self.pb, self.pb.dt_body, self.segment
-        states = []
-        for j in range(self.J):
-            m = z[j] * P["m_ref"][j]
-            c, k = float(pb.body_c[j]), float(pb.body_k[j])
-            meff = m + c * dt / 2 + k * dt * dt / 4
-            f, su, sv = P["f"][:, j], P["su"][j], P["sv"][j]
-            u, v, a = ca.SX(0), ca.SX(0), f[0] / m  # from rest
-            us, vs = [u], [v]
-            for t in range(1, self.Nt):
-                a1 = (f[t] - c * (v + dt / 2 * a) - k * (u + dt * v + dt * dt / 4 * a)) / meff
-                u1, v1 = u + dt * v + dt * dt / 4 * (a + a1), v + dt / 2 * (a + a1)
-                if t % seg:
-                    u, v, a = u1, v1, a1
-                else:  # a node: its state is a variable, the step's end must meet it
-                    un, vn = su * X["U"][t // seg - 1, j], sv * X["V"][t // seg - 1, j]
-                    g += [(u1 - un) / su, (v1 - vn) / sv]
-                    u, v, a = un, vn, (f[t] - c * vn - k * un) / m
-                us.append(u)
-                vs.append(v)
-            states.append((ca.vertcat(*us), ca.vertcat(*vs)))
-        return ca.vertcat(
-            *(
-                sum(pb.Pc[h, j] * states[j][1] + pb.Pk[h, j] * states[j][0] for j in range(self.J))
-                for h in range(self.A)
-            )
-        )
+        pb, J, seg, Nt = self.pb, self.J, self.segment, self.Nt
+        step = self._newmark_step()
+        m = z[:J] * P["m_ref"]
+        su, sv, F = P["su"], P["sv"], P["f"].T  # F: (J, Nt)
+        c, k = ca.DM(pb.body_c), ca.DM(pb.body_k)
+        state = ca.vertcat(ca.SX.zeros(2 * J), F[:, 0] / m)  # from rest
+        cols = [state]
+        for t0 in range(0, Nt - 1, seg):
+            L = min(seg, Nt - 1 - t0)
+            out = step.mapaccum(L)(state, F[:, t0 + 1 : t0 + 1 + L], ca.repmat(m, 1, L))
+            if L < seg:  # the last, short segment
+                cols.append(out)
+                break
+            # a node: its state is a variable, the segment's end must meet it
+            node = (t0 + L) // seg - 1
+            un, vn = su * X["U"][node, :].T, sv * X["V"][node, :].T
+            g += [(out[:J, -1] - un) / su, (out[J : 2 * J, -1] - vn) / sv]
+            state = ca.vertcat(un, vn, (F[:, t0 + L] - c * vn - k * un) / m)
+            cols += [out[:, :-1], state]
+        S = ca.horzcat(*cols)
+        b = ca.mtimes(ca.DM(pb.Pc), S[J : 2 * J, :]) + ca.mtimes(ca.DM(pb.Pk), S[:J, :])
+        return ca.vec(b.T)
 
     def template(self):
         """One run block: (x_run, R̄, data) → (constraints g, residuals r, objective f)."""
@@ -353,8 +363,9 @@ class ConstrainedNLP:
                 self.Tu.ravel(),
                 lambda t, sel: b[(first[sel] + t).tolist()],
             )
-        resid = R - self.s_R * rbar - self.s_C * ca.vec(ca.mtimes(ca.DM(pb.Q), X["c"]))
-        r = resid / pb.sigma
+        Y = ca.reshape(R - self.s_R * rbar, K, A)
+        Q = ca.DM(pb.Q)
+        r = ca.vec(Y - P["proj"] * ca.mtimes(Q, ca.mtimes(Q.T, Y))) / pb.sigma
         f = 0.5 * (ca.sumsqr(r) + ca.sumsqr((z - P["prior_c"]) * P["prior_w"]))
         return x, rbar, d, (ca.vertcat(*g) if g else ca.SX(0, 1)), r, f
 
@@ -392,19 +403,25 @@ def _derivatives(nlp: ConstrainedNLP, funcs):
 
     Given z, the residuals are linear in every other variable (the node states through
     the Newmark steps, the nuisances, R̄) and so are the constraints: outside the rows and
-    columns of z the Hessian of L = λ_f f + λᵀg is λ_f JᵀJ of the residuals, and those
-    rows are the Jacobian of ∂L/∂z (a few dense rows).
+    columns of z the Hessian of L = λ_f f + λᵀg is λ_f JᵀJ of the residuals (their
+    Jacobian in R̄ and c is constant, in the nodes a forward sweep per node variable),
+    and the rows of z are ∂/∂z of the gradient of L (forward over reverse).
     """
     import casadi as ca
+    from scipy import sparse
 
     x, rbar, d, g, r, f = funcs
-    nf = nlp.nf
+    pb, nf, nR = nlp.pb, nlp.nf, nlp.nR
     w = ca.vertcat(x, rbar)
     lam_f, lam = ca.SX.sym("lam_f"), ca.SX.sym("lam", g.shape[0])
-    Hz = ca.jacobian(ca.gradient(lam_f * f + ca.dot(lam, g), x[:nf]), w)
-    Jo = ca.jacobian(r, ca.vertcat(x[nf:], rbar))
-    H = ca.blockcat([[Hz[:, :nf], Hz[:, nf:]], [Hz[:, nf:].T, lam_f * ca.mtimes(Jo.T, Jo)]])
-    return ca.jacobian(g, x), ca.gradient(f, w), H, lam_f, lam
+    grad = ca.gradient(f, w)
+    Hz = ca.jacobian(lam_f * grad + ca.gradient(ca.dot(lam, g), w), x[:nf]).T
+    # Jo: ∂r/∂(nodes); ∂r/∂R̄ = −s_R/σ P⊥ with P⊥ Jo = Jo; the R̄ block is global
+    Jo = ca.jacobian(r, x[nf:])
+    Jr = -nlp.s_R / pb.sigma * Jo
+    Hoo = ca.blockcat([[ca.mtimes(Jo.T, Jo), Jr.T], [Jr, ca.SX(nR, nR)]])
+    H = ca.blockcat([[Hz[:, :nf], Hz[:, nf:]], [Hz[:, nf:].T, lam_f * Hoo]])
+    return ca.jacobian(g, x), grad, H, lam_f, lam
 
 
 def _jacobian_map(nlp: ConstrainedNLP, jac, ng: int):
@@ -430,32 +447,35 @@ def _jacobian_map(nlp: ConstrainedNLP, jac, ng: int):
 
 
 def _hessian_map(nlp: ConstrainedNLP, H, dense_rbar: bool):
-    """Global upper-Hessian sparsity and the summation matrix of the mapped nonzeros."""
+    """Global upper-Hessian sparsity and the summation matrix of the mapped nonzeros and
+    λ_f (the last input: the mean profile's block, the same in every iteration)."""
     import casadi as ca
     from scipy import sparse
 
+    pb, n, nR = nlp.pb, nlp.n, nlp.nR
+    nx = nR + n * nlp.xl.size
     r, c = (np.asarray(a, int) for a in H.sparsity().get_triplet())
-    n, nx = nlp.n, nlp.nR + nlp.n * nlp.xl.size
     cm = nlp.col_map()
     R, C = cm[r].ravel(order="F"), cm[c].ravel(order="F")
     src = np.flatnonzero(R <= C)  # the full local block, its upper half globally
     R, C = R[src], C[src]
-    if dense_rbar:
-        # R̄ as one dense block of structural zeros: so the KKT ordering eliminates it
-        # last (each run's Schur complement onto it is dense anyway, through its speed
-        # and nuisances) instead of joining the runs early through it.
-        rb_r, rb_c = np.triu_indices(nlp.nR)
-        R, C = np.concatenate([R, rb_r]), np.concatenate([C, rb_c])
-    n_in = len(r) * n
-    vals = np.ones(len(R))
-    if dense_rbar:
-        vals[len(src) :] = 0.0
-        src = np.concatenate([src, np.zeros(len(rb_r), int)])
+    # ½ Σ_i |P⊥_i (R_i − s_R R̄)|²/σ² in R̄: (s_R/σ)² (n I − (n − 1) P), P the projection
+    # onto each axle's polynomials (run 0 is not projected: its nuisances are the gauge)
+    P = np.kron(np.eye(nlp.A), pb.Q @ pb.Q.T)
+    block = (nlp.s_R / pb.sigma) ** 2 * (n * np.eye(nR) - (n - 1) * P)
+    if not dense_rbar:  # the per-axle blocks only
+        block = block * np.kron(np.eye(nlp.A), np.ones((nlp.K, nlp.K)))
+    rb_r, rb_c = np.nonzero(np.triu(np.ones((nR, nR)) if dense_rbar else block))
+    # dense_rbar: R̄ as one dense block (zeros between the axles) so that the KKT
+    # ordering eliminates it last instead of joining the runs early through it
+    n_in = len(r) * n + 1
+    R, C = np.concatenate([R, rb_r]), np.concatenate([C, rb_c])
+    src = np.concatenate([src, np.full(len(rb_r), n_in - 1)])
+    vals = np.concatenate([np.ones(len(src) - len(rb_r)), block[rb_r, rb_c]])
     key, inv = np.unique(C * nx + R, return_inverse=True)  # column-major order
     Cu, Ru = np.divmod(key, nx)
     sp = ca.Sparsity.triplet(nx, nx, Ru.tolist(), Cu.tolist())
     M = sparse.csc_matrix((vals, (inv, src)), shape=(len(key), n_in))
-    M.eliminate_zeros()
     return sp, M
 
 
@@ -468,7 +488,7 @@ def _dm_sparse(M):
     return ca.DM(sp, M.data)
 
 
-def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = True):
+def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = DENSE_RBAR):
     """The global NLP in MX: x, f, g and IPOPT's grad_f, jac_g, hess_lag Functions."""
     import casadi as ca
 
@@ -480,7 +500,9 @@ def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = True):
     sp_j, order_j, const_j = _jacobian_map(nlp, jac, ng)
     sp_h, M_h = _hessian_map(nlp, H, dense_rbar)
     args = [xs, rbar, d]
-    Fg = ca.Function("g_run", args, [g, f]).map(n)
+    # g apart from f: the constraints need the Newmark steps only, not the taps
+    Fg = ca.Function("g_run", args, [g]).map(n)
+    Ff = ca.Function("f_run", args, [f]).map(n)
     Fj = ca.Function("jac_run", args, [jac.nz[:]]).map(n)
     Fd = ca.Function("grad_run", args, [f, grad]).map(n)
     Fh = ca.Function("hess_run", [*args, lam_f, lam], [H.nz[:]]).map(n)
@@ -489,8 +511,7 @@ def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = True):
     Xr, Rb, D = ca.reshape(X[nR:], nrun, n), X[:nR], ca.DM(nlp.D)
     z_all = Xr[nlp.xl.slices["z"][0], :]
     anchor = [ca.sum2(z_all[j, :]) / n - 1 for j in range(pb.n_anchor)]
-    g_runs, f_runs = Fg(Xr, Rb, D)
-    gg = ca.vertcat(ca.vec(g_runs), *anchor)
+    gg = ca.vertcat(ca.vec(Fg(Xr, Rb, D)), *anchor)
     f_val, G = Fd(Xr, Rb, D)
     grad_f = ca.Function(
         "grad_f",
@@ -504,7 +525,8 @@ def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = True):
         "jac_g", [X, Pm], [gg, ca.MX(sp_j, nz_j[order_j.tolist()])], ["x", "p"], ["g", "jac_g_x"]
     )
     lf, lg = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", gg.shape[0])
-    nz_h = ca.mtimes(_dm_sparse(M_h), ca.vec(Fh(Xr, Rb, D, lf, ca.reshape(lg[: n * ng], ng, n))))
+    h_runs = ca.vec(Fh(Xr, Rb, D, lf, ca.reshape(lg[: n * ng], ng, n)))
+    nz_h = ca.mtimes(_dm_sparse(M_h), ca.vertcat(h_runs, lf))
     hess_lag = ca.Function(
         "hess_lag",
         [X, Pm, lf, lg],
@@ -512,7 +534,7 @@ def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = True):
         ["x", "p", "lam_f", "lam_g"],
         ["triu_hess_gamma_x_x"],
     )
-    return X, ca.sum2(f_runs), gg, {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
+    return X, ca.sum2(Ff(Xr, Rb, D)), gg, {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
 
 
 def ipopt_constrained(
@@ -524,6 +546,7 @@ def ipopt_constrained(
     print_level: int = 0,
     linear_solver: str = LINEAR_SOLVER,
     segment: int = SEGMENT_SAMPLES,
+    dense_rbar: bool = DENSE_RBAR,
     extra_ipopt: dict | None = None,
 ):
     """IPOPT on the Newmark-constrained NLP (module doc), exact sparse derivatives.
@@ -551,7 +574,7 @@ def ipopt_constrained(
 
     t0, c0 = time.perf_counter(), time.process_time()
     nlp = ConstrainedNLP(problem, start, segment)
-    X, f, gg, derivs = _nlp_functions(nlp)
+    X, f, gg, derivs = _nlp_functions(nlp, dense_rbar)
     history = []
     opts = {
         **derivs,
