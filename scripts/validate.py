@@ -400,9 +400,11 @@ SOLVER_BATCHES = (
 SOLVERS_INTRO = """\
 Every method minimises the objective of `railopt/calibration/problem.py` (Eq 11 with
 the priors). `ipopt-constrained` poses it as the Newmark-constrained CasADi NLP
-(`constrained.py`: body states, body parts, mean profile, nuisances and residuals as
-variables; one SX template per run, its exact sparse Jacobian and Lagrangian Hessian
-generated once and mapped over the runs); `ipopt-condensed` eliminates the states
+(`constrained.py`, multiple shooting: body states at nodes, the Newmark steps between
+them composed and their continuity the constraints, the mean profile as variables, the
+residuals in the objective with the nuisances projected out; one SX template per run,
+its exact sparse Jacobian and Lagrangian Hessian generated once and mapped over the
+runs); `ipopt-condensed` eliminates the states
 (`condensed.py`: IPOPT on the runs' properties, exact gradient, Gauss-Newton Hessian);
 `lsq` is scipy's `least_squares` on the condensed residuals; `ce` the paper's
 Cross-Entropy. CPU seconds (`time.process_time`, the problem's build included) on a

@@ -209,9 +209,10 @@ def test_cross_entropy_recovers_known_properties(synth):
 
 
 def test_constrained_and_condensed_reach_the_same_optimum(synth):
-    """The Newmark-constrained CasADi NLP (states, mean profile, nuisances and residuals
-    as variables) and the condensed problem (states eliminated) are one objective: same
-    optimum, to far inside the posterior sd, each reporting its formulation."""
+    """The Newmark-constrained CasADi NLP (node states and mean profile as variables,
+    the Newmark steps as constraints) and the condensed problem (states eliminated) are
+    one objective: same optimum, to far inside the posterior sd, each reporting its
+    formulation."""
     batch, truth = synth
     con = calibrate(batch, method="ipopt-constrained", mass_level="data")
     den = calibrate(batch, method="ipopt-condensed", mass_level="data")
@@ -220,7 +221,7 @@ def test_constrained_and_condensed_reach_the_same_optimum(synth):
     assert con.to_json()["formulation"] == "newmark-constrained"
     assert con.objective == pytest.approx(den.objective, rel=1e-6)
     assert np.max(np.abs(con.theta - den.theta) / den.posterior_sd) < 1e-3
-    # the NLP's own objective (residual variables) is the numpy problem's at its optimum
+    # the NLP's own objective (its residuals, projected) is the numpy problem's
     pb = build_problem(batch)
     assert con.extra["objective"] == pytest.approx(pb.objective(con.theta), rel=1e-6)
     # and it is an optimum: a step along any run's speed raises it
@@ -228,6 +229,33 @@ def test_constrained_and_condensed_reach_the_same_optimum(synth):
         th = con.theta.copy()
         th[i, 2] *= 1 + 3e-4
         assert pb.objective(th) > pb.objective(con.theta)
+
+
+@pytest.fixture(scope="module")
+def synth_optimum(synth):
+    """The synthetic batch's problem, its condensed optimum and the posterior sd there."""
+    from railopt.calibration.condensed import ipopt_condensed
+
+    pb = build_problem(synth[0])
+    theta, _ = ipopt_condensed(pb)
+    return pb, theta, pb.fisher(theta)["posterior_sd"]
+
+
+@settings(max_examples=3, deadline=None)
+@given(segment=st.integers(20, 300))
+@example(segment=10_000)  # one segment: no node at all (single shooting)
+def test_shooting_reaches_the_condensed_optimum_whatever_the_segment(synth_optimum, segment):
+    """The multiple-shooting NLP, node states every ``segment`` body samples and the
+    Newmark steps between them composed, is the condensed problem's objective: the same
+    optimum for any segment length. (``segment=1``, every sample a node, is the same NLP
+    too, but its build takes minutes.)"""
+    from railopt.calibration.constrained import ipopt_constrained
+
+    pb, theta, sd = synth_optimum
+    th, rep = ipopt_constrained(pb, segment=segment)
+    assert rep["converged"] and rep["segment_samples"] == segment
+    assert rep["objective"] == pytest.approx(pb.objective(theta), rel=1e-9)
+    assert np.max(np.abs(th - theta) / sd) < 1e-6
 
 
 @pytest.mark.parametrize(

@@ -2,21 +2,23 @@
 
 *Transcription* (multiple shooting, as rockit names it; the condensed problem of
 :mod:`.condensed` is single shooting): the body states (displacement and velocity of
-each body DOF) are decision variables at the shooting nodes, every
-``segment``-th body sample (:data:`SEGMENT_SAMPLES`; ``segment=1``: at every sample,
-the collocation-like full transcription). Inside a segment the Newmark steps (average
+each body DOF) are decision variables at the shooting nodes, every ``segment``-th body
+sample (:data:`SEGMENT_SAMPLES`). Inside a segment the Newmark steps (average
 acceleration, the equation of motion m ü + c u̇ + k u = q at every sample, Appendix
-A9-A16) are composed symbolically from the node's state; the continuity of the states at
-every node is the constraint. Shared by all runs: the mean profile R̄_h on the grid;
-per run i: the scaled local properties z = θ/θ_ref, the node states and the nuisance
-polynomial coefficients c_ih (run 0's fixed at zero, the gauge). The residuals
-``e = (R_ih − R̄_h − Q c_ih)/σ`` go straight into the objective ``½ Σ e² + priors``
-instead of being variables and constraints; minimising over c and R̄ gives exactly the
-projected Eq 11 of :mod:`.problem`, the objective of every other solver.
+A9-A16) are composed symbolically from the node's state (``Function.mapaccum``); the
+continuity of the states at every node is the constraint. Shared by all runs: the mean
+profile R̄_h on the grid; per run i: the scaled local properties z = θ/θ_ref and the
+node states. The residuals go straight into the objective ``½ Σ e² + priors`` instead
+of being variables and constraints, and the nuisance polynomials are eliminated:
+``e = P⊥(R_ih − R̄_h)/σ`` (run 0 unprojected: its nuisances are the gauge), exactly
+the projected Eq 11 of :mod:`.problem` once minimised over R̄, the objective of every
+other solver. ``segment=1`` (every sample a node, the collocation-like transcription)
+is the same NLP, but its build grows steeply as the segments shorten (5-run test batch:
+2.4 s at 37 samples, 10 s at 7, 92 s at 2).
 
 The AP on the grid is the problem's own cubic B-spline interpolation, written exactly:
 the weight of a sample is the cardinal cubic B-spline B(s − tap) of the fractional
-sample position ``s = (t_e + (x_k + offset_h)/v)/Δt`` (zero outside its support).
+sample position ``s = (t_e + (x_k + offset_h)/v)/Δt`` (:func:`_spline`).
 
 *Structure.* Every run is one block with the same layout, coupled to the others only
 through R̄. The block is one SX template (``Function``); its exact sparse constraint
@@ -26,11 +28,21 @@ Hessian are assembled from the mapped nonzeros by one fixed permutation / summat
 matrix. For one template to serve every run, the runs' body samples are aligned: each
 run's record is preceded by zero-force samples (from rest it stays at rest, exactly) so
 that its taps fall near the other runs', and a grid point's B-spline runs over the
-union of the runs' tap windows (the taps outside a run's own window weigh zero). The
-residuals are linear in everything but z, so the Hessian is ``JᵀJ`` of the residuals
-outside the rows and columns of z, and those rows are the Jacobian of ∂L/∂z.
+union of the runs' tap windows (:func:`aligned_windows`; the taps outside a run's own
+window weigh zero). The residuals are linear in everything but z, so the Hessian is
+``JᵀJ`` of the residuals outside the rows and columns of z (:func:`_derivatives`).
 
-*Where the time goes* (blind-test batches, CPU): see :data:`SEGMENT_SAMPLES`.
+*Where the time goes* (blind-test batches, CPU, ``segment`` 100, load 6-9 on 2 cores;
+the every-sample transcription this replaced took 14.2 and 54.8 s): at 10 runs 4.8-5.2 s
+(condensed 2.3), of which the build 3.2-3.5 s (the template's derivatives 1.9 s:
+forward over reverse through the union tap windows, which are 2.5-3 times a run's
+own; the CasADi Functions 0.6 s; ``nlpsol`` 0.45 s), the derivative evaluations 0.8 s
+(the Hessian 0.65), IPOPT with MUMPS the rest; at 50 runs 17.3 s (condensed 16.1), of
+which the build 4.5 s, the Hessian evaluations 4.8 s (7 ms a run), MUMPS 2.8 s
+(12 iterations). Each run's KKT block is only its properties and node states (11
+unknowns and 8 constraints at ``segment`` 100) next to the 792 values of R̄: with the
+nuisances eliminated, MUMPS's share fell from 10 s to 2.8 s at 50 runs, and declaring R̄
+a dense block (as the every-sample transcription needed) made it slower (4.8 s).
 """
 
 from __future__ import annotations
@@ -48,11 +60,13 @@ from .solution import ipopt_report, iteration_callback
 #: SPRAL (also in CasADi's IPOPT) had not finished after 7 CPU minutes (MUMPS: 24 s).
 LINEAR_SOLVER = "mumps"
 
-#: Declare the mean profile's Hessian block dense (see :func:`_hessian_map`).
+#: Declare the mean profile's Hessian block dense (:func:`_hessian_map`): slower here
+#: (module doc, where the time goes), needed when many per-run unknowns touched it.
 DENSE_RBAR = False
 
-#: Body samples per shooting segment (module doc; measured in docs/solvers.md).
-SEGMENT_SAMPLES = 50
+#: Body samples per shooting segment: the choice is measured in the module doc (where
+#: the time goes; ``scripts/compare_solvers.py`` and docs/solvers.md time it).
+SEGMENT_SAMPLES = 150
 
 
 def _spline(s, length, tap):
@@ -408,7 +422,6 @@ def _derivatives(nlp: ConstrainedNLP, funcs):
     and the rows of z are ∂/∂z of the gradient of L (forward over reverse).
     """
     import casadi as ca
-    from scipy import sparse
 
     x, rbar, d, g, r, f = funcs
     pb, nf, nR = nlp.pb, nlp.nf, nlp.nR
