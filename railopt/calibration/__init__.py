@@ -8,12 +8,13 @@ Public API::
 
 Methods (:data:`METHODS`; each names its formulation, :data:`FORMULATIONS`, which
 ``calibration.json`` states): ``"ipopt-constrained"`` (IPOPT through CasADi on the
-Newmark-constrained NLP, :mod:`.constrained`: body states, mean profile, nuisances and
-residuals as variables, the Newmark discretisation as constraints, exact sparse
-derivatives), ``"ipopt-condensed"`` (IPOPT on the condensed problem, :mod:`.condensed`:
-states, mean profile and nuisances eliminated, exact gradient, Gauss-Newton Hessian),
-``"ipopt"`` (the default: IPOPT on :data:`IPOPT_FORMULATION`, the condensed problem
-until the constrained one is as fast), ``"lsq"``
+Newmark-constrained NLP, :mod:`.constrained`: multiple shooting, the body states at
+nodes and the mean profile as variables, the Newmark steps between the nodes composed
+and their continuity as constraints, exact sparse derivatives), ``"ipopt-condensed"``
+(IPOPT on the condensed problem, :mod:`.condensed`: states, mean profile and nuisances
+eliminated, exact gradient, Gauss-Newton Hessian), ``"ipopt"`` (the default: IPOPT on
+:data:`IPOPT_FORMULATION`, the condensed problem until the constrained one is within
+1.5 times its time), ``"lsq"``
 (``scipy.optimize.least_squares`` on the condensed residuals, analytic Jacobian) and
 ``"ce"`` (Cross-Entropy, as the paper, on the condensed objective). All minimise
 the same objective (:mod:`.problem`). ``analysis="halfcar"``: the half-car standing for
@@ -54,12 +55,14 @@ __all__ = [
 METHODS = ("ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce")
 
 #: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ within 1e-8
-#: of its sd, F to 1e-14); on an idle machine the constrained NLP took 7.4 and 12 times
-#: the condensed problem's CPU time on 10- and 50-run blind-test batches (most of it
-#: MUMPS factorising its KKT system, whose mean-profile block every run updates
-#: densely; on the large-residual coach batch, where its exact Hessian needs 8
-#: iterations to the Gauss-Newton's 69, 1.2 times under load), so the condensed one
-#: stays the default (README, Commands; ``scripts/compare_solvers.py`` measures it).
+#: of its sd, F to 1e-14). The constrained NLP (multiple shooting, :mod:`.constrained`)
+#: took 4.6-4.9 s CPU on the 10-run blind-test batch against the condensed problem's
+#: 2.3-8.1 s and 13.3-15.6 s on the 50-run batch against 8.0-23.5 s (other jobs at load
+#: 5-9 on 2 cores; the condensed problem's numpy varies most), so 2.0 and 1.7 times the
+#: condensed problem's best times: its build, 3 s whatever the runs, is most of it on
+#: 10 runs. And with a node every 200 samples instead of 150 IPOPT stopped in a second
+#: minimum on the 50-run batch (F 886 against 181), so the condensed problem stays the
+#: default (README, Commands; ``scripts/compare_solvers.py`` measures it).
 IPOPT_FORMULATION = "condensed"
 
 #: What each method solves: the same optimum (the objective of :mod:`.problem`), posed

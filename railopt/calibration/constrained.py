@@ -412,14 +412,15 @@ class ConstrainedNLP:
         )
 
 
-def _derivatives(nlp: ConstrainedNLP, funcs):
-    """The template's exact derivatives: constraint Jacobian, gradient, Lagrangian Hessian.
+def _derivatives(nlp: ConstrainedNLP, funcs, exact: bool = True):
+    """The template's derivatives: constraint Jacobian, gradient, Lagrangian Hessian.
 
     Given z, the residuals are linear in every other variable (the node states through
-    the Newmark steps, the nuisances, R̄) and so are the constraints: outside the rows and
-    columns of z the Hessian of L = λ_f f + λᵀg is λ_f JᵀJ of the residuals (their
-    Jacobian in R̄ and c is constant, in the nodes a forward sweep per node variable),
-    and the rows of z are ∂/∂z of the gradient of L (forward over reverse).
+    the Newmark steps, R̄) and so are the constraints: outside the rows and columns of z
+    the Hessian of L = λ_f f + λᵀg is λ_f JᵀJ of the residuals (their Jacobian in R̄ is
+    −s_R/σ P⊥, and P⊥ J = J: the R̄ block itself is global, :func:`_hessian_map`), and
+    the rows of z are ∂/∂z of the gradient of L (forward over reverse). ``exact=False``:
+    the Gauss-Newton λ_f JᵀJ (with the priors) everywhere instead.
     """
     import casadi as ca
 
@@ -428,11 +429,14 @@ def _derivatives(nlp: ConstrainedNLP, funcs):
     w = ca.vertcat(x, rbar)
     lam_f, lam = ca.SX.sym("lam_f"), ca.SX.sym("lam", g.shape[0])
     grad = ca.gradient(f, w)
-    Hz = ca.jacobian(lam_f * grad + ca.gradient(ca.dot(lam, g), w), x[:nf]).T
-    # Jo: ∂r/∂(nodes); ∂r/∂R̄ = −s_R/σ P⊥ with P⊥ Jo = Jo; the R̄ block is global
-    Jo = ca.jacobian(r, x[nf:])
+    Jo = ca.jacobian(r, x[nf:] if exact else x)
     Jr = -nlp.s_R / pb.sigma * Jo
     Hoo = ca.blockcat([[ca.mtimes(Jo.T, Jo), Jr.T], [Jr, ca.SX(nR, nR)]])
+    if not exact:
+        prior = ca.diag(ca.vertcat(nlp.dl.view(d, "prior_w") ** 2, ca.SX.zeros(x.shape[0] - nf)))
+        Hoo[: x.shape[0], : x.shape[0]] += prior
+        return ca.jacobian(g, x), grad, lam_f * Hoo, lam_f, lam
+    Hz = ca.jacobian(lam_f * grad + ca.gradient(ca.dot(lam, g), w), x[:nf]).T
     H = ca.blockcat([[Hz[:, :nf], Hz[:, nf:]], [Hz[:, nf:].T, lam_f * Hoo]])
     return ca.jacobian(g, x), grad, H, lam_f, lam
 
@@ -501,7 +505,7 @@ def _dm_sparse(M):
     return ca.DM(sp, M.data)
 
 
-def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = DENSE_RBAR):
+def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = DENSE_RBAR, exact: bool = True):
     """The global NLP in MX: x, f, g and IPOPT's grad_f, jac_g, hess_lag Functions."""
     import casadi as ca
 
@@ -509,7 +513,7 @@ def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = DENSE_RBAR):
     funcs = nlp.template()
     xs, rbar, d, g, r, f = funcs
     ng = g.shape[0]
-    jac, grad, H, lam_f, lam = _derivatives(nlp, funcs)
+    jac, grad, H, lam_f, lam = _derivatives(nlp, funcs, exact)
     sp_j, order_j, const_j = _jacobian_map(nlp, jac, ng)
     sp_h, M_h = _hessian_map(nlp, H, dense_rbar)
     args = [xs, rbar, d]
@@ -560,6 +564,7 @@ def ipopt_constrained(
     linear_solver: str = LINEAR_SOLVER,
     segment: int = SEGMENT_SAMPLES,
     dense_rbar: bool = DENSE_RBAR,
+    hessian: str = "exact",
     extra_ipopt: dict | None = None,
 ):
     """IPOPT on the Newmark-constrained NLP (module doc), exact sparse derivatives.
@@ -573,6 +578,10 @@ def ipopt_constrained(
         IPOPT options.
     segment : int
         Body samples per shooting segment (:data:`SEGMENT_SAMPLES`; 1: every sample).
+    dense_rbar : bool
+        Declare R̄'s Hessian block dense (:data:`DENSE_RBAR`).
+    hessian : {"exact", "gauss-newton"}
+        The Lagrangian's exact Hessian, or the residuals' JᵀJ (and the priors').
 
     Returns
     -------
@@ -587,7 +596,7 @@ def ipopt_constrained(
 
     t0, c0 = time.perf_counter(), time.process_time()
     nlp = ConstrainedNLP(problem, start, segment)
-    X, f, gg, derivs = _nlp_functions(nlp, dense_rbar)
+    X, f, gg, derivs = _nlp_functions(nlp, dense_rbar, hessian == "exact")
     history = []
     opts = {
         **derivs,
