@@ -192,7 +192,7 @@ class ConstrainedNLP:
     problem : CalibrationProblem
     start : ndarray (n, 3), optional
         Initial properties (default the prior centre: site means, delay-based speeds);
-        node states, mean profile and nuisances start at their values for it.
+        the node states and the mean profile start at their values for it.
     segment : int
         Body samples per shooting segment (1: every sample is a node).
     """
