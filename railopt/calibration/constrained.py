@@ -32,17 +32,22 @@ union of the runs' tap windows (:func:`aligned_windows`; the taps outside a run'
 window weigh zero). The residuals are linear in everything but z, so the Hessian is
 ``JᵀJ`` of the residuals outside the rows and columns of z (:func:`_derivatives`).
 
-*Where the time goes* (blind-test batches, CPU, ``segment`` 100, load 6-9 on 2 cores;
-the every-sample transcription this replaced took 14.2 and 54.8 s): at 10 runs 4.8-5.2 s
-(condensed 2.3), of which the build 3.2-3.5 s (the template's derivatives 1.9 s:
-forward over reverse through the union tap windows, which are 2.5-3 times a run's
-own; the CasADi Functions 0.6 s; ``nlpsol`` 0.45 s), the derivative evaluations 0.8 s
-(the Hessian 0.65), IPOPT with MUMPS the rest; at 50 runs 17.3 s (condensed 16.1), of
-which the build 4.5 s, the Hessian evaluations 4.8 s (7 ms a run), MUMPS 2.8 s
-(12 iterations). Each run's KKT block is only its properties and node states (11
-unknowns and 8 constraints at ``segment`` 100) next to the 792 values of R̄: with the
-nuisances eliminated, MUMPS's share fell from 10 s to 2.8 s at 50 runs, and declaring R̄
-a dense block (as the every-sample transcription needed) made it slower (4.8 s).
+*Where the time goes* (blind-test batches, ``railopt calibrate`` CPU seconds, other jobs at
+load 5-11 on 2 cores; the every-sample transcription this replaced took 14.2 and 54.8 s).
+10 runs: 4.6-4.9 s (6.1-6.9 with one BLAS thread), of which the build 3.0-4.6 s
+whatever the runs (the template's derivatives 1.9 s: forward over reverse through the
+union tap windows, on average 2.5-3 times a run's own window; the CasADi Functions
+0.6 s; ``nlpsol`` 0.45 s), the derivative evaluations 0.8 s (the Hessian 0.6 s), IPOPT
+with MUMPS about 1 s (9 iterations). 50 runs: 13.3-16.9 s, of which the build 3.5-5.8 s,
+the Hessian evaluations 4-5.4 s (7 ms a run each), MUMPS 2.8 s (12 iterations). A run's
+KKT block is only its properties and node states (7 unknowns and 4 constraints with one
+node) next to the 792 values of R̄; with segments of 100, MUMPS took 2.8 s at 50 runs,
+10 s with the nuisances still variables, 4.8 s with R̄ declared a dense block (as the
+every-sample transcription needed). Segments of 50 samples: 6.8 and 28.9 s (more nodes,
+more KKT); of 100: 4.8-5.2 and 17.3 s; of 200 (one node late in the record) the exact
+Hessian led IPOPT to a second minimum on the 50-run batch (F 886 against 181), which
+``hessian="gauss-newton"`` avoids (11.9 s, the solve alone). The condensed problem:
+1.5-2.4 s and 4.2-7.9 s with one BLAS thread.
 """
 
 from __future__ import annotations
