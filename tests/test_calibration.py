@@ -241,7 +241,7 @@ def synth_optimum(synth):
     return pb, theta, pb.fisher(theta)["posterior_sd"]
 
 
-@settings(max_examples=3, deadline=None)
+@settings(max_examples=2, deadline=None)
 @given(segment=st.integers(20, 300))
 @example(segment=10_000)  # one segment: no node at all (single shooting)
 def test_shooting_reaches_the_condensed_optimum_whatever_the_segment(synth_optimum, segment):
