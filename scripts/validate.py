@@ -395,6 +395,7 @@ def load_level_section(result) -> tuple[str, float]:
     one = [b for b in ok if b.damage is not None and not b.healthy
            and b.damage.one_unit_rms_percent is not None]  # fmt: skip
     n_dam = sum(1 for b in ok if b.damage is not None and not b.healthy)
+    corr = f" (correlation {np.corrcoef(err, pred)[0, 1]:.2f})" if np.ptp(pred) > 0 else ""
     return (
         "## What the errors are made of\n\n"
         "Each batch's estimated mean static axle load against the truth (r − 1, %), its "
@@ -403,8 +404,8 @@ def load_level_section(result) -> tuple[str, float]:
         "taken as one unit and put at one level):\n\n"
         + markdown_table(["batch", "load level %", "baseline's %", "D1 error", "predicted"], rows)
         + f"\n\nOver D1 and D2: RMS error {np.sqrt(np.mean(err**2)):.2f} points, of which "
-        f"the load levels predict {np.sqrt(np.mean(pred**2)):.2f} (correlation "
-        f"{np.corrcoef(err, pred)[0, 1]:.2f}); what is left: {np.sqrt(np.mean(res**2)):.2f}.\n"
+        f"the load levels predict {np.sqrt(np.mean(pred**2)):.2f}{corr}; what is left: "
+        f"{np.sqrt(np.mean(res**2)):.2f}.\n"
         f"\nDamaged batches taken as one unit with their baselines (`railopt/unit_match.py`): "
         f"{len(one)} of {n_dam}.\n"
     ), float(np.sqrt(np.mean(res**2)))
