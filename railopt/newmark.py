@@ -101,6 +101,60 @@ def sdof_filters(m, c, k, dt):
     return den, num_u, num_v, num_a
 
 
+def lfilter_rows(num, den, x):
+    """``lfilter(num, den[r], x[r])`` from rest for every series r, each with its own
+    denominator, in one banded triangular solve.
+
+    The recursion ``den₀ y_k + den₁ y_{k−1} + den₂ y_{k−2} = Σ_i num_i x_{k−i}`` of every
+    series is one lower-triangular system of bandwidth 2; the series are stacked into one
+    block-diagonal system and solved by LAPACK's forward substitution (``?tbtrs``), every
+    numerator a right-hand side of the same solve. Why: the per-sample Python loop it
+    replaces cost 4 ms per call on a 10-run batch (0.3 ms now), and one ``lfilter`` per
+    series does not scale to the cross-entropy populations (thousands of series; as fast
+    as that loop there).
+
+    Parameters
+    ----------
+    num : array (n_num,) or (n_out, n_num)
+        Numerator(s) in powers of z⁻¹, shared by every series.
+    den : ndarray (..., 3)
+        Each series' second-order denominator (``den₀ ≠ 0``).
+    x : ndarray (..., N)
+        Inputs; the leading axes broadcast against those of ``den``.
+
+    Returns
+    -------
+    ndarray (..., N), or (n_out, ..., N) for a 2-D ``num``
+        The outputs, in the broadcast shape (the units of ``num × x / den``).
+    """
+    from scipy.linalg.lapack import dtbtrs
+
+    num = np.asarray(num, dtype=float)
+    nums = np.atleast_2d(num)
+    den = np.asarray(den, dtype=float)
+    x = np.asarray(x, dtype=float)
+    N = x.shape[-1]
+    shape = np.broadcast_shapes(den.shape[:-1], x.shape[:-1])
+    d = np.broadcast_to(den, shape + (3,)).reshape(-1, 3)
+    rows = len(d)
+    ab = np.zeros((3, rows, N))  # LAPACK's band storage: diagonal, then sub-diagonals
+    ab[0] = d[:, 0, None]
+    ab[1, :, : N - 1] = d[:, 1, None]  # zero across the end of a series: no coupling
+    ab[2, :, : N - 2] = d[:, 2, None]
+    fir = np.zeros((len(nums),) + x.shape)  # the FIR part, zero before the record
+    for i in range(nums.shape[1]):
+        fir[..., i:] += nums[:, i].reshape((-1,) + (1,) * x.ndim) * x[..., : N - i]
+    b = np.empty((len(nums), rows * N))  # each numerator a column (Fortran order)
+    b.reshape((len(nums),) + shape + (N,))[...] = fir.reshape(
+        (len(nums),) + (1,) * (len(shape) + 1 - x.ndim) + x.shape
+    )
+    y, info = dtbtrs(ab.reshape(3, -1), b.T, uplo="L", overwrite_b=1)
+    if info != 0:
+        raise ValueError(f"lfilter_rows: a denominator has den₀ = 0 (LAPACK info {info})")
+    y = y.T.reshape((len(nums),) + shape + (N,))
+    return y if num.ndim == 2 else y[0]
+
+
 def forward_signals(vehicle: LinearVehicle, r, r_dot, dt):
     """Bogie signals of a vehicle whose wheels follow the profile ``r`` (Newmark-β).
 

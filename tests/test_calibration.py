@@ -25,7 +25,7 @@ from railopt.calibration import (
 )
 from railopt.calibration.speed import AGREEMENT, best_speed, delay_speed
 from railopt.calibration.transcription import MIN_CALIBRATION_M
-from railopt.newmark import forward_signals
+from railopt.newmark import forward_signals, sdof_filters
 from railopt.vehicles import parameter_sets
 
 SAMPLES = str(Path(__file__).resolve().parent / "data" / "sample-bridge")
@@ -111,6 +111,11 @@ def synth(tmp_path_factory):
     return read_batch(path), np.array([[t["m_v"], t["I_v"], t["speed_mps"]] for t in truth])
 
 
+@pytest.fixture(scope="module")
+def synth_problem(synth):
+    return build_problem(synth[0])
+
+
 def rel_err(theta, truth):
     return np.abs(np.asarray(theta) / truth - 1)
 
@@ -174,6 +179,36 @@ def test_problem_jacobian_matches_finite_differences(synth):
         t2[i, j] += step
         fd = (pb.residuals(t2) - r) / step
         assert np.linalg.norm(fd - J[:, col]) < 1e-3 * np.linalg.norm(fd)
+
+
+def _newmark_loop(m, c, k, dt, f):
+    """u, v of ``m ü + c u̇ + k u = f`` by the average-acceleration recursion, one sample
+    at a time (the independent check of the vectorised body states)."""
+    den, nu, nv, _ = sdof_filters(m, c, k, dt)
+    u, v = np.zeros(len(f)), np.zeros(len(f))
+    for n in range(len(f)):
+        for out, num in ((u, nu), (v, nv)):
+            acc = sum(num[i] * f[n - i] for i in range(3) if n >= i)
+            acc -= sum(den[i] * out[n - i] for i in (1, 2) if n >= i)
+            out[n] = acc / den[0]
+    return u, v
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 3))
+def test_body_states_equal_a_plain_newmark_loop(synth_problem, seed, P):
+    """Every trial, run and body DOF with its own masses (the banded solve of
+    :func:`railopt.newmark.lfilter_rows`) against the recursion written out."""
+    pb = synth_problem
+    rng = np.random.default_rng(seed)
+    n, J = pb.body_force.shape[:2]
+    masses = pb.theta_ref[None, :, :J] * rng.uniform(0.7, 1.3, (P, n, J))
+    u, v = pb.body_states(masses)
+    for p, i, j in [(rng.integers(P), rng.integers(n), rng.integers(J)) for _ in range(3)]:
+        f = pb.body_force[i, j]
+        ue, ve = _newmark_loop(masses[p, i, j], pb.body_c[j], pb.body_k[j], pb.dt_body, f)
+        np.testing.assert_allclose(u[p, i, j], ue, rtol=1e-9, atol=1e-12 * np.abs(ue).max())
+        np.testing.assert_allclose(v[p, i, j], ve, rtol=1e-9, atol=1e-12 * np.abs(ve).max())
 
 
 def test_objective_is_minimal_near_truth(synth):

@@ -16,7 +16,7 @@ from railopt.apparent_profile import (
     position_grid,
     to_grid,
 )
-from railopt.newmark import forward_signals, integrate, sdof_filters
+from railopt.newmark import forward_signals, integrate, lfilter_rows, sdof_filters
 from railopt.vehicles import Carriage, G, HalfCar, parameter_sets
 
 
@@ -56,6 +56,22 @@ def test_sdof_filter_form_equals_integration():
     np.testing.assert_allclose(lfilter(nu, den, f), u[:, 0], atol=1e-12)
     np.testing.assert_allclose(lfilter(nv, den, f), v[:, 0], atol=1e-10)
     np.testing.assert_allclose(lfilter(na, den, f), a[:, 0], atol=1e-8)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 4), st.integers(1, 3), st.integers(3, 60))
+def test_lfilter_rows_equals_lfilter_per_series(seed, n_den, n_x, N):
+    """One denominator per series (broadcast against the inputs), one or two numerators:
+    the banded solve against scipy's lfilter, series by series."""
+    rng = np.random.default_rng(seed)
+    den = sdof_filters(rng.uniform(1, 10, (n_den, 1)), 20.0, 5e3, 1e-3)[0]
+    x = rng.normal(size=(n_x, N))
+    nums = rng.normal(size=(2, 3))
+    y = lfilter_rows(nums, den, x)
+    assert y.shape == (2, n_den, n_x, N)
+    for o, i, j in np.ndindex(y.shape[:3]):
+        np.testing.assert_allclose(y[o, i, j], lfilter(nums[o], den[i, 0], x[j]), rtol=1e-10)
+    np.testing.assert_array_equal(lfilter_rows(nums[0], den, x), y[0])
 
 
 def test_static_solution_is_rigid_translation():

@@ -62,7 +62,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..newmark import sdof_filters
+from ..newmark import lfilter_rows, sdof_filters
 
 
 class CalibrationError(InputError):
@@ -197,27 +197,11 @@ class CalibrationProblem:
         -------
         u, v : ndarray (P, n, J, Nb)
         """
-        masses = np.asarray(masses, float)
-        f = self.body_force
-        P, n, J = masses.shape
-        Nb = f.shape[-1]
-        den, nu, nv, _ = sdof_filters(masses, self.body_c, self.body_k, self.dt_body)
-        a0, a1, a2 = (den[..., i] for i in range(3))
-        u = np.zeros((P, n, J, Nb))
-        v = np.zeros((P, n, J, Nb))
-        # A direct second-order recursion, vectorised over population, runs and DOFs.
-        fu = nu[0] * f[:, :, 2:] + nu[1] * f[:, :, 1:-1] + nu[2] * f[:, :, :-2]
-        fv = nv[0] * f[:, :, 2:] + nv[1] * f[:, :, 1:-1] + nv[2] * f[:, :, :-2]
-        inv = 1.0 / a0
-        u[..., 1] = nu[0] * f[:, :, 1] * inv + nu[1] * f[:, :, 0] * inv
-        v[..., 1] = nv[0] * f[:, :, 1] * inv + nv[1] * f[:, :, 0] * inv
-        u[..., 0] = nu[0] * f[:, :, 0] * inv
-        v[..., 0] = nv[0] * f[:, :, 0] * inv
-        u[..., 1] -= a1 * inv * u[..., 0]
-        v[..., 1] -= a1 * inv * v[..., 0]
-        for k in range(2, Nb):
-            u[..., k] = (fu[..., k - 2] - a1 * u[..., k - 1] - a2 * u[..., k - 2]) * inv
-            v[..., k] = (fv[..., k - 2] - a1 * v[..., k - 1] - a2 * v[..., k - 2]) * inv
+        den, nu, nv, _ = sdof_filters(
+            np.asarray(masses, float), self.body_c, self.body_k, self.dt_body
+        )
+        # Every run, DOF and trial its own denominator: one banded solve for them all.
+        u, v = lfilter_rows(np.array([nu, nv]), den, self.body_force)
         return u, v
 
     def sample_times(self, speeds):
@@ -298,16 +282,8 @@ class CalibrationProblem:
 
     def _mass_derivative(self, masses, u, v, j):
         """d(u_j, v_j)/dm_j: the response filtered by −[1, −2, 1] / den (Newmark)."""
-        from scipy.signal import lfilter
-
-        P, n, _ = masses.shape
-        du = np.zeros(u.shape[:2] + u.shape[-1:])
-        dv = np.zeros_like(du)
-        for p in range(P):
-            for i in range(n):
-                den = sdof_filters(masses[p, i, j], self.body_c[j], self.body_k[j], self.dt_body)[0]
-                du[p, i] = -lfilter([1.0, -2.0, 1.0], den, u[p, i, j])
-                dv[p, i] = -lfilter([1.0, -2.0, 1.0], den, v[p, i, j])
+        den = sdof_filters(masses[..., j], self.body_c[j], self.body_k[j], self.dt_body)[0]
+        du, dv = lfilter_rows([-1.0, 2.0, -1.0], den[None], np.stack([u[:, :, j], v[:, :, j]]))
         return du, dv
 
     def project(self, y):
