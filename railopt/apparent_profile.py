@@ -144,10 +144,13 @@ class ProfileOperator:
     dt: float
 
     @classmethod
-    def build(cls, vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt: float):
-        """Precompute the operator of one run for a vehicle's global properties."""
+    def build(
+        cls, vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt: float, states=None
+    ):
+        """Precompute the operator of one run for a vehicle's global properties
+        (``states``: :func:`measured_states` of the signals, if the caller holds them)."""
         M, C, K, S = vehicle.M, vehicle.C, vehicle.K, vehicle.S
-        m_idx, um, vm, am = measured_states(vehicle, signals, dt)
+        m_idx, um, vm, am = states or measured_states(vehicle, signals, dt)
         b_idx, q = body_forcing(vehicle, m_idx, um, vm)
         sub = np.ix_(b_idx, b_idx)
         for A in (M, C, K):
@@ -211,7 +214,9 @@ def _fir_rows(num: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.array(rows)
 
 
-def dynamic_wheel_loads(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt, r):
+def dynamic_wheel_loads(
+    vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt, r, states=None
+):
     """Dynamic part of each wheel's load on the rail, from the bogie signals and the AP.
 
     The primary suspensions carry what the bogie's inertia and its secondary suspension
@@ -231,6 +236,8 @@ def dynamic_wheel_loads(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray
         Sample interval, s.
     r : ndarray (n_axles, N)
         The apparent profile in time (wheel displacements), m, positive downward.
+    states : tuple, optional
+        :func:`measured_states` of the signals, if the caller holds them.
 
     Returns
     -------
@@ -238,7 +245,7 @@ def dynamic_wheel_loads(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray
         ΔQ, N, positive downward (more load on the rail).
     """
     M, C, K, S = vehicle.M, vehicle.C, vehicle.K, vehicle.S
-    m_idx, um, vm, _ = measured_states(vehicle, signals, dt)
+    m_idx, um, vm, _ = states or measured_states(vehicle, signals, dt)
     # Central differences, not the recursion of Eq A5: its (−1)ᵏ error mode would pass
     # into the loads at the Nyquist frequency, which the position grid then aliases.
     am = np.gradient(vm, dt, axis=-1)
@@ -263,7 +270,9 @@ def body_masses(vehicle: LinearVehicle) -> np.ndarray:
     return np.array([vehicle.M[i, i] for i in range(len(vehicle.M)) if i not in m_idx])
 
 
-def apparent_profile(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt: float):
+def apparent_profile(
+    vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], dt: float, states=None
+):
     """Apparent profile under every axle from one run's bogie signals (Appendix A).
 
     Parameters
@@ -274,13 +283,15 @@ def apparent_profile(vehicle: LinearVehicle, signals: Mapping[str, np.ndarray], 
         ``bogieB_acc`` (m/s²) and ``bogieB_pitch_rate`` (rad/s) per bogie.
     dt : float
         Sample interval, s.
+    states : tuple, optional
+        :func:`measured_states` of the signals, if the caller holds them.
 
     Returns
     -------
     ndarray (n_axles, N)
         Wheel displacement in time, m, positive downward, relative to t = 0.
     """
-    return ProfileOperator.build(vehicle, signals, dt)(body_masses(vehicle))
+    return ProfileOperator.build(vehicle, signals, dt, states)(body_masses(vehicle))
 
 
 def detrend(y, t, degree: int = 2, axis: int = -1):
@@ -335,17 +346,37 @@ def off_bridge_detrend(ap, t, x, degree: int = 2):
     drift : ndarray (n_axles, N)
         The removed polynomial (drift plus each axle's offset), m.
     """
-    ts = (t - t[0]) / max(t[-1] - t[0], 1e-12)
-    V = np.vander(ts, degree + 1)
-    drift = np.empty_like(ap)
-    for h in range(ap.shape[0]):
-        ok = x[h] < 0
-        n = int(np.count_nonzero(ok))
-        # An axle moving forward is off the bridge on a first stretch: a slice, no copy.
-        rows = slice(0, n) if ok[:n].all() else ok
-        coef, *_ = np.linalg.lstsq(V[rows], ap[h, rows], rcond=None)
-        drift[h] = V @ coef
+    drift = DriftFit(t, x, degree)(ap)
     return ap - drift, drift
+
+
+class DriftFit:
+    """The off-bridge drift fit of :func:`off_bridge_detrend` as a linear map of the AP.
+
+    It depends on the times and positions alone: the refinement, which varies the
+    properties of runs whose positions it holds, builds it once per run.
+
+    Parameters
+    ----------
+    t : ndarray (N,)  times, s
+    x : ndarray (n_axles, N)  axle positions relative to the bridge start, m
+    degree : int
+    """
+
+    def __init__(self, t, x, degree: int = 2):
+        ts = (t - t[0]) / max(t[-1] - t[0], 1e-12)
+        self.V = np.vander(ts, degree + 1)
+        self.fits = []
+        for h in range(x.shape[0]):
+            ok = x[h] < 0
+            n = int(np.count_nonzero(ok))
+            # An axle moving forward is off the bridge on a first stretch: a slice, no copy.
+            rows = slice(0, n) if ok[:n].all() else ok
+            self.fits.append((rows, np.linalg.pinv(self.V[rows])))
+
+    def __call__(self, ap) -> np.ndarray:
+        """The drift polynomial of each axle of ``ap`` (n_axles, N), m."""
+        return np.stack([self.V @ (p @ ap[h, rows]) for h, (rows, p) in enumerate(self.fits)])
 
 
 def to_grid(values, x, grid):

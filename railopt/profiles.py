@@ -12,6 +12,7 @@ from .apparent_profile import (
     apparent_profile,
     axle_positions,
     dynamic_wheel_loads,
+    measured_states,
     off_bridge_detrend,
     position_grid,
     to_grid,
@@ -112,23 +113,9 @@ def run_profile(
     record and by its copy delayed by the bogie spacing for the unmeasured bogie 2
     (:func:`trailing_from_leading`); the bogie's own equations are the half-car's.
     """
-    if halfcar_body not in HALFCAR_BODIES:
-        raise ValueError(f"halfcar_body must be one of {HALFCAR_BODIES}, not {halfcar_body!r}")
     run = batch.runs[i]
-    veh = props.vehicle(i, analysis)
-    sysm = veh.system()
-    signals = {c: run.signals[c] for c in sysm.channels}
     speed = props.runs[i].speed_mps
-    if _delayed_body(batch, analysis, halfcar_body):
-        car = props.vehicle(i, "carriage").system()
-        delay = (car.axle_offsets_m[2] - car.axle_offsets_m[0]) / speed
-        delayed = trailing_from_leading(signals, run.time_s, delay)
-        ap = apparent_profile(car, delayed, batch.dt)
-        dq = dynamic_wheel_loads(car, delayed, batch.dt, ap)[: len(sysm.axle_offsets_m)]
-        ap = ap[: len(sysm.axle_offsets_m)]
-    else:
-        ap = apparent_profile(sysm, signals, batch.dt)
-        dq = dynamic_wheel_loads(sysm, signals, batch.dt, ap)
+    ap, dq, sysm = run_inverse(batch, props, i, analysis, halfcar_body)
     x = axle_positions(run.time_s, speed, run.bridge_entry_time_s, sysm.axle_offsets_m)
     ap_d, drift = off_bridge_detrend(ap, run.time_s, x)
     if grid is None:
@@ -144,6 +131,35 @@ def run_profile(
         sysm.axle_loads(),
         dq,
     )
+
+
+def run_inverse(
+    batch: Batch, props: Properties, i: int, analysis: str = "carriage", halfcar_body="delayed"
+):
+    """The inverse of run ``i`` in time (Appendix A): its AP, drift kept, and its axles'
+    dynamic loads (the body force model of ``halfcar_body``: :func:`run_profile`).
+
+    Returns
+    -------
+    ap : ndarray (n_axles, N)  m, positive down
+    dq : ndarray (n_axles, N)  N, positive down
+    system : LinearVehicle  the analysis model's
+    """
+    if halfcar_body not in HALFCAR_BODIES:
+        raise ValueError(f"halfcar_body must be one of {HALFCAR_BODIES}, not {halfcar_body!r}")
+    run = batch.runs[i]
+    sysm = props.vehicle(i, analysis).system()
+    signals = {c: run.signals[c] for c in sysm.channels}
+    model, n = sysm, len(sysm.axle_offsets_m)
+    if _delayed_body(batch, analysis, halfcar_body):
+        model = props.vehicle(i, "carriage").system()
+        delay = (model.axle_offsets_m[2] - model.axle_offsets_m[0]) / props.runs[i].speed_mps
+        signals = trailing_from_leading(signals, run.time_s, delay)
+    # The measured states once for both (their memo's key is a digest of the signals).
+    states = measured_states(model, signals, batch.dt)
+    ap = apparent_profile(model, signals, batch.dt, states)
+    dq = dynamic_wheel_loads(model, signals, batch.dt, ap, states)
+    return ap[:n], dq[:n], sysm
 
 
 def _delayed_body(batch: Batch, analysis: str, halfcar_body: str) -> bool:

@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import least_squares
 
+from .apparent_profile import DriftFit
 from .batch import Batch
 from .influence import (
     CROSS_MARGIN_M,
@@ -41,7 +42,8 @@ from .influence import (
     offbridge_differences,
     offbridge_references,
 )
-from .profiles import profile_batch
+from .influence.references import offbridge_rows
+from .profiles import BatchProfiles, profile_batch, run_inverse
 from .properties import Properties, RunProperties
 
 #: Global properties the refinement rescales (see module doc for those it holds).
@@ -110,12 +112,61 @@ def _scaled(props: Properties, z: np.ndarray, keys: tuple[str, ...], local_keys)
 
 
 def _differences(batch: Batch, props: Properties, analysis: str):
-    """Off-bridge within-bogie differences over every run and bogie, and the off-bridge
-    track per run and bogie (m)."""
+    """Off-bridge within-bogie differences over every run and bogie, the off-bridge
+    track per run and bogie (m), and the profiles they come from."""
     L = float(batch.site.bridge_length_m)
-    refs = offbridge_references(profile_batch(batch, props, analysis), L)
+    profiles = profile_batch(batch, props, analysis)
+    refs = offbridge_references(profiles, L)
     y, q = offbridge_differences(refs, L, ABUTMENT_MARGIN_M)
-    return y, q, len(y) * refs[0].h / max(len(refs), 1)
+    return y, q, len(y) * refs[0].h / max(len(refs), 1), profiles
+
+
+class _OffbridgeMap:
+    """:func:`_differences` at trial properties, with what depends on the positions alone
+    taken once: each run's drift fit, the rows of each run and bogie and their nuisance
+    basis (the refinement holds the speeds and the geometry, hence the positions).
+
+    Why: the inverse of each run is all that changes from one trial to the next; the
+    rest cost as much again (1.5 s of the 2.8 s of a 10-run batch's refinement).
+
+    Parameters
+    ----------
+    batch : Batch
+    profiles : BatchProfiles
+        The batch's profiles at the calibrated properties (its positions).
+    analysis : str
+    """
+
+    def __init__(self, batch: Batch, profiles: BatchProfiles, analysis: str):
+        self.batch, self.analysis = batch, analysis
+        L = float(batch.site.bridge_length_m)
+        self.x = [r.x for r in profiles.runs]
+        self.drift = [DriftFit(r.t, r.x) for r in profiles.runs]
+        refs = offbridge_references(profiles, L)
+        n = len(profiles.runs)
+        self.rows = []  # (run, axle A, axle B, scan positions, nuisance basis), as refs
+        for j, ref in enumerate(refs):
+            rows = offbridge_rows(ref, L, ABUTMENT_MARGIN_M)
+            if rows is not None:
+                a = 2 * (j // n)  # offbridge_references: bogie by bogie, runs in order
+                self.rows.append((j % n, a, a + 1, ref.x[rows[0]], rows[1]))
+
+    def __call__(self, props: Properties) -> tuple[np.ndarray, np.ndarray]:
+        """``y, q`` of :func:`offbridge_differences` at ``props``."""
+        runs = []
+        for i, fit in enumerate(self.drift):
+            ap, dq, _ = run_inverse(self.batch, props, i, self.analysis)
+            runs.append((ap - fit(ap), dq))
+        ys, qs = [], []
+        for i, a, b, xs, Qn in self.rows:
+            (ap, dq), x = runs[i], self.x[i]
+            y = np.interp(xs, x[a], ap[a]) - np.interp(xs, x[b], ap[b])
+            q = np.interp(xs, x[a], dq[a]) - np.interp(xs, x[b], dq[b])
+            ys.append(y - Qn @ (Qn.T @ y))
+            qs.append(q - Qn @ (Qn.T @ q))
+        if not ys:
+            return np.zeros(0), np.zeros(0)
+        return np.concatenate(ys), np.concatenate(qs)
 
 
 def refine_bogie(
@@ -146,7 +197,7 @@ def refine_bogie(
     local_keys = tuple(props.runs[0].local) if props.runs else ()
     nz = len(keys) + len(local_keys)
     ones = {k: 1.0 for k in (*keys, *local_keys)}
-    y, q, metres = _differences(batch, props, analysis)
+    y, q, metres, profiles = _differences(batch, props, analysis)
     if metres < MIN_OFFBRIDGE_M:
         return RefineResult(
             props,
@@ -161,16 +212,17 @@ def refine_bogie(
     # The differences at each trial z, kept: the solver starts where y, q were taken and
     # the refined properties are one of its trials (each costs the inverse of every run).
     seen = {np.zeros(nz).tobytes(): (y, q)}
+    at = _OffbridgeMap(batch, profiles, analysis)
 
     def differences_at(z):
         key = np.asarray(z, dtype=float).tobytes()
         if key not in seen:
-            seen[key] = _differences(batch, _scaled(props, z, keys, local_keys), analysis)[:2]
+            seen[key] = at(_scaled(props, z, keys, local_keys))
         return seen[key]
 
     def residual(z):
         yz, qz = differences_at(z)
-        if len(yz) != len(y):  # the rows must not change with the properties
+        if len(yz) != len(y) or not np.isfinite(yz + qz).all():  # the rows must not change
             return np.full(len(y), 1e3)
         return compliance_fit(yz, qz)[2] * 1e6  # µm
 

@@ -25,13 +25,14 @@ sys.path.insert(0, str(ROOT))
 def run() -> dict:
     from railopt.batch import read_batch
     from railopt.properties import default_properties
-    from railopt.refine import _differences, refine_bogie
+    from railopt.refine import _differences, _OffbridgeMap, refine_bogie
 
     batch = read_batch(ROOT / "tests" / "data" / "sample-bridge" / "healthy")
     props = default_properties(batch)
+    differences_at = _OffbridgeMap(batch, _differences(batch, props, "carriage")[3], "carriage")
     t0 = time.perf_counter()
     for _ in range(3):
-        _differences(batch, props, "carriage")
+        differences_at(props)
     one = (time.perf_counter() - t0) / 3
     t0 = time.perf_counter()
     res = refine_bogie(batch, props)

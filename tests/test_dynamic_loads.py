@@ -107,3 +107,39 @@ def test_refinement_kept_off_where_noise_swamps_the_physics():
     res = refine_bogie(noisy, props)
     assert not res.applied and res.properties == props
     assert res.r2_after < 0.5
+
+
+@settings(max_examples=3, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_refinement_differences_at_trial_properties_equal_the_batch_path(seed):
+    """What the refinement evaluates at each trial (positions, rows and drift fits held)
+    against the whole path (profiles, moving references, off-bridge differences)."""
+    batch = read_batch(SAMPLES / "healthy")
+    props = default_properties(batch)
+    keys, local = refine_mod.REFINE_GLOBALS, tuple(props.runs[0].local)
+    profiles = refine_mod._differences(batch, props, "carriage")[3]
+    at = refine_mod._OffbridgeMap(batch, profiles, "carriage")
+    z = np.random.default_rng(seed).uniform(-0.1, 0.1, len(keys) + len(local))
+    trial = refine_mod._scaled(props, z, keys, local)
+    y0, q0 = refine_mod._differences(batch, trial, "carriage")[:2]
+    y1, q1 = at(trial)
+    np.testing.assert_allclose(y1, y0, rtol=0, atol=1e-12 * np.abs(y0).max())
+    np.testing.assert_allclose(q1, q0, rtol=0, atol=1e-12 * np.abs(q0).max())
+
+
+def test_drift_fit_is_the_least_squares_polynomial_off_the_bridge():
+    """:class:`~railopt.apparent_profile.DriftFit` against ``lstsq`` axle by axle."""
+    from railopt.apparent_profile import off_bridge_detrend
+
+    rng = np.random.default_rng(2)
+    t = np.linspace(0.0, 5.0, 800)
+    x = 20.0 * t[None, :] - np.array([[40.0], [42.5], [70.0]])
+    ap = rng.normal(size=(3, len(t))) + (t**2)[None, :]
+    detrended, drift = off_bridge_detrend(ap, t, x)
+    ts = t / t[-1]
+    V = np.vander(ts, 3)
+    for h in range(3):
+        ok = x[h] < 0
+        coef = np.linalg.lstsq(V[ok], ap[h, ok], rcond=None)[0]
+        np.testing.assert_allclose(drift[h], V @ coef, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(detrended + drift, ap, rtol=1e-14, atol=1e-14)

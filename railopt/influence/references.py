@@ -271,22 +271,46 @@ def offbridge_differences(
     q : ndarray
         ``P⊥(ΔQ_A − ΔQ_B)``, N (empty when a reference carries no dynamic loads).
     """
-    L = float(bridge_length_m)
     ys, qs = [], []
     for r in refs:
         if not r.has_dynamic_loads:
             return np.zeros(0), np.zeros(0)
-        x = r.x
-        y, q = r.r_a - r.r_b, r.dq_a - r.dq_b
-        m = np.isfinite(y + q) & ((x < -margin_m) | (x > L + margin_m))
-        if m.sum() <= 3 * (degree + 1):
+        rows = offbridge_rows(r, bridge_length_m, margin_m, degree)
+        if rows is None:
             continue
-        Qn, _ = np.linalg.qr(_nuisance(x[m], L, degree))
-        ys.append(y[m] - Qn @ (Qn.T @ y[m]))
-        qs.append(q[m] - Qn @ (Qn.T @ q[m]))
+        m, Qn = rows
+        y, q = (r.r_a - r.r_b)[m], (r.dq_a - r.dq_b)[m]
+        ys.append(y - Qn @ (Qn.T @ y))
+        qs.append(q - Qn @ (Qn.T @ q))
     if not ys:
         return np.zeros(0), np.zeros(0)
     return np.concatenate(ys), np.concatenate(qs)
+
+
+def offbridge_rows(
+    ref: MovingReference,
+    bridge_length_m: float,
+    margin_m: float = CROSS_MARGIN_M,
+    degree: int = NUISANCE_DEGREE,
+):
+    """The rows of one reference that :func:`offbridge_differences` keeps: more than
+    ``margin_m`` beyond either abutment, with data of both axles (AP and load).
+
+    Returns
+    -------
+    (mask, Qn) or None
+        The rows (boolean over the scans) and an orthonormal basis of the polynomial
+        nuisance on them (n_rows, degree + 1); None for too few rows. They depend on the
+        positions alone, so the refinement takes them once (:mod:`railopt.refine`).
+    """
+    L = float(bridge_length_m)
+    x = ref.x
+    m = np.isfinite(ref.r_a - ref.r_b + ref.dq_a - ref.dq_b)
+    m &= (x < -margin_m) | (x > L + margin_m)
+    if m.sum() <= 3 * (degree + 1):
+        return None
+    Qn, _ = np.linalg.qr(_nuisance(x[m], L, degree))
+    return m, Qn
 
 
 def compliance_fit(y: np.ndarray, q: np.ndarray) -> tuple[float, float, np.ndarray]:
