@@ -115,7 +115,7 @@ def run_profile(
     """
     run = batch.runs[i]
     speed = props.runs[i].speed_mps
-    ap, dq, sysm = run_inverse(batch, props, i, analysis, halfcar_body)
+    ap, dq, sysm, _ = run_inverse(batch, props, i, analysis, halfcar_body)
     x = axle_positions(run.time_s, speed, run.bridge_entry_time_s, sysm.axle_offsets_m)
     ap_d, drift = off_bridge_detrend(ap, run.time_s, x)
     if grid is None:
@@ -134,16 +134,25 @@ def run_profile(
 
 
 def run_inverse(
-    batch: Batch, props: Properties, i: int, analysis: str = "carriage", halfcar_body="delayed"
+    batch: Batch,
+    props: Properties,
+    i: int,
+    analysis: str = "carriage",
+    halfcar_body="delayed",
+    states=None,
 ):
     """The inverse of run ``i`` in time (Appendix A): its AP, drift kept, and its axles'
     dynamic loads (the body force model of ``halfcar_body``: :func:`run_profile`).
+
+    ``states``: the measured states this returns, from a call with the same speed (they
+    depend on the signals alone; the refinement holds them over its trials).
 
     Returns
     -------
     ap : ndarray (n_axles, N)  m, positive down
     dq : ndarray (n_axles, N)  N, positive down
     system : LinearVehicle  the analysis model's
+    states : tuple  :func:`~railopt.apparent_profile.measured_states` of the signals
     """
     if halfcar_body not in HALFCAR_BODIES:
         raise ValueError(f"halfcar_body must be one of {HALFCAR_BODIES}, not {halfcar_body!r}")
@@ -156,10 +165,10 @@ def run_inverse(
         delay = (model.axle_offsets_m[2] - model.axle_offsets_m[0]) / props.runs[i].speed_mps
         signals = trailing_from_leading(signals, run.time_s, delay)
     # The measured states once for both (their memo's key is a digest of the signals).
-    states = measured_states(model, signals, batch.dt)
+    states = states or measured_states(model, signals, batch.dt)
     ap = apparent_profile(model, signals, batch.dt, states)
     dq = dynamic_wheel_loads(model, signals, batch.dt, ap, states)
-    return ap[:n], dq[:n], sysm
+    return ap[:n], dq[:n], sysm, states
 
 
 def _delayed_body(batch: Batch, analysis: str, halfcar_body: str) -> bool:

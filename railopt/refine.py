@@ -123,8 +123,9 @@ def _differences(batch: Batch, props: Properties, analysis: str):
 
 class _OffbridgeMap:
     """:func:`_differences` at trial properties, with what depends on the positions alone
-    taken once: each run's drift fit, the rows of each run and bogie and their nuisance
-    basis (the refinement holds the speeds and the geometry, hence the positions).
+    taken once: each run's drift fit and measured states, the rows of each run and bogie
+    and their nuisance basis (the refinement holds the speeds and the geometry, hence the
+    positions).
 
     Why: the inverse of each run is all that changes from one trial to the next; the
     rest cost as much again (1.5 s of the 2.8 s of a 10-run batch's refinement).
@@ -142,6 +143,7 @@ class _OffbridgeMap:
         L = float(batch.site.bridge_length_m)
         self.x = [r.x for r in profiles.runs]
         self.drift = [DriftFit(r.t, r.x) for r in profiles.runs]
+        self.states = [None] * len(profiles.runs)  # each run's measured states, once
         refs = offbridge_references(profiles, L)
         n = len(profiles.runs)
         self.rows = []  # (run, axle A, axle B, scan positions, nuisance basis), as refs
@@ -155,7 +157,9 @@ class _OffbridgeMap:
         """``y, q`` of :func:`offbridge_differences` at ``props``."""
         runs = []
         for i, fit in enumerate(self.drift):
-            ap, dq, _ = run_inverse(self.batch, props, i, self.analysis)
+            ap, dq, _, self.states[i] = run_inverse(
+                self.batch, props, i, self.analysis, states=self.states[i]
+            )
             runs.append((ap - fit(ap), dq))
         ys, qs = [], []
         for i, a, b, xs, Qn in self.rows:
