@@ -133,6 +133,48 @@ def test_delay_speed_recovers_known_delay():
     assert est.correlation > 0.99
 
 
+def _correlations_loop(spl, t, b, taus, t_start, t_end, n_min, shifted):
+    """The coarse correlations tau by tau: the spline evaluated at every tau, or
+    (``shifted``) taken from its grids at ``taus[0]`` and ``taus[1]`` shifted by whole
+    samples, window by window."""
+    i1 = int(np.searchsorted(t, t_end, "right"))
+    grids = [spl(t[:i1] - taus[p]) for p in (0, 1)]
+    out = np.zeros(len(taus))
+    for j, tau in enumerate(taus):
+        lo = int(np.searchsorted(t, t_start + tau, "left"))
+        if i1 - lo >= n_min:
+            m, p = divmod(j, 2)
+            pred = grids[p][lo - m : i1 - m] if shifted else spl(t[lo:i1] - tau)
+            obs = b[lo:i1]
+            out[j] = pred @ obs / np.sqrt((pred @ pred) * (obs @ obs) + 1e-300)
+    return out
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 1.0), st.floats(0.05, 0.6), st.booleans())
+def test_coarse_correlations_equal_the_loop_over_taus(seed, frac, t_start, drift):
+    """Cumulative sums and one FFT correlation per half-sample grid against the windows
+    written out: the spline at every tau for taus half a sample apart; with a spacing
+    that drifts off it (``drift``), so that windows start samples early, the same grids
+    shifted window by window."""
+    from scipy.interpolate import make_interp_spline
+
+    from railopt.calibration.speed import _coarse_correlations
+
+    rng = np.random.default_rng(seed)
+    dt = 1e-3
+    t = np.arange(1500) * dt
+    a = np.cumsum(rng.normal(size=len(t)))
+    b = np.roll(a, 200) + 0.2 * rng.normal(size=len(t))
+    spl = make_interp_spline(t, a, k=3)
+    step = dt / 2 * (1 + (rng.uniform(0.002, 0.01) if drift else 0.0))
+    taus = 0.05 + frac * dt + np.arange(600) * step
+    t_end = t[-1] - 0.1
+    got = _coarse_correlations(spl, t, b, taus, t_start, t_end, 10)
+    want = _correlations_loop(spl, t, b, taus, t_start, t_end, 10, shifted=drift)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     seed=st.integers(0, 10_000),

@@ -189,25 +189,43 @@ def _coarse_correlations(
     half a sample apart.
 
     The spline is evaluated only twice, at ``t − taus[0]`` and ``t − taus[1]``: the grid
-    of tau ``taus[2m + p]`` is that of ``taus[p]`` shifted by m samples. The values are
-    those of evaluating it at every tau to round-off (~1e-13), far below the differences
-    between neighbouring taus that the coarse search compares.
+    of tau ``taus[2m + p]`` is that of ``taus[p]`` shifted by m samples. Every window's
+    sums of squares are differences of cumulative sums, and its cross sum the lag-m
+    term of one FFT cross-correlation per grid less the few products before the window
+    (one sample apart at most on a uniform record). Why: the loop over the thousand-odd
+    taus of a record cost 14 ms, a tenth of a batch's speed estimation. The values are
+    those of evaluating the spline at every tau to round-off (~1e-13), far below the
+    differences between neighbouring taus that the coarse search compares.
     """
+    from scipy.signal import correlate
+
     i1 = int(np.searchsorted(t, t_end, "right"))  # t <= t_end
     i0 = np.searchsorted(t, t_start + taus, "left")  # t >= t_start + tau
     corrs = np.zeros(len(taus))
-    if i1 == 0:
+    j = np.flatnonzero(i1 - i0 >= n_min)
+    if i1 == 0 or not len(j):
         return corrs
-    base = t[:i1]
-    grids = [spl(base - taus[p]) for p in range(min(2, len(taus)))]
-    for j in range(len(taus)):
-        lo = int(i0[j])
-        if i1 - lo < n_min:
+    b = np.asarray(b, float)[:i1]
+    # Cumulative sums from the first sample any window holds: the spline extrapolated
+    # before it would swamp them.
+    b0 = int(i0[j].min())
+    sq_b = np.concatenate([[0.0], np.cumsum(b[b0:] ** 2)])
+    for p in range(min(2, len(taus))):
+        jp = j[j % 2 == p]
+        if not len(jp):
             continue
-        m, p = divmod(j, 2)
-        pred = grids[p][lo - m : i1 - m]
-        obs = b[lo:i1]
-        corrs[j] = float(pred @ obs / np.sqrt((pred @ pred) * (obs @ obs) + 1e-300))
+        m, lo = jp // 2, i0[jp]
+        s = int(np.min(lo - m))  # first sample of the grid in any window
+        g = spl(t[s:i1] - taus[p])  # the grid from sample s on
+        sq_g = np.concatenate([[0.0], np.cumsum(g * g)])
+        # cross[m] = Σ_{k ≥ 0} g[k] b[s + k + m]; the window starts at k = lo − m − s ≥ 0
+        cross = correlate(b[s:], g, mode="full", method="fft")[len(g) - 1 :]
+        po = cross[m]
+        for k in range(int(np.max(lo - m - s))):
+            po = po - np.where(lo - m - s > k, g[k] * b[np.minimum(s + k + m, i1 - 1)], 0.0)
+        pp = sq_g[i1 - m - s] - sq_g[lo - m - s]
+        oo = sq_b[i1 - b0] - sq_b[lo - b0]
+        corrs[jp] = po / np.sqrt(pp * oo + 1e-300)
     return corrs
 
 
