@@ -372,3 +372,27 @@ def test_cross_route_with_dynamic_loads(seeds):
         assert g.lam["track_compliance"] == pytest.approx(7e-9, rel=0.02)
     assert err["j0"] < 0.3
     assert err["default"] < 0.6 * err["static"]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 41), st.booleans())
+def test_centro_eigh_is_the_eigen_decomposition(seed, n, toeplitz_rows):
+    """Symmetric Toeplitz matrices (the cross rows' error covariance) split into their
+    even and odd halves; any other symmetric matrix goes to eigh whole. Either way
+    V diag(ev) Vᵀ is the matrix, V orthonormal, ev its eigenvalues ascending."""
+    from scipy.linalg import toeplitz
+
+    from railopt.influence.gls import centro_eigh
+
+    rng = np.random.default_rng(seed)
+    if toeplitz_rows:
+        f, w = rng.uniform(0, 30, 20), rng.uniform(0, 1, 20)
+        C = toeplitz((w * np.cos(2 * np.pi * np.arange(n)[:, None] * 0.01 * f)).sum(1))
+    else:
+        A = rng.normal(size=(n, n))
+        C = A + A.T
+    ev, V = centro_eigh(C)
+    scale = max(np.abs(C).max(), 1e-300)
+    np.testing.assert_allclose(V @ np.diag(ev) @ V.T, C, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(V.T @ V, np.eye(n), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ev, np.linalg.eigvalsh(C), rtol=0, atol=1e-12 * scale)

@@ -19,6 +19,45 @@ from .references import axle_spacing
 from .regularise import _gcv, _lam_grid, _reduce, _Reduced, _solve_normal
 
 
+def centro_eigh(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh`` of a symmetric matrix, in two half-size problems where it is
+    centrosymmetric (``C = J C J``, J the reversal: every symmetric Toeplitz matrix).
+
+    The cross rows' error covariance at equally spaced scans is such a matrix; in the
+    basis of the even and odd vectors ``(e_i ± e_{n−1−i}) / √2`` it splits into two
+    blocks, a quarter of the work (0.9 s of a 10-run batch's assessment before). The
+    result is the same decomposition to round-off (eigenvalues ascending).
+
+    Returns
+    -------
+    ev : ndarray (n,)
+    V : ndarray (n, n)  orthonormal eigenvectors (columns)
+    """
+    n = len(C)
+    k = n // 2
+    if n < 4 or not np.array_equal(C, C[::-1, ::-1]):
+        return np.linalg.eigh(C)
+    r = np.sqrt(0.5)
+    top, bottom = C[:k], C[::-1][:k]  # rows i and n − 1 − i
+    even_rows, odd_rows = r * (top + bottom), r * (top - bottom)  # (k, n)
+    even = r * (even_rows[:, :k] + even_rows[:, ::-1][:, :k])
+    odd = r * (odd_rows[:, :k] - odd_rows[:, ::-1][:, :k])
+    if n % 2:  # the middle scan is even
+        mid = even_rows[:, k : k + 1]
+        even = np.block([[even, mid], [mid.T, C[k : k + 1, k : k + 1]]])
+    ev_e, W_e = np.linalg.eigh(even)
+    ev_o, W_o = np.linalg.eigh(odd)
+    V = np.zeros((n, n))
+    ne = len(ev_e)
+    V[:k, :ne], V[n - k :, :ne] = r * W_e[:k], r * W_e[:k][::-1]
+    if n % 2:
+        V[k, :ne] = W_e[k]
+    V[:k, ne:], V[n - k :, ne:] = r * W_o, -r * W_o[::-1]
+    ev = np.concatenate([ev_e, ev_o])
+    order = np.argsort(ev, kind="stable")
+    return ev[order], V[:, order]
+
+
 def _rotate(prob: _Problem, eig) -> list:
     """Each run's rows in the eigenbasis of its error covariance: ``(Vᵀ X, Vᵀ N, Vᵀ y)``
     (dense), the part of the whitening that does not depend on σ²."""

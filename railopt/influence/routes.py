@@ -50,6 +50,7 @@ from .design import (
     _smoothness,
     _split_unknowns,
 )
+from .gls import centro_eigh
 
 
 def _build_raw(refs, L, wbar, unit, split=True, degree=NUISANCE_DEGREE):
@@ -204,7 +205,7 @@ def _build_cross(
             f, w = spectrum
             lags = np.arange(kr[-1] - kr[0] + 1) * h / r.speed_mps  # s
             C = (w[None, :] * np.cos(2 * np.pi * lags[:, None] * f[None, :])).sum(1) / unit**2
-            ev, V = np.linalg.eigh(C[np.abs(kr[:, None] - kr[None, :])])
+            ev, V = centro_eigh(C[np.abs(kr[:, None] - kr[None, :])])
             eig.append((np.clip(ev, 0.0, None), V))
         runs.append(_RunData(X.tocsr(), N, yr))
     D = _second_difference(p)
