@@ -25,7 +25,7 @@ from railopt.calibration import (
 )
 from railopt.calibration.speed import AGREEMENT, best_speed, delay_speed
 from railopt.calibration.transcription import MIN_CALIBRATION_M
-from railopt.newmark import forward_signals
+from railopt.newmark import forward_signals, sdof_filters
 from railopt.vehicles import parameter_sets
 
 SAMPLES = str(Path(__file__).resolve().parent / "data" / "sample-bridge")
@@ -111,6 +111,11 @@ def synth(tmp_path_factory):
     return read_batch(path), np.array([[t["m_v"], t["I_v"], t["speed_mps"]] for t in truth])
 
 
+@pytest.fixture(scope="module")
+def synth_problem(synth):
+    return build_problem(synth[0])
+
+
 def rel_err(theta, truth):
     return np.abs(np.asarray(theta) / truth - 1)
 
@@ -126,6 +131,48 @@ def test_delay_speed_recovers_known_delay():
     est = delay_speed(lead, trail, dt, base, t_end=5.5, v_guess=v * 1.07)
     assert abs(est.speed_mps / v - 1) < 2e-4
     assert est.correlation > 0.99
+
+
+def _correlations_loop(spl, t, b, taus, t_start, t_end, n_min, shifted):
+    """The coarse correlations tau by tau: the spline evaluated at every tau, or
+    (``shifted``) taken from its grids at ``taus[0]`` and ``taus[1]`` shifted by whole
+    samples, window by window."""
+    i1 = int(np.searchsorted(t, t_end, "right"))
+    grids = [spl(t[:i1] - taus[p]) for p in (0, 1)]
+    out = np.zeros(len(taus))
+    for j, tau in enumerate(taus):
+        lo = int(np.searchsorted(t, t_start + tau, "left"))
+        if i1 - lo >= n_min:
+            m, p = divmod(j, 2)
+            pred = grids[p][lo - m : i1 - m] if shifted else spl(t[lo:i1] - tau)
+            obs = b[lo:i1]
+            out[j] = pred @ obs / np.sqrt((pred @ pred) * (obs @ obs) + 1e-300)
+    return out
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 1.0), st.floats(0.05, 0.6), st.booleans())
+def test_coarse_correlations_equal_the_loop_over_taus(seed, frac, t_start, drift):
+    """Cumulative sums and one FFT correlation per half-sample grid against the windows
+    written out: the spline at every tau for taus half a sample apart; with a spacing
+    that drifts off it (``drift``), so that windows start samples early, the same grids
+    shifted window by window."""
+    from scipy.interpolate import make_interp_spline
+
+    from railopt.calibration.speed import _coarse_correlations
+
+    rng = np.random.default_rng(seed)
+    dt = 1e-3
+    t = np.arange(1500) * dt
+    a = np.cumsum(rng.normal(size=len(t)))
+    b = np.roll(a, 200) + 0.2 * rng.normal(size=len(t))
+    spl = make_interp_spline(t, a, k=3)
+    step = dt / 2 * (1 + (rng.uniform(0.002, 0.01) if drift else 0.0))
+    taus = 0.05 + frac * dt + np.arange(600) * step
+    t_end = t[-1] - 0.1
+    got = _coarse_correlations(spl, t, b, taus, t_start, t_end, 10)
+    want = _correlations_loop(spl, t, b, taus, t_start, t_end, 10, shifted=drift)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
 @settings(max_examples=25, deadline=None)
@@ -174,6 +221,36 @@ def test_problem_jacobian_matches_finite_differences(synth):
         t2[i, j] += step
         fd = (pb.residuals(t2) - r) / step
         assert np.linalg.norm(fd - J[:, col]) < 1e-3 * np.linalg.norm(fd)
+
+
+def _newmark_loop(m, c, k, dt, f):
+    """u, v of ``m ü + c u̇ + k u = f`` by the average-acceleration recursion, one sample
+    at a time (the independent check of the vectorised body states)."""
+    den, nu, nv, _ = sdof_filters(m, c, k, dt)
+    u, v = np.zeros(len(f)), np.zeros(len(f))
+    for n in range(len(f)):
+        for out, num in ((u, nu), (v, nv)):
+            acc = sum(num[i] * f[n - i] for i in range(3) if n >= i)
+            acc -= sum(den[i] * out[n - i] for i in (1, 2) if n >= i)
+            out[n] = acc / den[0]
+    return u, v
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 3))
+def test_body_states_equal_a_plain_newmark_loop(synth_problem, seed, P):
+    """Every trial, run and body DOF with its own masses (the banded solve of
+    :func:`railopt.newmark.lfilter_rows`) against the recursion written out."""
+    pb = synth_problem
+    rng = np.random.default_rng(seed)
+    n, J = pb.body_force.shape[:2]
+    masses = pb.theta_ref[None, :, :J] * rng.uniform(0.7, 1.3, (P, n, J))
+    u, v = pb.body_states(masses)
+    for p, i, j in [(rng.integers(P), rng.integers(n), rng.integers(J)) for _ in range(3)]:
+        f = pb.body_force[i, j]
+        ue, ve = _newmark_loop(masses[p, i, j], pb.body_c[j], pb.body_k[j], pb.dt_body, f)
+        np.testing.assert_allclose(u[p, i, j], ue, rtol=1e-9, atol=1e-12 * np.abs(ue).max())
+        np.testing.assert_allclose(v[p, i, j], ve, rtol=1e-9, atol=1e-12 * np.abs(ve).max())
 
 
 def test_objective_is_minimal_near_truth(synth):
