@@ -15,8 +15,9 @@ the store (:mod:`railopt.ingest`: ``analyse``, ``compare``, ``write_artefacts``)
 3. its ``assessment.json``, ``report.md`` and figures (matplotlib Agg) in a temporary
    folder.
 
-Not counted: reading the batch, importing the modules, and the baseline's own analysis
-(done first, as the store holds it). ``time.process_time`` of this process, one BLAS
+Not counted: reading the batch, importing the modules (matplotlib's too, which
+``railopt.report`` imports on first use: once per ingest process, not per batch), and the
+baseline's own analysis (done first, as the store holds it). ``time.process_time`` of this process, one BLAS
 thread (``scripts/bench.py`` pins the process to one core); the stages' own times are
 given beside the total. Each stage starts from memos that hold nothing of the batch
 (``railopt.memo``), as a new batch finds them.
@@ -62,6 +63,9 @@ def run() -> dict:
     from railopt.batch import read_batch
     from railopt.ingest import analyse, compare, write_artefacts
 
+    from railopt.report import _plt
+
+    _plt()  # matplotlib's import: once per process (module doc)
     _, base = _analysis(SAMPLE / "healthy")
     path = SAMPLE / "later"
     batch = read_batch(path)
