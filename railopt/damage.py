@@ -46,11 +46,12 @@ from .vehicle_uncertainty import ratio_variance
 #: lacks the body force, which the cross difference keeps) and its error (off-bridge RMS
 #: of the two axles' difference over its on-bridge RMS) is at most MAX_CROSS_ERROR in the
 #: batch and its baselines; of its ordinary (``cross``) and generalised (``cross-gls``)
-#: least-squares lines the one with the smaller bootstrap spread (:func:`_spread`: the
-#: relative variances of the mid-span and area statistics summed over the batch and its
-#: baselines, which is what the interval of D is made of). Otherwise the weights route
-#: (profile as a shared unknown, separated by the runs' load spread) when the loads vary;
-#: else the bridge part of the joint J⁰ (compliance removed; the profile then is not).
+#: least-squares lines OLS unless GLS's bootstrap spread (:func:`_spread`: the relative
+#: variances of the mid-span and area statistics summed over the batch and its baselines,
+#: which is what the interval of D is made of) is smaller beyond :func:`gls_margin`.
+#: Otherwise the weights route (profile as a shared unknown, separated by the runs' load
+#: spread) when the loads vary; else the bridge part of the joint J⁰ (compliance
+#: removed; the profile then is not).
 #: Measured (carriage, largest error of D over the damaged states, cross / cross-gls /
 #: weights; ``scripts/route_study.py``, README "Route rule"): the spread picks the better
 #: of the two cross lines on 3, 4, 5 and 30 m spans (OLS: 3.9 / 0.6 / 0.3 / 0.2 points
@@ -59,12 +60,16 @@ from .vehicle_uncertainty import ratio_variance
 #: has an error ratio of 0.45-0.55 (clean and noisy full-size spans: 0.01-0.2). A
 #: half-car standing for the carriage's bogie without the body force has 0.22-0.75.
 BEST_ROUTE_RULE = (
-    "cross (complete model, error <= 1): OLS or GLS, the smaller bootstrap spread; "
+    "cross (complete model, error <= 1): OLS, or GLS where its bootstrap spread is "
+    "smaller beyond the F margin; "
     "else weights, else bridge"
 )
 MAX_CROSS_ERROR = 1.0
 #: Without bootstrap replicates, GLS is taken when the cross error exceeds this.
 GLS_ABOVE = 0.1
+#: GLS replaces OLS only when its spread is smaller beyond this F quantile
+#: (:func:`gls_margin`; the case that asked for it: docs/network.md, "Few runs").
+GLS_F_LEVEL = 0.95
 
 
 #: Correlation of the off-bridge mean APs above which two batches are on the same track.
@@ -173,6 +178,19 @@ def _spread(group: Sequence[InfluenceLine], route: str) -> float:
     return float(total)
 
 
+def gls_margin(group: Sequence[InfluenceLine]) -> float:
+    """How much smaller the GLS line's bootstrap spread must be than the OLS line's for
+    the route rule to take it: the one-sided :data:`GLS_F_LEVEL` quantile of F on
+    Σ (n_runs − 1) degrees of freedom each, the sampling error of two spreads estimated
+    from the same few runs (the smaller of two noisy spreads is the likelier to be
+    underestimated: the winner of the comparison is also the one whose interval is too
+    narrow)."""
+    from scipy import stats
+
+    nu = sum(max(g.n_runs - 1, 1) for g in group)
+    return float(stats.f.ppf(GLS_F_LEVEL, nu, nu))
+
+
 def best_route(il: InfluenceLine, baselines: Sequence[InfluenceLine] = ()) -> str:
     """The route of :data:`BEST_ROUTE_RULE` for this line (and its baselines)."""
     group = [il, *baselines]
@@ -187,7 +205,8 @@ def best_route(il: InfluenceLine, baselines: Sequence[InfluenceLine] = ()) -> st
             return cross[0]
         spread = {r: _spread(group, r) for r in cross}
         if all(np.isfinite(v) for v in spread.values()):
-            return min(cross, key=spread.get)
+            margin = gls_margin(group)
+            return "cross-gls" if spread["cross-gls"] * margin < spread["cross"] else "cross"
         return "cross-gls" if max(errors) > GLS_ABOVE else "cross"
     if "weights" in il.lines:
         return "weights"
@@ -345,6 +364,7 @@ def _indicator(il, baselines, route, what, adjust=False):
     if nb >= 10:
         reps = _equal_alpha(hb[:nb], db[:nb], beta, v_ref)
         ci = (float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5)))
+        ci = few_runs(dval, ci, db[:nb], hb[:nb], il.n_runs, [b.n_runs for b in baselines])
     else:
         ci = (float("nan"), float("nan"))
     if match is not None:
@@ -355,6 +375,32 @@ def _indicator(il, baselines, route, what, adjust=False):
         )
     floor = METHOD_SD_LOG**2 if adjust else 0.0
     return dval, widened(dval, ci, (var or 0.0) + floor), beta, var, match
+
+
+def few_runs(d: float, ci, db, hb, n_runs: int, baseline_runs: Sequence[int]):
+    """The run bootstrap's interval of D (%) widened for the few runs it resamples.
+
+    A bootstrap over n runs sees (n − 1)/n of the variance of a mean, and its percentile
+    interval takes the normal quantile where the spread is itself estimated from n runs:
+    at 5 runs a batch's cross-GLS replicates spread 0.2 % where its line stood 2.5 % from
+    a same-unit baseline's (docs/network.md, "Few runs"). Each half-width about ``d`` is scaled by
+    ``t_ν(0.975) / z(0.975) · √(Σ v_j n_j/(n_j − k_j) / Σ v_j)`` over the batch's and the
+    pooled baselines' relative replicate variances v_j (n_j runs in k_j batches), ν their
+    Welch–Satterthwaite degrees of freedom.
+    """
+    from scipy import stats
+
+    n_h, k_h = int(sum(baseline_runs)), len(baseline_runs)
+    if n_runs < 2 or n_h - k_h < 1:
+        return ci
+    raw = np.array([np.var(db) / np.mean(db) ** 2, np.var(hb) / np.mean(hb) ** 2])
+    dof = np.array([n_runs - 1.0, n_h - k_h])
+    var = raw * (dof + np.array([1.0, k_h])) / dof
+    if not (np.all(np.isfinite(var)) and var.sum() > 0):
+        return ci
+    nu = var.sum() ** 2 / np.sum(var**2 / dof)
+    f = stats.t.ppf(0.975, nu) / stats.norm.ppf(0.975) * np.sqrt(var.sum() / raw.sum())
+    return (float(d - f * (d - ci[0])), float(d + f * (ci[1] - d)))
 
 
 def widened(d: float, ci, var_log: float | None):

@@ -17,10 +17,10 @@ the store (:mod:`railopt.ingest`: ``analyse``, ``compare``, ``write_artefacts``)
 
 Not counted: reading the batch, importing the modules (matplotlib's too, which
 ``railopt.report`` imports on first use: once per ingest process, not per batch), and the
-baseline's own analysis (done first, as the store holds it). ``time.process_time`` of this process, one BLAS
-thread (``scripts/bench.py`` pins the process to one core); the stages' own times are
-given beside the total. Each stage starts from memos that hold nothing of the batch
-(``railopt.memo``), as a new batch finds them.
+baseline's own analysis (done first, as the store holds it). ``time.process_time`` of
+this process, one BLAS thread (``scripts/bench.py`` pins the process to one core); the
+stages' own times are given beside the total. Each stage starts from memos that hold
+nothing of the batch (``railopt.memo``), as a new batch finds them.
 """
 
 from __future__ import annotations
@@ -62,7 +62,6 @@ def _clear_memos() -> None:
 def run() -> dict:
     from railopt.batch import read_batch
     from railopt.ingest import analyse, compare, write_artefacts
-
     from railopt.report import _plt
 
     _plt()  # matplotlib's import: once per process (module doc)

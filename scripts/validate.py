@@ -60,6 +60,7 @@ SCENARIOS = {
     "fleet-culvert-6m": "fleet-culvert-6m.toml",
     "fleet-culvert-8m-noisy": "fleet-culvert-8m-noisy.toml",
     "fleet-units-unnamed": "fleet-units-unnamed.toml",
+    "fleet-few-runs": "fleet-few-runs.toml",
 }
 
 

@@ -45,9 +45,7 @@ def test_memo_is_bounded_and_recomputes_what_it_dropped():
 
 def _signals(seed, n=400):
     rng = np.random.default_rng(seed)
-    return {
-        f"bogie{b}_{c}": rng.standard_normal(n) for b in (1, 2) for c in ("acc", "pitch_rate")
-    }
+    return {f"bogie{b}_{c}": rng.standard_normal(n) for b in (1, 2) for c in ("acc", "pitch_rate")}
 
 
 def test_measured_states_change_with_the_signals():

@@ -30,7 +30,8 @@ run's record is preceded by zero-force samples (from rest it stays at rest, exac
 that its taps fall near the other runs', and a grid point's B-spline runs over the
 union of the runs' tap windows (:func:`aligned_windows`; the taps outside a run's own
 window weigh zero). The residuals are linear in everything but z, so the Hessian is
-``JᵀJ`` of the residuals outside the rows and columns of z (:func:`railopt.calibration.assembly._derivatives`).
+``JᵀJ`` of the residuals outside the rows and columns of z
+(:func:`railopt.calibration.assembly._derivatives`).
 
 *Where the time goes* (blind-test batches, ``railopt calibrate`` CPU seconds, other jobs at
 load 5-11 on 2 cores; the every-sample transcription this replaced took 14.2 and 54.8 s).
