@@ -8,7 +8,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_influence import synthetic_batch
 
-from railopt.damage import GLS_ABOVE, NoBaselineError, best_route, damage, eq24
+from railopt.damage import (
+    GLS_ABOVE,
+    NoBaselineError,
+    best_route,
+    damage,
+    eq24,
+    few_runs,
+    gls_margin,
+)
 from railopt.errors import InputError, RailoptError
 from railopt.influence import mr_il
 
@@ -20,6 +28,42 @@ def pair(loss, n_runs=6, **kw):
     h = synthetic_batch(n_runs=n_runs, L=L, EI=EI, seed=1, **kw)
     d = synthetic_batch(n_runs=n_runs, L=L, EI=EI * (1 - loss), seed=2, **kw)
     return (mr_il(b, L, site_id="s", n_boot=40) for b in (h, d))
+
+
+def _coverage(n_runs: int, trials: int = 400, boot: int = 200, seed: int = 0):
+    """Coverage of D's interval, raw percentile and :func:`few_runs`, where the statistic
+    is the mean of n normal per-run values in the batch and in its baseline (true D 9.09 %)."""
+    rng = np.random.default_rng(seed)
+    true = float(eq24(1.0, 1.1))
+    raw = fixed = 0
+    for _ in range(trials):
+        x, y = 1.1 + 0.05 * rng.standard_normal(n_runs), 1.0 + 0.05 * rng.standard_normal(n_runs)
+        bx = x[rng.integers(0, n_runs, (boot, n_runs))].mean(axis=1)
+        by = y[rng.integers(0, n_runs, (boot, n_runs))].mean(axis=1)
+        reps = eq24(by, bx)
+        ci = (np.percentile(reps, 2.5), np.percentile(reps, 97.5))
+        raw += ci[0] <= true <= ci[1]
+        lo, hi = few_runs(float(eq24(y.mean(), x.mean())), ci, bx, by, n_runs, [n_runs])
+        fixed += lo <= true <= hi
+    return raw / trials, fixed / trials
+
+
+@pytest.mark.parametrize("n_runs", [5, 10])
+def test_few_run_intervals_hold_95_percent(n_runs):
+    """A percentile bootstrap over 5 runs holds the truth ~86 % of the time (its variance
+    is (n − 1)/n of the mean's, its quantile normal); widened, the nominal 95 %."""
+    raw, fixed = _coverage(n_runs)
+    assert raw < fixed
+    assert 0.92 <= fixed <= 0.98
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(2, 60), st.integers(1, 5))
+def test_gls_margin_shrinks_to_one_with_runs(n_runs, n_batches):
+    """The F margin is above 1 and falls towards it as the runs behind the spreads grow."""
+    group = [type("G", (), {"n_runs": n_runs})()] * n_batches
+    more = [type("G", (), {"n_runs": 4 * n_runs})()] * n_batches
+    assert gls_margin(group) > gls_margin(more) > 1.0
 
 
 @settings(max_examples=20, deadline=None)
