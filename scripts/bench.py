@@ -4,7 +4,8 @@ Each stage's benchmark lives in scripts/bench_<stage>.py and exposes ``run() -> 
 The inverse Newmark benchmark is here. All figures are measured on one core. The figure of
 issue 19, ``assess.assess_seconds_per_batch_10_runs``, is the CPU time of assessing one
 10-run batch against its baseline as ``railopt ingest`` does (``scripts/bench_assess.py``
-says what it counts).
+says what it counts). ``--stages a,b`` measures those stages again and keeps the others'
+earlier figures; each stage records the date and the load average it was measured at.
 """
 
 from __future__ import annotations
@@ -152,11 +153,16 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    results = {"machine": {"cpus_used": 1, "python": sys.version.split()[0]}}
+    out = Path(args.out)
+    # Stages not run keep their earlier figures; each stage says when and under what load
+    # it was measured (other jobs on the cores slow every figure).
+    results = json.loads(out.read_text()) if out.is_file() else {}
+    results["machine"] = {"cpus_used": 1, "python": sys.version.split()[0]}
     for stage in args.stages.split(","):
         print(f"bench: {stage} ...", file=sys.stderr)
+        load = os.getloadavg()[0]
         results[stage] = bench_inverse() if stage == "inverse" else _stage(stage)
-    out = Path(args.out)
+        results[stage]["measured"] = {"date": time.strftime("%Y-%m-%d"), "load_average_1min": load}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1) + "\n")
     print(json.dumps(results, indent=1))
