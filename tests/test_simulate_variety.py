@@ -299,7 +299,9 @@ def test_defaults_resolve_to_the_old_parameters(name):
         assert (getattr(s_new, which) != getattr(s_old, which)).nnz == 0
 
 
-@pytest.mark.parametrize("name", [n for n in _bridge_scenarios("fleet-") if "units" not in n])
+@pytest.mark.parametrize(
+    "name", [n for n in _bridge_scenarios("fleet-") if "units" not in n and "runs" not in n]
+)
 def test_fleet_scenarios_plan_small(name):
     plan = plan_scenario(PROBLEMS / f"{name}.toml")
     assert [b.damage_percent for b in plan.batches] == [5.0, 10.0, 0.0]
@@ -337,6 +339,17 @@ def test_a_fleet_of_unnamed_units_recurs():
             "vehicle"]["global_noise_sd"]  # fmt: skip
     named = plan_scenario(PROBLEMS / "blind-test.toml")
     assert [b.unit_id for b in named.batches][:3] == ["unit-1", "unit-2", "unit-3"]
+
+
+def test_few_runs_scenario_has_recurring_named_units():
+    """``fleet-few-runs``: 5 runs a batch, each batch by one of two named units (so units
+    recur across a site's baselines and damaged states), three baselines per profile."""
+    plan = plan_scenario(PROBLEMS / "fleet-few-runs.toml")
+    assert {len(b.runs) for b in plan.batches} == {5}
+    assert len({b.unit_id for b in plan.batches}) == 2
+    assert all(b.unit_id is not None for b in plan.batches)
+    healthy = [b for b in plan.batches if b.damage_percent == 0.0]
+    assert len(healthy) == 3 * len(plan.profiles) and len(plan.profiles) == 2
 
 
 @pytest.mark.parametrize("units", ['"some"', "0", "true", "2.5"])
