@@ -35,6 +35,7 @@ from scipy.optimize import least_squares
 
 from .apparent_profile import DriftFit
 from .batch import Batch
+from .calibration.globals import FIT_TOL
 from .influence import (
     CROSS_MARGIN_M,
     MIN_COMPLIANCE_R2,
@@ -238,6 +239,9 @@ def refine_bogie(
             diff_step=1e-3,
             x_scale=0.05,
             max_nfev=max_nfev,
+            ftol=FIT_TOL,
+            xtol=FIT_TOL,
+            gtol=FIT_TOL,
         )
     except (ValueError, np.linalg.LinAlgError) as exc:  # a trial the data cannot take
         return RefineResult(props, False, r2_0, r2_0, ones, 0, f"solver stopped: {exc}: kept")

@@ -296,9 +296,46 @@ def page_fleet(out: Path) -> None:
                 for b in ("healthy", "later")
             ],
         )  # fmt: skip
+        + TOLERANCE_TEXT
+        + markdown_table(["sample", "tolerance", "CPU s (both batches)", "D1", "D2"], _tol_rows())
         + "\n"
     )
     (out / "fleet.md").write_text(text)
+
+
+TOLERANCE_TEXT = """
+
+## Tolerance of the fits
+
+The globals' fit and the within-bogie refinement stop when a step changes the cost,
+the properties or the gradient by less than `railopt.calibration.globals.FIT_TOL` (also
+the refinement's); scipy's default is 1e-8. D of each sample's later batch against its
+healthy one, and the CPU time of the two batches' analyses (one process):
+
+"""
+
+
+def _tol_rows() -> list:
+    """D and CPU time of each sample's analyses at FIT_TOL and at scipy's 1e-8."""
+    from railopt import refine
+    from railopt.calibration import globals as g
+    from railopt.ingest import analyse, compare
+
+    rows, default = [], g.FIT_TOL
+    for site in ("short-culvert", "sample-bridge"):
+        for tol in (default, 1e-8):
+            g.FIT_TOL = refine.FIT_TOL = tol
+            t0 = time.process_time()
+            h, d = (
+                analyse(str(DATA / site / b), read_batch(DATA / site / b), "carriage", "ipopt")
+                for b in ("healthy", "later")
+            )
+            seconds = time.process_time() - t0
+            dmg = compare(d, [h])
+            rows.append([site, f"{tol:g}", f"{seconds:.1f}", f"{dmg.D1_percent:.3f}",
+                         f"{dmg.D2_percent:.3f}"])  # fmt: skip
+    g.FIT_TOL = refine.FIT_TOL = default
+    return rows
 
 
 ONE_UNIT_TEXT = f"""

@@ -47,6 +47,9 @@ GLOBAL_BAND_FACTOR = 2.0
 #: (the prior of the fit and, for m_w, which no off-bridge record shows, its whole
 #: uncertainty). Set from the spread of the public samples' units (docs/fleet.md).
 UNIT_SD = 0.065
+#: ftol = xtol = gtol of the globals' and the refinement's least squares (scipy's 1e-8
+#: otherwise): a quarter fewer iterations, D the same to 0.002 points (docs/fleet.md).
+FIT_TOL = 1e-4
 
 #: The vehicle quantities whose uncertainty reaches D (docs/fleet.md): the globals, the
 #: wheelset mass (prior only) and the batch levels of the body's mass and inertia.
@@ -209,7 +212,7 @@ def calibrate_fleet_globals(
         x_scale="jac",
         method="trf",
         max_nfev=max_nfev,
-        **lsq_options,
+        **{"ftol": FIT_TOL, "xtol": FIT_TOL, "gtol": FIT_TOL, **lsq_options},
     )
     ng = len(keys)
     try:
