@@ -383,10 +383,10 @@ def few_runs(d: float, ci, db, hb, n_runs: int, baseline_runs: Sequence[int]):
     A bootstrap over n runs sees (n − 1)/n of the variance of a mean, and its percentile
     interval takes the normal quantile where the spread is itself estimated from n runs:
     at 5 runs a batch's cross-GLS replicates spread 0.2 % where its line stood 2.5 % from
-    a same-unit baseline's (docs/network.md, "Few runs"). Each half-width about ``d`` is scaled by
-    ``t_ν(0.975) / z(0.975) · √(Σ v_j n_j/(n_j − k_j) / Σ v_j)`` over the batch's and the
-    pooled baselines' relative replicate variances v_j (n_j runs in k_j batches), ν their
-    Welch–Satterthwaite degrees of freedom.
+    a same-unit baseline's (docs/network.md, "Few runs"). Each half-width about ``d`` is
+    scaled by ``t_ν(0.975) / z(0.975) · √(Σ v_j n_j/(n_j − k_j) / Σ v_j)`` over the
+    batch's and the pooled baselines' relative replicate variances v_j (n_j runs in k_j
+    batches), ν their Welch–Satterthwaite degrees of freedom.
     """
     from scipy import stats
 
