@@ -53,7 +53,7 @@ from .vehicle_uncertainty import ratio_variance
 #: spread) when the loads vary; else the bridge part of the joint J⁰ (compliance
 #: removed; the profile then is not).
 #: Measured (carriage, largest error of D over the damaged states, cross / cross-gls /
-#: weights; ``scripts/route_study.py``, README "Route rule"): the spread picks the better
+#: weights; ``scripts/route_study.py``, measured before the F margin): the spread picks the better
 #: of the two cross lines on 3, 4, 5 and 30 m spans (OLS: 3.9 / 0.6 / 0.3 / 0.2 points
 #: against GLS 95 / 5.7 / 1.8 / 12.7, weights 19 / 5.9 / 7.3 / 1.1) and on the noisy blind
 #: test (GLS: 0.96 against OLS 3.28); the 3 m span, whose on-bridge difference is small,
