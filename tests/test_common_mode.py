@@ -84,3 +84,15 @@ def test_run_misfit_removes_a_per_run_body_oscillation():
     assert np.allclose(fixed.j0, bad.j0, rtol=0, atol=1e-6 * np.max(abs(bad.j0)))
     with pytest.raises(InputError):
         mr_il(P, L, body_correction="nonsense", **kw)
+
+
+def test_removing_a_common_mode_keeps_what_the_profiles_say_of_their_model(batches):
+    """A half-car standing for a carriage's bogie without its body force
+    (``complete_model=False``) stays so after either correction: the route rule reads it."""
+    from railopt.influence import common_mode as cm_of
+    from railopt.influence.commonmode import remove_run_common_mode
+
+    _, P = batches
+    P = replace(P, complete_model=False)
+    assert remove_common_mode(P, cm_of(P, L)).complete_model is False
+    assert remove_run_common_mode(P).complete_model is False

@@ -122,7 +122,7 @@ def remove_common_mode(profiles: BatchProfiles, cm: CommonMode, bogie: int = 1) 
         ap[a_ix] -= eps
         ap[b_ix] -= eps
         runs.append(replace(run, ap_time=ap))
-    return BatchProfiles(profiles.grid, tuple(runs), profiles.analysis)
+    return replace(profiles, runs=tuple(runs))  # complete_model and the rest kept
 
 
 def remove_run_common_mode(profiles: BatchProfiles, bogie: int = 1) -> BatchProfiles:
@@ -149,4 +149,4 @@ def remove_run_common_mode(profiles: BatchProfiles, bogie: int = 1) -> BatchProf
         ap[a_ix] -= m
         ap[b_ix] -= m
         runs.append(replace(run, ap_time=ap))
-    return BatchProfiles(profiles.grid, tuple(runs), profiles.analysis)
+    return replace(profiles, runs=tuple(runs))  # complete_model and the rest kept
