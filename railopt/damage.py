@@ -35,6 +35,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import stats
 
 from .errors import InputError, RailoptError
 from .influence import InfluenceLine
@@ -185,8 +186,6 @@ def gls_margin(group: Sequence[InfluenceLine]) -> float:
     from the same few runs (the smaller of two noisy spreads is the likelier to be
     underestimated: the winner of the comparison is also the one whose interval is too
     narrow)."""
-    from scipy import stats
-
     nu = sum(max(g.n_runs - 1, 1) for g in group)
     return float(stats.f.ppf(GLS_F_LEVEL, nu, nu))
 
@@ -388,8 +387,6 @@ def few_runs(d: float, ci, db, hb, n_runs: int, baseline_runs: Sequence[int]):
     batch's and the pooled baselines' relative replicate variances v_j (n_j runs in k_j
     batches), ν their Welch–Satterthwaite degrees of freedom.
     """
-    from scipy import stats
-
     n_h, k_h = int(sum(baseline_runs)), len(baseline_runs)
     if n_runs < 2 or n_h - k_h < 1:
         return ci

@@ -156,7 +156,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     # Stages not run keep their earlier figures; each stage says when and under what load
     # it was measured (other jobs on the cores slow every figure).
-    results = json.loads(out.read_text()) if out.is_file() else {}
+    try:
+        results = json.loads(out.read_text()) if out.is_file() else {}
+    except json.JSONDecodeError as exc:
+        print(f"{out}: not a results file ({exc.msg}, line {exc.lineno}); move it away",
+              file=sys.stderr)  # fmt: skip
+        return 2
     results["machine"] = {"cpus_used": 1, "python": sys.version.split()[0]}
     for stage in args.stages.split(","):
         print(f"bench: {stage} ...", file=sys.stderr)
