@@ -482,6 +482,7 @@ def assessment_json(result: Assessment) -> dict:
             row["route"] = b.damage.route
             sd = b.damage.vehicle_sd_percent
             row["vehicle_sd_percent"] = list(sd)
+            row["baseline_sd_percent"] = list(b.damage.baseline_sd_percent)
             if b.damage.one_unit_rms_percent is not None:
                 row["one_unit"] = (
                     "the batch and its baselines name no unit, but their global properties "

@@ -40,7 +40,7 @@ from scipy import stats
 from .errors import InputError, RailoptError
 from .influence import InfluenceLine
 from .unit_match import match_levels, one_unit
-from .vehicle_uncertainty import ratio_variance
+from .vehicle_uncertainty import pooled_variance, ratio_variance
 
 #: How ``route="auto"`` picks the best estimate. The profile-free cross MR-IL when the
 #: analysis model is the recording vehicle's (a half-car standing for a carriage's bogie
@@ -143,6 +143,10 @@ class DamageIndicators:
     #: factor only (:mod:`railopt.unit_match`): that difference's residual RMS, %, and
     #: they were put at one load level; None otherwise.
     one_unit_rms_percent: float | None = None
+    #: Sd of ln h, the pooled baselines' statistic (their runs, vehicles and the method's
+    #: floor), % (D1, D2): the part of the interval every later batch of the site shares
+    #: (:func:`baseline_variance`; the alarm chart's persistent offset).
+    baseline_sd_percent: tuple = (None, None)
 
     def to_json(self) -> dict:
         """The fields of ``assessment.json`` (issue 6) plus the per-route values."""
@@ -159,6 +163,7 @@ class DamageIndicators:
             "by_route": {k: list(v) for k, v in self.by_route.items()},
             "vehicle_sd_percent": list(self.vehicle_sd_percent),
             "one_unit_rms_percent": self.one_unit_rms_percent,
+            "baseline_sd_percent": list(self.baseline_sd_percent),
         }
 
 
@@ -373,7 +378,26 @@ def _indicator(il, baselines, route, what, adjust=False):
             il.vehicle, [b.vehicle for b in baselines], [b.n_runs for b in baselines], what
         )
     floor = METHOD_SD_LOG**2 if adjust else 0.0
-    return dval, widened(dval, ci, (var or 0.0) + floor), beta, var, match
+    ci = widened(dval, ci, (var or 0.0) + floor)
+    shared = baseline_variance(hb[:nb], [b.n_runs for b in baselines], floor)
+    if match is None:
+        shared += pooled_variance(
+            [b.vehicle for b in baselines], [b.n_runs for b in baselines], what
+        ) or 0.0
+    return dval, ci, beta, var, match, shared
+
+
+def baseline_variance(hb, baseline_runs: Sequence[int], floor: float = 0.0) -> float:
+    """Var of ln h, the pooled baselines' statistic, from their runs (replicates ``hb``,
+    the bootstrap's (n − k)/n bias undone, :func:`few_runs`) plus ``floor``: with their
+    vehicles' part (:func:`railopt.vehicle_uncertainty.pooled_variance`) the error that
+    every later batch of the site shares (docs/network.md, "Shared baselines")."""
+    n_h, k_h = int(sum(baseline_runs)), len(baseline_runs)
+    hb = np.asarray(hb, float)
+    if len(hb) < 2 or n_h - k_h < 1 or not np.mean(hb) != 0:
+        return floor
+    raw = float(np.var(hb) / np.mean(hb) ** 2)
+    return floor + (raw * n_h / (n_h - k_h) if np.isfinite(raw) else 0.0)
 
 
 def few_runs(d: float, ci, db, hb, n_runs: int, baseline_runs: Sequence[int]):
@@ -494,8 +518,8 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    d1, c1, b1, v1, match = _indicator(il, baseline_ils, route, "mid", speed_adjust)
-    d2, c2, b2, v2, _ = _indicator(il, baseline_ils, route, "area", speed_adjust)
+    d1, c1, b1, v1, match, s1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
+    d2, c2, b2, v2, _, s2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
     p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
     p2, pc2, *_ = _indicator(il, baseline_ils, "paper", "area")
     by_route = {}
@@ -525,4 +549,5 @@ def damage(
         same_track_baselines=track_matched,
         vehicle_sd_percent=tuple(None if v is None else 100 * float(np.sqrt(v)) for v in (v1, v2)),
         one_unit_rms_percent=None if match is None else 100 * match.rms,
+        baseline_sd_percent=(100 * float(np.sqrt(s1)), 100 * float(np.sqrt(s2))),
     )

@@ -6,13 +6,18 @@ Per site, the batches that are not baselines and end after the site's latest hea
 baseline (by period end) are charted in order of period end. Batch *i* with D1 = dᵢ
 (%) and 95 % interval [lᵢ, uᵢ] is standardised::
 
-    zᵢ = (dᵢ − μ₀) / σᵢ,    σᵢ = max(s·√(1 + 1/n), (uᵢ − lᵢ) / (2·1.96), SD_FLOOR_PERCENT)
+    zᵢ = (dᵢ − μ₀) / σᵢ,    σᵢ² = max(Sᵢ² − τ², SD_FLOOR_PERCENT²),
+    Sᵢ = max(s·√(1 + 1/n), (uᵢ − lᵢ) / (2·1.96), SD_FLOOR_PERCENT)
 
 where μ₀ and s are the mean and sample standard deviation of the D1 of the site's *n*
 healthy baselines (each against them all, itself included: their own scatter; s is
 missing with one baseline), √(1 + 1/n) adds the baselines' own error to a later batch's,
 and the interval's half-width (which carries the runs and, since the fleet work, the
-vehicle units: ``vehicle_sd_percent``) replaces s where it is wider. The statistic::
+vehicle units: ``vehicle_sd_percent``) replaces s where it is wider. Sᵢ is a batch's
+whole sd; τ (:func:`shared_sd`) is the part of it that every later batch of the site
+shares: the error of the pooled baselines' statistic (their runs, their units' load
+levels, the method's floor: ``baseline_sd_percent``), at least s/√n. That part is a
+persistent offset of the whole chart, not noise: σᵢ is the rest. The statistic::
 
     Z₀ = 0,    Zᵢ = max(0, (1 − λ) Zᵢ₋₁ + λ zᵢ)
 
@@ -20,12 +25,20 @@ vehicle units: ``vehicle_sd_percent``) replaces s where it is wider. The statist
 increases D1) raises the site's alarm at the first batch with Zᵢ > h, and the alarm
 stays on (``alarm_since``: that batch's period end) until a new healthy baseline
 (an inspection) restarts the chart after its period. λ = :data:`LAMBDA`; h is set so
-that the in-control average run length (zᵢ ~ N(0, 1), no damage) is :data:`ARL0` = 370
-batches (one false alarm per 370 weekly batches of a healthy site, about 7 years),
-by the Markov chain of Brook & Evans (1972) (:func:`limit_for_arl`; h = 0.921 for λ = 0.2,
-with the defaults) and checked by Monte Carlo (:func:`run_lengths`).
+that the in-control average run length (no damage) is :data:`ARL0` = 370 batches (one
+false alarm per 370 weekly batches of a healthy site, about 7 years) for a site whose
+baselines are off by the 90 % quantile of their error: zᵢ ~ N(δ, 1) with
+δ = :data:`Z_CONDITIONAL` · τ / median σᵢ. So nine in ten healthy sites wait at least
+ARL0 batches for a false alarm: the chart with estimated in-control parameters set for
+its conditional ARL (Jones, Champ & Rigdon 2001; the exceedance-probability criterion of
+Gandy & Kvaløy 2013 and Saleh et al. 2015), where setting it for δ = 0 alarmed four of
+six healthy sites within 26 weeks (docs/network.md, "Shared baselines"). h comes from
+the Markov chain of Brook & Evans (1972) (:func:`limit_for_arl`; h = 0.921 for λ = 0.2
+at δ = 0, 1.86 at δ = 1) and is checked by Monte Carlo (:func:`run_lengths`). The price
+is detection: a loss is seen against τ as well as σᵢ, so more baselines (τ falls as
+1/√n with a unit per baseline) detect sooner.
 
-Average run lengths at a shift of the mean of z (σ units; :func:`arl`)::
+Average run lengths at a shift of the mean of z (σ units; :func:`arl`, δ = 0)::
 
     shift   0     0.5    1     1.5    2     3
     ARL     370   30.1   9.0   5.0    3.45  2.24
@@ -51,6 +64,9 @@ ARL0 = 370.0
 #: Least sd (points of D) a batch is given: below it 2-3 baselines do not tell the
 #: scatter, and the blind test's carriage errors reach 0.5 points.
 SD_FLOOR_PERCENT = 0.3
+#: The limit holds the in-control ARL at ARL0 for a site whose baselines' shared error
+#: is this many of its sds high: at least ARL0 with probability 0.9 (module doc).
+Z_CONDITIONAL = 1.281552
 #: Interval states of the Markov chain (the limit to about 1e-3).
 MARKOV_STATES = 400
 Z95 = 1.959964
@@ -93,15 +109,15 @@ def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -
     return float(lengths[0])
 
 
-@lru_cache(maxsize=32)
-def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0) -> float:
-    """The limit h at which :func:`arl` (in control) is ``arl0``.
+@lru_cache(maxsize=256)
+def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0, shift: float = 0.0) -> float:
+    """The limit h at which :func:`arl` at ``shift`` (0: in control) is ``arl0``.
 
     Regula falsi (Illinois) on ln ARL, nearly linear in h: about 10 solves of the chain.
     """
 
     def f(h):
-        return math.log(arl(lam, h)) - math.log(arl0)
+        return math.log(arl(lam, h, shift)) - math.log(arl0)
 
     lo, hi = 0.0, 0.25
     f_lo, f_hi = -math.log(arl0), f(hi)
@@ -180,7 +196,7 @@ class Chart:
     Attributes
     ----------
     sd_percent : ndarray
-        σᵢ of each batch, points.
+        σᵢ of each batch, points: its independent part (module doc).
     z : ndarray
         Standardised D1.
     statistic : ndarray
@@ -198,22 +214,48 @@ class Chart:
     alarm_index: int | None
     lam: float = LAMBDA
     arl0: float = ARL0
+    #: τ, the shared sd (points), and the offset (σ units) the limit is set at.
+    shared_sd_percent: float = 0.0
+    offset: float = 0.0
+
+
+def shared_sd(base: InControl, baseline_sd: Sequence) -> float:
+    """τ, the sd of the error every charted batch of a site shares (points; module doc).
+
+    The largest of the median over the batches of their pooled baselines' sd
+    (``baseline_sd_percent`` of their assessments: the baselines' runs, vehicles and the
+    method's floor) and s/√n, the error of the baselines' mean by their own scatter.
+    """
+    parts = [0.0]
+    known = [float(x) for x in baseline_sd if x is not None and math.isfinite(x)]
+    if known:
+        parts.append(float(np.median(known)))
+    if base.sd_percent is not None:
+        parts.append(base.sd_percent / math.sqrt(base.n))
+    return max(parts)
 
 
 def chart(
     d1: Sequence[float],
     ci: Sequence,
     base: InControl,
+    baseline_sd: Sequence | None = None,
     lam: float = LAMBDA,
     arl0: float = ARL0,
 ) -> Chart:
-    """The EWMA chart of a site's batches: their D1 (%) and 95 % intervals (or None)."""
-    sd = np.array([base.batch_sd(c) for c in ci], dtype=float)
+    """The EWMA chart of a site's batches: their D1 (%), 95 % intervals (or None) and the
+    sd of their pooled baselines' statistic (``baseline_sd_percent``, or None)."""
+    total = np.array([base.batch_sd(c) for c in ci], dtype=float)
+    tau = shared_sd(base, baseline_sd or [])
+    sd = np.sqrt(np.maximum(total**2 - tau**2, SD_FLOOR_PERCENT**2))
     z = (np.asarray(d1, dtype=float) - base.mean_percent) / sd if len(sd) else np.zeros(0)
     stat = ewma(z, lam) if len(z) else np.zeros(0)
-    h = limit_for_arl(lam, arl0)
+    offset = Z_CONDITIONAL * tau / float(np.median(sd)) if len(sd) else 0.0
+    h = limit_for_arl(lam, arl0, round(offset, 3))
     above = np.flatnonzero(stat > h)
-    return Chart(sd, z, stat, h, int(above[0]) if len(above) else None, lam, arl0)
+    return Chart(
+        sd, z, stat, h, int(above[0]) if len(above) else None, lam, arl0, tau, offset
+    )
 
 
 # --- Monte Carlo on simulated histories --------------------------------------------------
@@ -290,6 +332,7 @@ def detection_delays(
     lam: float = LAMBDA,
     seed: int = 0,
     horizon: int = 500,
+    h: float | None = None,
 ) -> np.ndarray:
     """Batches from the loss first reaching ``threshold_percent`` to the alarm.
 
@@ -300,6 +343,8 @@ def detection_delays(
         After its end the last loss holds, for ``horizon`` more batches.
     sd_percent : float
         σ of each batch's D1, points (the rule's σᵢ, taken as right).
+    h : float, optional
+        The site's limit (:attr:`Chart.limit`; default the one of no shared error).
 
     Returns
     -------
@@ -312,7 +357,7 @@ def detection_delays(
     if len(reach) == 0:
         raise ValueError("the loss never reaches the threshold")
     n = len(loss) + horizon
-    rl = run_lengths(loss / sd_percent, n_sims, lam, max_len=n, seed=seed).astype(float)
+    rl = run_lengths(loss / sd_percent, n_sims, lam, h, max_len=n, seed=seed).astype(float)
     rl[rl > n] = np.nan
     return rl - 1 - int(reach[0])
 
@@ -329,6 +374,7 @@ __all__ = [
     "ARL0",
     "LAMBDA",
     "SD_FLOOR_PERCENT",
+    "Z_CONDITIONAL",
     "Chart",
     "InControl",
     "arl",
@@ -341,4 +387,5 @@ __all__ = [
     "limit_for_arl",
     "loss_history",
     "run_lengths",
+    "shared_sd",
 ]

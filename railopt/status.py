@@ -11,7 +11,8 @@ chart of :mod:`railopt.monitor`: ``ingest`` stores its state, ``status`` reads i
                            "healthy": ..., "D1_percent": ..., "D2_percent": ...,
                            "D1_ci95": [lo, hi], "D2_ci95": [lo, hi], "error": ...},
                 "alarm": true | false, "alarm_since": <period_end or null>,
-                "ewma": Z, "limit": h, "trend_points_per_week": slope or null,
+                "ewma": Z, "limit": h, "shared_sd_percent": τ,
+                "trend_points_per_week": slope or null,
                 "location": null}]}
 
 ``location`` is null: D1 and D2 are mid-span and area indicators of the whole span, and
@@ -89,7 +90,8 @@ def site_chart(history) -> SiteChart:
         and r.batch.period_end > last
     )
     base = in_control([r.d1 for r in healthy])
-    c = chart([r.d1 for r in charted], [r.d1_ci for r in charted], base)
+    shared = [(r.row.get("baseline_sd_percent") or [None])[0] for r in charted]
+    c = chart([r.d1 for r in charted], [r.d1_ci for r in charted], base, shared)
     return SiteChart(history, charted, base, c)
 
 
@@ -121,6 +123,7 @@ def site_status(store: Store, site: str) -> dict:
         "alarm_since": state["alarm_since"],
         "ewma": float(stat[-1]) if len(stat) else None,
         "limit": sc.chart.limit,
+        "shared_sd_percent": sc.chart.shared_sd_percent,
         "trend_points_per_week": sc.trend_points_per_week(),
         "location": None,
     }

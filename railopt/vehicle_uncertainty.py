@@ -162,6 +162,22 @@ def ratio_variance(
         return None
     w = np.asarray(weights, float)
     terms = [(-1.0, batch)] + [(float(c), b) for c, b in zip(w / w.sum(), baselines, strict=True)]
+    return _variance(terms, what)
+
+
+def pooled_variance(
+    baselines: Sequence[VehicleUncertainty | None], weights: Sequence[float], what: str
+) -> float | None:
+    """Var of ln h, the pooled baselines' statistic, from their vehicles alone: the part of
+    :func:`ratio_variance` that every later batch of the site shares."""
+    if not baselines or any(b is None for b in baselines):
+        return None
+    w = np.asarray(weights, float)
+    return _variance([(float(c), b) for c, b in zip(w / w.sum(), baselines, strict=True)], what)
+
+
+def _variance(terms, what: str) -> float:
+    """Var of Σ cᵢ ln sᵢ over ``terms`` (cᵢ, VehicleUncertainty)."""
     var = 0.0
     for ci, ui in terms:
         for cj, uj in terms:
@@ -175,5 +191,6 @@ __all__ = [
     "load_parts",
     "load_gradient",
     "perturbed",
+    "pooled_variance",
     "ratio_variance",
 ]

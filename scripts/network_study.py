@@ -73,11 +73,14 @@ class SiteSpec:
 
 
 def network(n_sites: int, weeks: int, baselines: int, n_degrading: int, seed: int):
-    """The sites: the first ``n_degrading`` degrade (onsets staggered), the rest do not."""
+    """The sites: the first ``n_degrading`` degrade, the rest do not. Onsets are staggered
+    over the first half of the weeks after the baselines, so that a degrading site is
+    watched healthy for a while too (its false alarms before onset count)."""
     sites = []
+    half = max(1, (weeks - baselines) // 2)
     for k in range(n_sites):
         kind, size = DEGRADATIONS[k % len(DEGRADATIONS)] if k < n_degrading else (None, 0.0)
-        onset = min(baselines + k % 2, weeks - 1)
+        onset = min(baselines + (3 * k) % half, weeks - 1)
         sites.append(
             SiteSpec(
                 f"site-{k + 1:02d}", SPANS_M[k % len(SPANS_M)], seed + 101 * k, kind, size, onset
@@ -167,11 +170,15 @@ def score_site(site: SiteSpec, weeks: int, store: Store) -> dict:
         "D1": [r.d1 for r in sc.history],
         "sd": [float(x) for x in sc.chart.sd_percent],
         "z": [float(x) for x in sc.chart.z],
+        "tau": sc.chart.shared_sd_percent,
+        "limit": sc.chart.limit,
     }
     if reach_week is not None and alarm_week is not None:
         out["delay_batches"] = alarm_week - reach_week
     if reach_week is not None and len(sc.chart.sd_percent):
-        mc = detection_delays(loss, float(np.median(sc.chart.sd_percent)), THRESHOLD, 2000)
+        mc = detection_delays(
+            loss, float(np.median(sc.chart.sd_percent)), THRESHOLD, 2000, h=sc.chart.limit
+        )
         out["mc_delay_median"] = float(np.nanmedian(mc))
         out["mc_within_4"] = float(np.mean((mc >= 0) & (mc <= 4)))
         out["mc_before_3"] = float(np.mean(mc < 0))
@@ -236,8 +243,8 @@ def scores_table(sites: list[SiteSpec], scores: list[dict]) -> str:
     """The per-site table (markdown)."""
     lines = [
         "| site | degradation | onset | loss ≥ 3 % | alarm | delay | false alarm | median σ "
-        "| MC delay (median) | MC P(0 ≤ delay ≤ 4) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| τ | h | MC delay (median) | MC P(0 ≤ delay ≤ 4) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sc, s in zip(scores, sites, strict=True):
         deg = "healthy" if s.kind is None else f"{s.kind} {s.size:g} %"
@@ -246,6 +253,7 @@ def scores_table(sites: list[SiteSpec], scores: list[dict]) -> str:
         cells += [_cell(sc["alarm_week"]), _cell(sc["delay_batches"])]
         cells += ["yes" if sc["false_alarm"] else "no"]
         cells += [_cell(float(np.median(sc["sd"])) if sc["sd"] else None, "{:.2f}")]
+        cells += [_cell(sc.get("tau"), "{:.2f}"), _cell(sc.get("limit"), "{:.2f}")]
         cells += [_cell(sc.get("mc_delay_median"), "{:.1f}")]
         cells += [_cell(sc.get("mc_within_4"), "{:.2f}")]
         lines.append("| " + " | ".join(cells) + " |")
@@ -259,8 +267,10 @@ and vehicles) and span, recorded week by week by its fleet (`--units`); the firs
 on, sudden or gradual. One `ingest` per week into one store, then each site's alarm
 against the truth: the delay in batches from the week its loss reaches 3 % to the alarm,
 and false alarms (healthy sites, or before onset). The MC columns are what the alarm
-rule gives where D1 is the loss plus N(0, σ²) noise at the site's median σ
-(`railopt.monitor.detection_delays`). The rule and the store: `docs/network.md`.
+rule gives where D1 is the loss plus N(0, σ²) noise at the site's median σ, the part
+of a batch's error its own (runs, unit), with the site's limit h, set for the shared
+part τ (the baselines' error, the same in every later batch;
+`railopt.monitor.detection_delays`). The rule and the store: `docs/network.md`.
 
 """
 
@@ -278,13 +288,33 @@ def write_page(path: Path, argv: list[str], seconds: float, table: str, notes: l
     path.write_text(text)
 
 
-def in_control_z(sites, scores, baselines: int) -> list[float]:
-    """z of the charted batches taken before any loss (healthy sites, pre-onset weeks)."""
+def in_control_z(sites, scores, baselines: int) -> list[list[float]]:
+    """Per site, z of the charted batches taken before any loss (healthy sites, pre-onset
+    weeks)."""
     out = []
     for s, sc in zip(sites, scores, strict=True):
         weeks = range(baselines, baselines + len(sc["z"]))
-        out += [z for z, w in zip(sc["z"], weeks, strict=True) if s.kind is None or w < s.onset]
+        out.append(
+            [z for z, w in zip(sc["z"], weeks, strict=True) if s.kind is None or w < s.onset]
+        )
     return out
+
+
+def tau_ratio(scores) -> list[float]:
+    """τ over the median σ of each site (the shared error in units of the independent)."""
+    return [sc["tau"] / float(np.median(sc["sd"])) for sc in scores if sc["sd"]] or [np.nan]
+
+
+def z_spread(per_site: list[list[float]]) -> tuple[float | None, float | None, int]:
+    """The in-control z's sd within sites (about each site's mean: 1 if σ, the
+    independent part, is right), the sd of the site means (about τ/σ, the shared part,
+    where the histories are long), and the number of z."""
+    within = [np.asarray(z) - np.mean(z) for z in per_site if len(z) >= 2]
+    dof = sum(len(r) - 1 for r in within)
+    sd_within = float(np.sqrt(sum(np.sum(r**2) for r in within) / dof)) if dof else None
+    means = [float(np.mean(z)) for z in per_site if len(z) >= 2]
+    sd_means = float(np.std(means, ddof=1)) if len(means) >= 2 else None
+    return sd_within, sd_means, sum(len(z) for z in per_site)
 
 
 def parse(argv):
@@ -345,18 +375,23 @@ def main(argv=None) -> int:
         "batches": n_batches,
         "cores": cores,
         "batches_per_hour_per_core": n_batches / (sum(seconds) / 3600) / cores,
-        "in_control_z_sd": float(np.std(z_in, ddof=1)) if len(z_in) > 1 else None,
-        "in_control_z_n": len(z_in),
+        "in_control_z_sd_within": z_spread(z_in)[0],
+        "in_control_z_sd_site_means": z_spread(z_in)[1],
+        "in_control_z_n": z_spread(z_in)[2],
     }
     notes = [
         f"ingest: {n_batches} batches in {sum(seconds):.0f} s on {cores} cores: "
         f"{summary['batches_per_hour_per_core']:.0f} batches per hour per core (simulation "
         f"{t_sim:.0f} s before it, not counted)"
     ]
-    if summary["in_control_z_sd"] is not None:
+    if summary["in_control_z_sd_within"] is not None:
+        means = summary["in_control_z_sd_site_means"]
         notes.append(
-            f"in-control charted batches: sd of z {summary['in_control_z_sd']:.2f} (n = "
-            f"{len(z_in)}; 1 if the intervals are right, below 1 if they are wide)"
+            f"in-control charted batches (n = {summary['in_control_z_n']}): sd of z within "
+            f"sites {summary['in_control_z_sd_within']:.2f} (1 if σ, the independent part, "
+            "is right); sd of the sites' mean z "
+            + ("–" if means is None else f"{means:.2f}")
+            + f" (against the median τ/σ {np.median(tau_ratio(scores)):.2f}, the shared part)"
         )
     false = [sc["site"] for sc in scores if sc["false_alarm"]]
     notes.append(f"false alarms: {', '.join(false) if false else 'none'}")

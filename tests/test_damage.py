@@ -11,6 +11,7 @@ from test_influence import synthetic_batch
 from railopt.damage import (
     GLS_ABOVE,
     NoBaselineError,
+    baseline_variance,
     best_route,
     damage,
     eq24,
@@ -55,6 +56,23 @@ def test_few_run_intervals_hold_95_percent(n_runs):
     raw, fixed = _coverage(n_runs)
     assert raw < fixed
     assert 0.92 <= fixed <= 0.98
+
+
+@pytest.mark.parametrize(("n_runs", "k"), [(5, 2), (10, 3)])
+def test_baseline_variance_is_that_of_the_pooled_mean(n_runs, k):
+    """The shared part of D's error: the variance of the pooled baselines' statistic, a
+    run-weighted mean of k batches of n normal runs (relative sd 5 %): 0.05² / (k n) on
+    average over many baselines, from each one's bootstrap replicates."""
+    rng = np.random.default_rng(4)
+    got = []
+    for _ in range(300):
+        y = 1.0 + 0.05 * rng.standard_normal((k, n_runs))
+        idx = rng.integers(0, n_runs, (400, k, n_runs))
+        reps = np.take_along_axis(y[None].repeat(400, 0), idx, axis=2).mean(axis=(1, 2))
+        got.append(baseline_variance(reps, [n_runs] * k))
+    assert np.mean(got) == pytest.approx(0.05**2 / (k * n_runs), rel=0.12)
+    assert baseline_variance(reps, [n_runs] * k, 1e-4) == pytest.approx(got[-1] + 1e-4)
+    assert baseline_variance([], [n_runs] * k, 1e-4) == 1e-4  # no replicates: the floor
 
 
 @settings(max_examples=20, deadline=None)

@@ -23,7 +23,12 @@ from hypothesis.extra.numpy import arrays
 from railopt.batch import read_batch
 from railopt.damage import widened
 from railopt.errors import BatchError
-from railopt.vehicle_uncertainty import PHI_KEYS, VehicleUncertainty, ratio_variance
+from railopt.vehicle_uncertainty import (
+    PHI_KEYS,
+    VehicleUncertainty,
+    pooled_variance,
+    ratio_variance,
+)
 
 CULVERT = SAMPLES.parent / "short-culvert"
 
@@ -142,6 +147,12 @@ def test_ratio_variance_algebra(a, g_d, g_h):
         max(2 * (g_d @ cov @ g_d - shared), 0.0), rel=1e-9, abs=1e-12
     )
     assert ratio_variance(d, [None], [10], "mid") is None
+    # the baselines' own part: what is left of the ratio without the batch's vehicle
+    assert pooled_variance([h], [10], "mid") == pytest.approx(
+        g_h @ cov @ g_h, rel=1e-9, abs=1e-15
+    )
+    two = pooled_variance([h, _vu(cov, g_h)], [10, 30], "mid")
+    assert two == pytest.approx((0.25**2 + 0.75**2) * (g_h @ cov @ g_h), rel=1e-9, abs=1e-15)
 
 
 @settings(max_examples=50, deadline=None)

@@ -30,6 +30,34 @@ def test_monte_carlo_agrees_with_the_chain_out_of_control(shift):
     assert abs(mean - m.arl(m.LAMBDA, m.limit_for_arl(), shift)) < 4 * se
 
 
+@pytest.mark.parametrize("offset", [0.5, 1.0])
+def test_shifted_limit_holds_arl0_at_the_offset(offset):
+    """The limit set for a shared offset: by the chain and by Monte Carlo, a site whose
+    baselines are that far off still waits ARL0 batches on average; below it longer."""
+    h = m.limit_for_arl(m.LAMBDA, m.ARL0, offset)
+    assert h > m.limit_for_arl()
+    assert m.arl(m.LAMBDA, h, offset) == pytest.approx(m.ARL0, rel=1e-4)
+    mean, se = m.average_run_length(offset, n_sims=3000, h=h, seed=5)
+    assert abs(mean - m.ARL0) < 3 * se
+    assert m.arl(m.LAMBDA, h, 0.0) > 3 * m.ARL0
+
+
+def test_chart_splits_the_shared_part():
+    """With τ of a batch's total σ shared, z is on the independent part
+    √(σ² − τ²), and the limit is set Z_CONDITIONAL · τ / σ_ind high."""
+    base = m.in_control([0.0, 0.5, -0.5])
+    ci = [(-5.0 * m.Z95, 5.0 * m.Z95)] * 4  # σ 5 points
+    c = m.chart([0.0, 4.0, 0.0, 8.0], ci, base, baseline_sd=[3.0, 3.0, None, 3.0])
+    assert c.shared_sd_percent == 3.0
+    assert c.sd_percent == pytest.approx([4.0] * 4)
+    assert c.z == pytest.approx([0.0, 1.0, 0.0, 2.0])
+    assert c.offset == pytest.approx(m.Z_CONDITIONAL * 0.75)
+    assert c.limit == pytest.approx(m.limit_for_arl(m.LAMBDA, m.ARL0, round(c.offset, 3)))
+    # no shared part known: the baselines' own scatter s / √n stands for it
+    plain = m.chart([0.0], [None], base)
+    assert plain.shared_sd_percent == pytest.approx(0.5 / np.sqrt(3))
+
+
 def test_detection_delay_and_false_alarms():
     """A sudden 6-point loss at σ = 1 point is caught at once (but for the few histories
     with a false alarm in the 10 batches before it); at σ = 3 points within a few
