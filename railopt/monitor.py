@@ -253,9 +253,7 @@ def chart(
     offset = Z_CONDITIONAL * tau / float(np.median(sd)) if len(sd) else 0.0
     h = limit_for_arl(lam, arl0, round(offset, 3))
     above = np.flatnonzero(stat > h)
-    return Chart(
-        sd, z, stat, h, int(above[0]) if len(above) else None, lam, arl0, tau, offset
-    )
+    return Chart(sd, z, stat, h, int(above[0]) if len(above) else None, lam, arl0, tau, offset)
 
 
 # --- Monte Carlo on simulated histories --------------------------------------------------

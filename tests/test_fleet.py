@@ -148,9 +148,7 @@ def test_ratio_variance_algebra(a, g_d, g_h):
     )
     assert ratio_variance(d, [None], [10], "mid") is None
     # the baselines' own part: what is left of the ratio without the batch's vehicle
-    assert pooled_variance([h], [10], "mid") == pytest.approx(
-        g_h @ cov @ g_h, rel=1e-9, abs=1e-15
-    )
+    assert pooled_variance([h], [10], "mid") == pytest.approx(g_h @ cov @ g_h, rel=1e-9, abs=1e-15)
     two = pooled_variance([h, _vu(cov, g_h)], [10, 30], "mid")
     assert two == pytest.approx((0.25**2 + 0.75**2) * (g_h @ cov @ g_h), rel=1e-9, abs=1e-15)
 
