@@ -266,6 +266,7 @@ def run_lengths(
     h: float | None = None,
     max_len: int = 10000,
     seed: int = 0,
+    offset_sd: float = 0.0,
 ) -> np.ndarray:
     """Batches until the first alarm of simulated standardised D histories.
 
@@ -280,6 +281,9 @@ def run_lengths(
     max_len : int
         Histories are cut here; one without an alarm gets ``max_len + 1``.
     seed : int
+    offset_sd : float
+        Sd of an offset drawn once per history and added to every zᵢ (σ units): a site's
+        baselines' shared error, τ / σ.
 
     Returns
     -------
@@ -289,17 +293,18 @@ def run_lengths(
     h = limit_for_arl(lam, ARL0) if h is None else h
     mean = np.atleast_1d(np.asarray(shifts, dtype=float))
     rng = np.random.default_rng(seed)
+    offset = offset_sd * rng.standard_normal(n_sims) if offset_sd else np.zeros(n_sims)
     out = np.full(n_sims, max_len + 1)
     live = np.arange(n_sims)
     z = np.zeros(n_sims)
     for i in range(max_len):
         if len(live) == 0:
             break
-        m = mean[min(i, len(mean) - 1)]
+        m = mean[min(i, len(mean) - 1)] + offset
         z = np.maximum(0.0, (1 - lam) * z + lam * (m + rng.standard_normal(len(live))))
         hit = z > h
         out[live[hit]] = i + 1
-        live, z = live[~hit], z[~hit]
+        live, z, offset = live[~hit], z[~hit], offset[~hit]
     return out
 
 
@@ -331,6 +336,7 @@ def detection_delays(
     seed: int = 0,
     horizon: int = 500,
     h: float | None = None,
+    offset_sd: float = 0.0,
 ) -> np.ndarray:
     """Batches from the loss first reaching ``threshold_percent`` to the alarm.
 
@@ -343,6 +349,8 @@ def detection_delays(
         σ of each batch's D1, points (the rule's σᵢ, taken as right).
     h : float, optional
         The site's limit (:attr:`Chart.limit`; default the one of no shared error).
+    offset_sd : float
+        The baselines' shared error τ, points (drawn once per history).
 
     Returns
     -------
@@ -355,16 +363,24 @@ def detection_delays(
     if len(reach) == 0:
         raise ValueError("the loss never reaches the threshold")
     n = len(loss) + horizon
-    rl = run_lengths(loss / sd_percent, n_sims, lam, h, max_len=n, seed=seed).astype(float)
+    rl = run_lengths(
+        loss / sd_percent, n_sims, lam, h, n, seed, offset_sd / sd_percent
+    ).astype(float)
     rl[rl > n] = np.nan
     return rl - 1 - int(reach[0])
 
 
 def false_alarm_probability(
-    n_batches: int, n_sims: int = 4000, lam: float = LAMBDA, seed: int = 0
+    n_batches: int,
+    n_sims: int = 4000,
+    lam: float = LAMBDA,
+    seed: int = 0,
+    h: float | None = None,
+    offset_sd: float = 0.0,
 ) -> float:
-    """Chance that a healthy site alarms within ``n_batches`` (Monte Carlo)."""
-    rl = run_lengths(0.0, n_sims, lam, max_len=n_batches, seed=seed)
+    """Chance that a healthy site alarms within ``n_batches`` (Monte Carlo), with its
+    limit ``h`` and its baselines' shared error ``offset_sd`` (τ / σ; :func:`run_lengths`)."""
+    rl = run_lengths(0.0, n_sims, lam, h, max_len=n_batches, seed=seed, offset_sd=offset_sd)
     return float(np.mean(rl <= n_batches))
 
 

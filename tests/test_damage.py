@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -139,7 +141,7 @@ def test_healthy_against_itself_and_pooled_baselines():
 
 
 def test_no_baseline_is_a_clear_error():
-    (il,) = (mr_il(synthetic_batch(n_runs=2), L, site_id="culvert-A", n_boot=0),)
+    il = mr_il(synthetic_batch(n_runs=2), L, site_id="culvert-A", n_boot=0, routes=("raw",))
     with pytest.raises(NoBaselineError) as exc:
         damage(il, [])
     msg = str(exc.value)
@@ -148,11 +150,12 @@ def test_no_baseline_is_a_clear_error():
 
 
 def test_baseline_of_another_site_or_span_is_refused():
-    a = mr_il(synthetic_batch(n_runs=2), L, site_id="A", n_boot=0)
-    b = mr_il(synthetic_batch(n_runs=2), L, site_id="B", n_boot=0)
+    # the checks come before any route is used: the raw line is enough
+    a = mr_il(synthetic_batch(n_runs=2), L, site_id="A", n_boot=0, routes=("raw",))
+    b = dataclasses.replace(a, site_id="B")
     with pytest.raises(InputError, match="site"):
         damage(a, [b])
-    c = mr_il(synthetic_batch(n_runs=2, L=12.0), 12.0, site_id="A", n_boot=0)
+    c = mr_il(synthetic_batch(n_runs=2, L=12.0), 12.0, site_id="A", n_boot=0, routes=("raw",))
     with pytest.raises(InputError, match="span"):
         damage(a, [c])
 

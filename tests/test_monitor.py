@@ -42,6 +42,19 @@ def test_shifted_limit_holds_arl0_at_the_offset(offset):
     assert m.arl(m.LAMBDA, h, 0.0) > 3 * m.ARL0
 
 
+def test_shared_offset_and_its_limit_in_false_alarms():
+    """A shared offset of the baselines raises a healthy site's false alarms over a year
+    far above the nominal chart's; the limit set for it brings them back below that of
+    the chart with no shared error."""
+    nominal = m.false_alarm_probability(52, n_sims=3000, seed=6)
+    rho = 0.6
+    naive = m.false_alarm_probability(52, n_sims=3000, seed=6, offset_sd=rho)
+    h = m.limit_for_arl(m.LAMBDA, m.ARL0, m.Z_CONDITIONAL * rho)
+    set_for_it = m.false_alarm_probability(52, n_sims=3000, seed=6, h=h, offset_sd=rho)
+    assert naive > 2 * nominal
+    assert set_for_it < nominal
+
+
 def test_chart_splits_the_shared_part():
     """With τ of a batch's total σ shared, z is on the independent part
     √(σ² − τ²), and the limit is set Z_CONDITIONAL · τ / σ_ind high."""
