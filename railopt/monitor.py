@@ -363,9 +363,8 @@ def detection_delays(
     if len(reach) == 0:
         raise ValueError("the loss never reaches the threshold")
     n = len(loss) + horizon
-    rl = run_lengths(
-        loss / sd_percent, n_sims, lam, h, n, seed, offset_sd / sd_percent
-    ).astype(float)
+    rl = run_lengths(loss / sd_percent, n_sims, lam, h, n, seed, offset_sd / sd_percent)
+    rl = rl.astype(float)
     rl[rl > n] = np.nan
     return rl - 1 - int(reach[0])
 
