@@ -141,6 +141,24 @@ def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0, shift: float = 0.0) -
     return h
 
 
+#: Batches within which :func:`detectable_shift` asks a step of D1 to be seen on average.
+DETECT_BATCHES = 4.0
+
+
+@lru_cache(maxsize=256)
+def detectable_shift(h: float, lam: float = LAMBDA, batches: float = DETECT_BATCHES) -> float:
+    """The step of the mean of z (σ units) whose ARL from Z = 0 is ``batches``: what a
+    chart with limit ``h`` sees within that many batches on average (bisection on the
+    Markov chain's ARL, which falls with the shift)."""
+    lo, hi = 0.0, 1.0
+    while arl(lam, h, hi) > batches:
+        lo, hi = hi, 2 * hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if arl(lam, h, mid) > batches else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
 def ewma(z: np.ndarray, lam: float = LAMBDA) -> np.ndarray:
     """The reflected EWMA Zᵢ of standardised values along the last axis (Z₀ = 0)."""
     z = np.asarray(z, dtype=float)
@@ -217,6 +235,14 @@ class Chart:
     #: τ, the shared sd (points), and the offset (σ units) the limit is set at.
     shared_sd_percent: float = 0.0
     offset: float = 0.0
+
+    @property
+    def detectable_percent(self) -> float | None:
+        """The step of D1 (points) this chart sees within :data:`DETECT_BATCHES` batches
+        on average, at the median σᵢ and baselines without error (None: no batches)."""
+        if not len(self.sd_percent):
+            return None
+        return detectable_shift(round(self.limit, 4), self.lam) * float(np.median(self.sd_percent))
 
 
 def shared_sd(base: InControl, baseline_sd: Sequence) -> float:
@@ -385,6 +411,7 @@ def false_alarm_probability(
 
 __all__ = [
     "ARL0",
+    "DETECT_BATCHES",
     "LAMBDA",
     "SD_FLOOR_PERCENT",
     "Z_CONDITIONAL",
@@ -393,6 +420,7 @@ __all__ = [
     "arl",
     "average_run_length",
     "chart",
+    "detectable_shift",
     "detection_delays",
     "ewma",
     "false_alarm_probability",

@@ -12,6 +12,7 @@ chart of :mod:`railopt.monitor`: ``ingest`` stores its state, ``status`` reads i
                            "D1_ci95": [lo, hi], "D2_ci95": [lo, hi], "error": ...},
                 "alarm": true | false, "alarm_since": <period_end or null>,
                 "ewma": Z, "limit": h, "shared_sd_percent": τ,
+                "detectable_percent": the step of D1 seen within 4 batches or null,
                 "trend_points_per_week": slope or null,
                 "location": null}]}
 
@@ -124,6 +125,7 @@ def site_status(store: Store, site: str) -> dict:
         "ewma": float(stat[-1]) if len(stat) else None,
         "limit": sc.chart.limit,
         "shared_sd_percent": sc.chart.shared_sd_percent,
+        "detectable_percent": sc.chart.detectable_percent,
         "trend_points_per_week": sc.trend_points_per_week(),
         "location": None,
     }
@@ -155,11 +157,12 @@ def status_table(data: dict) -> str:
                 "–",
                 "–" if trend is None else f"{trend:+.2f}/wk",
                 "–" if s["ewma"] is None else f"{s['ewma']:.2f} / {s['limit']:.2f}",
+                "–" if s["detectable_percent"] is None else f"{s['detectable_percent']:.1f}",
                 alarm,
             ]
         )
     header = ["site", "batches", "latest", "D1", "D1 95 %", "D2", "D2 95 %", "location"]
-    header += ["trend D1", "EWMA / limit", "alarm"]
+    header += ["trend D1", "EWMA / limit", "sees (4 batches)", "alarm"]
     return markdown_table(header, rows)
 
 

@@ -55,6 +55,17 @@ def test_shared_offset_and_its_limit_in_false_alarms():
     assert set_for_it < nominal
 
 
+@pytest.mark.parametrize("h", [0.921, 1.6])
+def test_detectable_step_is_seen_within_four_batches(h):
+    """The step the status reports as seen within 4 batches: 4 by the chain, by Monte
+    Carlo within its error; a wider limit needs a larger step."""
+    shift = m.detectable_shift(h)
+    assert m.arl(m.LAMBDA, h, shift) == pytest.approx(m.DETECT_BATCHES, rel=1e-6)
+    mean, se = m.average_run_length(shift, n_sims=4000, h=h, seed=7)
+    assert abs(mean - m.DETECT_BATCHES) < 4 * se + 0.05
+    assert m.detectable_shift(h + 0.3) > shift
+
+
 def test_chart_splits_the_shared_part():
     """With τ of a batch's total σ shared, z is on the independent part
     √(σ² − τ²), and the limit is set Z_CONDITIONAL · τ / σ_ind high."""
@@ -66,6 +77,8 @@ def test_chart_splits_the_shared_part():
     assert c.z == pytest.approx([0.0, 1.0, 0.0, 2.0])
     assert c.offset == pytest.approx(m.Z_CONDITIONAL * 0.75)
     assert c.limit == pytest.approx(m.limit_for_arl(m.LAMBDA, m.ARL0, round(c.offset, 3)))
+    assert c.detectable_percent == pytest.approx(4.0 * m.detectable_shift(round(c.limit, 4)))
+    assert m.chart([], [], base).detectable_percent is None
     # no shared part known: the baselines' own scatter s / √n stands for it
     plain = m.chart([0.0], [None], base)
     assert plain.shared_sd_percent == pytest.approx(0.5 / np.sqrt(3))
