@@ -117,9 +117,9 @@ def fig_trend(sc: SiteChart, rows: list[dict], path: Path, site: str) -> Path:
     if charted:
         x = [date2num(date.fromisoformat(r["period_end"])) for r in charted]
         bx.plot(x, [r["ewma"] for r in charted], ".-", color="C0", label="EWMA of z(D1)")
-        bx.axhline(
-            sc.chart.limit, color="C3", ls="--", lw=1, label=f"limit h (ARL₀ {sc.chart.arl0:g})"
-        )
+        c = sc.chart
+        label = f"limit h (ARL₀ {c.arl0:g}; shared τ {c.shared_sd_percent:.1f} points)"
+        bx.axhline(c.limit, color="C3", ls="--", lw=1, label=label)
     if sc.alarm_since is not None:
         xa = date2num(date.fromisoformat(sc.alarm_since))
         for a in (ax, bx):
