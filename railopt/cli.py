@@ -177,6 +177,13 @@ def _network_parsers(sub) -> None:
     _method_option(q)
     _dask_option(q)
     q.add_argument("--force", action="store_true", help="replace a batch whose content changed")
+    q.add_argument(
+        "--guarantee",
+        type=float,
+        metavar="P",
+        help="chance a healthy site waits at least 370 batches for a false alarm, which the "
+        "alarm limits are set for (a new store: 0.9; another value re-charts every site)",
+    )
     q.set_defaults(func=cmd_ingest)
 
     q = sub.add_parser("status", help="one row per site of a store: latest D, trend, alarm")
@@ -369,6 +376,7 @@ def cmd_ingest(args) -> int:
         force=args.force,
         dask=args.dask,
         progress=lambda it, n: tqdm(it, "ingest", n, unit="batch", file=sys.stderr, leave=False),
+        guarantee=args.guarantee,
     )
     print_result(result, args.store)
     for p in result.unconverged:

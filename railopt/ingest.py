@@ -46,6 +46,7 @@ from .assess import (
 )
 from .batch import Batch, Run, read_batch
 from .errors import BatchError, InputError, RailoptError
+from .monitor import GUARANTEE
 from .parallel import default_workers, process_pool
 from .store import BatchRecord, Store, StoreError, content_hash, ingest_lock
 
@@ -289,10 +290,18 @@ def reassess_site(store: Store, site: str, model: str, method: str) -> int:
 
 def update_alarm(store: Store, site: str) -> None:
     """The site's alarm state (:mod:`railopt.monitor`) from its stored assessments."""
-    from .status import site_chart
+    from .status import chart_of
 
-    sc = site_chart(store.history(site))
-    store.put_alarm(site, sc.alarm_state())
+    store.put_alarm(site, chart_of(store, site).alarm_state())
+
+
+def rechart(store: Store, guarantee: float) -> str:
+    """Set the store's guarantee and every site's alarm at it (one transaction); a note."""
+    with store.transaction():
+        store.put_settings({"guarantee": guarantee})
+        for site in store.sites():
+            update_alarm(store, site)
+    return f"{store.folder}: every site re-charted at a guarantee of {guarantee:g}"
 
 
 def _check_baselines(store, new: list[tuple[Planned, object]], keys, model, method) -> None:
@@ -331,7 +340,7 @@ def _commit(
     note = None if base else f"{p.given}: {_no_baseline(site)}"
     reassessed = 0
     with store.transaction():
-        if not store.settings():
+        if "model" not in store.settings():
             store.put_settings({"model": model, "method": method})
         if p.old is not None:
             store.delete_batch(p.old.id)
@@ -360,6 +369,7 @@ def ingest(
     dask: str | None = None,
     workers: int | None = None,
     progress: Callable | None = None,
+    guarantee: float | None = None,
 ) -> IngestResult:
     """Ingest batches into the store at ``store_dir`` (module doc).
 
@@ -381,6 +391,10 @@ def ingest(
     progress : callable, optional
         ``progress(iterable, total)`` wraps the iterable of the analyses as they arrive
         (a progress bar).
+    guarantee : float, optional
+        The chance a healthy site's in-control ARL is at least ARL0 that the alarm limits
+        are set for (:data:`railopt.monitor.GUARANTEE` in a new store); a store keeps its
+        own, and another value re-charts every site of it.
 
     Raises
     ------
@@ -393,6 +407,8 @@ def ingest(
         from .cluster import parse_address
 
         parse_address(dask)  # a malformed --dask: refused before anything
+    if guarantee is not None and not 0.5 <= guarantee < 1.0:
+        raise InputError(f"--guarantee must be at least 0.5 and below 1, not {guarantee:g}")
     if Store.exists(store_dir):
         Store.open(store_dir).close()  # an unknown schema version: refused before anything
     inputs = read_inputs(paths)
@@ -403,9 +419,14 @@ def ingest(
             stack.callback(store.close)
         check_settings(store, model, method)
         todo, same = plan(store, inputs, force)
+        notes = []
+        from .status import guarantee_of
+
+        if store is not None and guarantee is not None and guarantee != guarantee_of(store):
+            notes.append(rechart(store, guarantee))
         healthy = [p for p in todo if p.batch.site.healthy is True]
         others = [p for p in todo if p.batch.site.healthy is not True]
-        errors, notes, slow, done = [], [], [], []
+        errors, slow, done = [], [], []
         reassessed = 0
         pool = stack.enter_context(_pool(len(todo), dask, workers))
         results = _results(healthy + others, pool, model, method)
@@ -431,6 +452,8 @@ def ingest(
             if store is None:
                 store = Store.create(store_dir)
                 stack.callback(store.close)
+                with store.transaction():
+                    store.put_settings({"guarantee": guarantee or GUARANTEE})
             try:
                 n, note = _commit(store, p, a, model, method, figures.pop(p.key))
             except RailoptError as exc:

@@ -27,9 +27,9 @@ stays on (``alarm_since``: that batch's period end) until a new healthy baseline
 (an inspection) restarts the chart after its period. λ = :data:`LAMBDA`; h is set so
 that the in-control average run length (no damage) is :data:`ARL0` = 370 batches (one
 false alarm per 370 weekly batches of a healthy site, about 7 years) for a site whose
-baselines are off by the 90 % quantile of their error: zᵢ ~ N(δ, 1) with
-δ = :data:`Z_CONDITIONAL` · τ / median σᵢ. So nine in ten healthy sites wait at least
-ARL0 batches for a false alarm: the chart with estimated in-control parameters set for
+baselines are off by the 90 % quantile of their error (:data:`GUARANTEE`): zᵢ ~ N(δ, 1)
+with δ = 1.28 · τ / median σᵢ. So nine in ten healthy sites wait at least ARL0 batches
+for a false alarm: the chart with estimated in-control parameters set for
 its conditional ARL (Jones, Champ & Rigdon 2001; the exceedance-probability criterion of
 Gandy & Kvaløy 2013 and Saleh et al. 2015), where setting it for δ = 0 alarmed four of
 six healthy sites within 26 weeks (docs/network.md, "Shared baselines"). h comes from
@@ -56,6 +56,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.special import ndtr, ndtri
 
 #: EWMA weight of the newest batch.
 LAMBDA = 0.2
@@ -64,17 +65,16 @@ ARL0 = 370.0
 #: Least sd (points of D) a batch is given: below it 2-3 baselines do not tell the
 #: scatter, and the blind test's carriage errors reach 0.5 points.
 SD_FLOOR_PERCENT = 0.3
-#: The limit holds the in-control ARL at ARL0 for a site whose baselines' shared error
-#: is this many of its sds high: at least ARL0 with probability 0.9 (module doc).
-Z_CONDITIONAL = 1.281552
+#: The chance that a healthy site's in-control ARL is at least ARL0, its baselines'
+#: shared error drawn as their error is (module doc): the limit is set for the offset at
+#: this quantile. A store's own choice: ``ingest --guarantee``.
+GUARANTEE = 0.9
 #: Interval states of the Markov chain (the limit to about 1e-3).
 MARKOV_STATES = 400
 Z95 = 1.959964
 
 
 def _norm_cdf(x: np.ndarray) -> np.ndarray:
-    from scipy.special import ndtr
-
     return ndtr(x)
 
 
@@ -268,15 +268,17 @@ def chart(
     baseline_sd: Sequence | None = None,
     lam: float = LAMBDA,
     arl0: float = ARL0,
+    guarantee: float = GUARANTEE,
 ) -> Chart:
     """The EWMA chart of a site's batches: their D1 (%), 95 % intervals (or None) and the
-    sd of their pooled baselines' statistic (``baseline_sd_percent``, or None)."""
+    sd of their pooled baselines' statistic (``baseline_sd_percent``, or None), its limit
+    set for the offset at the ``guarantee`` quantile of their shared error."""
     total = np.array([base.batch_sd(c) for c in ci], dtype=float)
     tau = shared_sd(base, baseline_sd or [])
     sd = np.sqrt(np.maximum(total**2 - tau**2, SD_FLOOR_PERCENT**2))
     z = (np.asarray(d1, dtype=float) - base.mean_percent) / sd if len(sd) else np.zeros(0)
     stat = ewma(z, lam) if len(z) else np.zeros(0)
-    offset = Z_CONDITIONAL * tau / float(np.median(sd)) if len(sd) else 0.0
+    offset = float(ndtri(guarantee)) * tau / float(np.median(sd)) if len(sd) else 0.0
     h = limit_for_arl(lam, arl0, round(offset, 3))
     above = np.flatnonzero(stat > h)
     return Chart(sd, z, stat, h, int(above[0]) if len(above) else None, lam, arl0, tau, offset)
@@ -412,9 +414,9 @@ def false_alarm_probability(
 __all__ = [
     "ARL0",
     "DETECT_BATCHES",
+    "GUARANTEE",
     "LAMBDA",
     "SD_FLOOR_PERCENT",
-    "Z_CONDITIONAL",
     "Chart",
     "InControl",
     "arl",

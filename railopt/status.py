@@ -28,7 +28,7 @@ from datetime import date
 
 import numpy as np
 
-from .monitor import Chart, InControl, chart, in_control
+from .monitor import GUARANTEE, Chart, InControl, chart, in_control
 from .report import interval
 from .store import AssessmentRecord, Store
 
@@ -76,7 +76,18 @@ class SiteChart:
         return float(np.polyfit(t, [r.d1 for r in last], 1)[0])
 
 
-def site_chart(history) -> SiteChart:
+def guarantee_of(store: Store) -> float:
+    """The store's guarantee of its alarm limits (``ingest --guarantee``; default
+    :data:`railopt.monitor.GUARANTEE`)."""
+    return float(store.settings().get("guarantee", GUARANTEE))
+
+
+def chart_of(store: Store, site: str) -> SiteChart:
+    """:func:`site_chart` of a site of ``store``, at the store's guarantee."""
+    return site_chart(store.history(site), guarantee_of(store))
+
+
+def site_chart(history, guarantee: float = GUARANTEE) -> SiteChart:
     """The chart of a site (:mod:`railopt.monitor`): its batches that are not baselines,
     have a D1 and end after its latest healthy baseline."""
     history = tuple(history)
@@ -92,7 +103,9 @@ def site_chart(history) -> SiteChart:
     )
     base = in_control([r.d1 for r in healthy])
     shared = [(r.row.get("baseline_sd_percent") or [None])[0] for r in charted]
-    c = chart([r.d1 for r in charted], [r.d1_ci for r in charted], base, shared)
+    c = chart(
+        [r.d1 for r in charted], [r.d1_ci for r in charted], base, shared, guarantee=guarantee
+    )
     return SiteChart(history, charted, base, c)
 
 
@@ -112,7 +125,7 @@ def _latest(r: AssessmentRecord) -> dict:
 
 def site_status(store: Store, site: str) -> dict:
     """The ``status --json`` entry of one site (module doc)."""
-    sc = site_chart(store.history(site))
+    sc = chart_of(store, site)
     state = store.alarm(site) or sc.alarm_state()
     stat = sc.chart.statistic
     return {
@@ -166,4 +179,12 @@ def status_table(data: dict) -> str:
     return markdown_table(header, rows)
 
 
-__all__ = ["SiteChart", "site_chart", "site_status", "status_json", "status_table"]
+__all__ = [
+    "SiteChart",
+    "chart_of",
+    "guarantee_of",
+    "site_chart",
+    "site_status",
+    "status_json",
+    "status_table",
+]

@@ -16,7 +16,7 @@ from datetime import date
 from pathlib import Path
 
 from .errors import InputError
-from .status import SiteChart, site_chart
+from .status import SiteChart, chart_of
 from .store import Store
 
 COLUMNS = (
@@ -139,7 +139,7 @@ def fig_trend(sc: SiteChart, rows: list[dict], path: Path, site: str) -> Path:
 def write_trend(store: Store, site: str, out: Path) -> tuple[Path, Path]:
     """``out/trend.csv`` and ``out/trend.png`` of ``site``; :class:`InputError` if the
     store has no assessed batch of it."""
-    sc = site_chart(store.history(site))
+    sc = chart_of(store, site)
     if not sc.history:
         known = ", ".join(store.sites()) or "none"
         raise InputError(f"site {site!r}: not in the store {store.folder} (sites: {known})")

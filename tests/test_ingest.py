@@ -408,6 +408,23 @@ def test_status_and_trend_of_a_site_that_degrades(standin, template, tmp_path, c
     assert len(rows) == 9 and rows[0].startswith("path,period_start,period_end")
     assert [r.split(",")[-1] for r in rows[3:]] == ["0", "0", "0", "1", "1", "1"]
     assert (out / "trend.png").stat().st_size > 10_000
+    # a stricter guarantee: the store keeps it and every site is re-charted at it
+    limit = a["limit"]
+    assert ingest_cli(paths[0], "--store", store, "--guarantee", "0.99") == 0
+    assert "re-charted at a guarantee of 0.99" in capsys.readouterr().err
+    assert main(["status", "--store", str(store), "--json"]) == 0
+    again = {s["site_id"]: s for s in json.loads(capsys.readouterr().out)["sites"]}["A"]
+    assert again["limit"] > limit
+    assert _guarantee(store) == 0.99
+    assert ingest_cli(paths[0], "--store", store, "--guarantee", "1.5") == 2
+    err = capsys.readouterr().err.strip()
+    assert "--guarantee" in err and "\n" not in err
+    assert _guarantee(store) == 0.99
+
+
+def _guarantee(store: Path) -> float:
+    with sqlite3.connect(store / "railopt.sqlite") as c:
+        return float(c.execute("SELECT value FROM settings WHERE key = 'guarantee'").fetchone()[0])
 
 
 # --- end to end on the independent samples -------------------------------------------------

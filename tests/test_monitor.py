@@ -7,6 +7,8 @@ import pytest
 
 from railopt import monitor as m
 
+Z90 = 1.281552  # the normal 90 % quantile
+
 
 def test_limit_gives_the_stated_arl0_by_markov_chain():
     h = m.limit_for_arl(m.LAMBDA, m.ARL0)
@@ -49,7 +51,7 @@ def test_shared_offset_and_its_limit_in_false_alarms():
     nominal = m.false_alarm_probability(52, n_sims=3000, seed=6)
     rho = 0.6
     naive = m.false_alarm_probability(52, n_sims=3000, seed=6, offset_sd=rho)
-    h = m.limit_for_arl(m.LAMBDA, m.ARL0, m.Z_CONDITIONAL * rho)
+    h = m.limit_for_arl(m.LAMBDA, m.ARL0, Z90 * rho)
     set_for_it = m.false_alarm_probability(52, n_sims=3000, seed=6, h=h, offset_sd=rho)
     assert naive > 2 * nominal
     assert set_for_it < nominal
@@ -68,14 +70,17 @@ def test_detectable_step_is_seen_within_four_batches(h):
 
 def test_chart_splits_the_shared_part():
     """With τ of a batch's total σ shared, z is on the independent part
-    √(σ² − τ²), and the limit is set Z_CONDITIONAL · τ / σ_ind high."""
+    √(σ² − τ²), and the limit is set for the offset z₀.₉ · τ / σ_ind; a higher guarantee
+    sets it higher."""
     base = m.in_control([0.0, 0.5, -0.5])
     ci = [(-5.0 * m.Z95, 5.0 * m.Z95)] * 4  # σ 5 points
     c = m.chart([0.0, 4.0, 0.0, 8.0], ci, base, baseline_sd=[3.0, 3.0, None, 3.0])
     assert c.shared_sd_percent == 3.0
     assert c.sd_percent == pytest.approx([4.0] * 4)
     assert c.z == pytest.approx([0.0, 1.0, 0.0, 2.0])
-    assert c.offset == pytest.approx(m.Z_CONDITIONAL * 0.75)
+    assert c.offset == pytest.approx(Z90 * 0.75)
+    strict = m.chart([0.0, 4.0, 0.0, 8.0], ci, base, [3.0] * 4, guarantee=0.99)
+    assert strict.offset == pytest.approx(2.326348 * 0.75) and strict.limit > c.limit
     assert c.limit == pytest.approx(m.limit_for_arl(m.LAMBDA, m.ARL0, round(c.offset, 3)))
     assert c.detectable_percent == pytest.approx(4.0 * m.detectable_shift(round(c.limit, 4)))
     assert m.chart([], [], base).detectable_percent is None
