@@ -130,13 +130,15 @@ def simulate_site(
     return paths
 
 
-def ingest_weeks(paths_by_site: dict, weeks: int, store: Path, dask: str | None) -> list[float]:
+def ingest_weeks(
+    paths_by_site: dict, weeks: int, store: Path, dask: str | None, guarantee: float | None = None
+) -> list[float]:
     """One ingest per week (every site's batch of that week); the seconds of each."""
     seconds = []
     for w in range(weeks):
         week = [str(paths[w]) for paths in paths_by_site.values()]
         t0 = time.perf_counter()
-        res = ingest(week, store, dask=dask)
+        res = ingest(week, store, dask=dask, guarantee=guarantee)
         seconds.append(time.perf_counter() - t0)
         for line in res.errors:
             print(f"  error: {line}", file=sys.stderr)
@@ -326,6 +328,7 @@ def parse(argv):
     ap.add_argument("--baselines", type=int, default=2, help="healthy weeks marked as such")
     ap.add_argument("--degrading", type=int, help="degrading sites (default: half, at least 1)")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--guarantee", type=float, help="the store's alarm guarantee (ingest)")
     ap.add_argument("--units", default="per-batch",
                     help="each site's fleet: 'per-batch' (a new unit every batch) or its size N "
                          "(each batch by one of N units, so units recur)")  # fmt: skip
@@ -356,7 +359,7 @@ def main(argv=None) -> int:
         return 0
     store_dir = args.out / "store"
     shutil.rmtree(store_dir, ignore_errors=True)
-    seconds = ingest_weeks(paths, args.weeks, store_dir, args.dask)
+    seconds = ingest_weeks(paths, args.weeks, store_dir, args.dask, args.guarantee)
     cores = min(os.cpu_count() or 1, args.sites)
     n_batches = len(sites) * args.weeks
     store = Store.open(store_dir)
