@@ -381,10 +381,9 @@ def _indicator(il, baselines, route, what, adjust=False):
     ci = widened(dval, ci, (var or 0.0) + floor)
     shared = baseline_variance(hb[:nb], [b.n_runs for b in baselines], floor)
     if match is None:
-        shared += (
-            pooled_variance([b.vehicle for b in baselines], [b.n_runs for b in baselines], what)
-            or 0.0
-        )
+        # less what the batch cancels of it (a batch of a baseline's own unit)
+        vehicles, weights = [b.vehicle for b in baselines], [b.n_runs for b in baselines]
+        shared += pooled_variance(vehicles, weights, what, il.vehicle) or 0.0
     return dval, ci, beta, var, match, shared
 
 

@@ -247,6 +247,7 @@ class Chart:
 
 def shared_sd(base: InControl, baseline_sd: Sequence) -> float:
     """τ, the sd of the error every charted batch of a site shares (points; module doc).
+    :func:`chart` takes each batch's own (at most its whole sd) and this where it has none.
 
     The largest of the median over the batches of their pooled baselines' sd
     (``baseline_sd_percent`` of their assessments: the baselines' runs, vehicles and the
@@ -274,10 +275,15 @@ def chart(
     sd of their pooled baselines' statistic (``baseline_sd_percent``, or None), its limit
     set for the offset at the ``guarantee`` quantile of their shared error."""
     total = np.array([base.batch_sd(c) for c in ci], dtype=float)
-    tau = shared_sd(base, baseline_sd or [])
-    sd = np.sqrt(np.maximum(total**2 - tau**2, SD_FLOOR_PERCENT**2))
+    shared = list(baseline_sd) if baseline_sd is not None else [None] * len(total)
+    site = shared_sd(base, shared)  # for a batch without its own value
+    low = 0.0 if base.sd_percent is None else base.sd_percent / math.sqrt(base.n)
+    each = [site if x is None or not math.isfinite(x) else max(float(x), low) for x in shared]
+    taus = np.minimum(np.asarray(each, dtype=float).reshape(len(total)), total)  # ≤ the whole
+    sd = np.sqrt(np.maximum(total**2 - taus**2, SD_FLOOR_PERCENT**2))
     z = (np.asarray(d1, dtype=float) - base.mean_percent) / sd if len(sd) else np.zeros(0)
     stat = ewma(z, lam) if len(z) else np.zeros(0)
+    tau = float(np.median(taus)) if len(taus) else site
     offset = float(ndtri(guarantee)) * tau / float(np.median(sd)) if len(sd) else 0.0
     h = limit_for_arl(lam, arl0, round(offset, 3))
     above = np.flatnonzero(stat > h)

@@ -166,14 +166,24 @@ def ratio_variance(
 
 
 def pooled_variance(
-    baselines: Sequence[VehicleUncertainty | None], weights: Sequence[float], what: str
+    baselines: Sequence[VehicleUncertainty | None],
+    weights: Sequence[float],
+    what: str,
+    batch: VehicleUncertainty | None = None,
 ) -> float | None:
-    """Var of ln h, the pooled baselines' statistic, from their vehicles alone: the part of
-    :func:`ratio_variance` that every later batch of the site shares."""
+    """The part of :func:`ratio_variance` that every later batch of the site shares: Var
+    of ln h, the pooled baselines' statistic, from their vehicles, less what ``batch``
+    cancels of it (its covariance with them: a batch of a baseline's own unit shares its
+    globals' errors, so its D does not carry them). At least 0."""
     if not baselines or any(b is None for b in baselines):
         return None
     w = np.asarray(weights, float)
-    return _variance([(float(c), b) for c, b in zip(w / w.sum(), baselines, strict=True)], what)
+    terms = [(float(c), b) for c, b in zip(w / w.sum(), baselines, strict=True)]
+    var = _variance(terms, what)
+    if batch is not None:
+        g = batch.grad[what]
+        var -= sum(c * float(g @ batch.cross(b) @ b.grad[what]) for c, b in terms)
+    return max(var, 0.0)
 
 
 def _variance(terms, what: str) -> float:

@@ -151,6 +151,10 @@ def test_ratio_variance_algebra(a, g_d, g_h):
     assert pooled_variance([h], [10], "mid") == pytest.approx(g_h @ cov @ g_h, rel=1e-9, abs=1e-15)
     two = pooled_variance([h, _vu(cov, g_h)], [10, 30], "mid")
     assert two == pytest.approx((0.25**2 + 0.75**2) * (g_h @ cov @ g_h), rel=1e-9, abs=1e-15)
+    # another unit's batch cancels nothing of it; one of the baseline's own unit its globals
+    assert pooled_variance([h], [10], "mid", d) == pytest.approx(g_h @ cov @ g_h, abs=1e-15)
+    own = pooled_variance([hu], [10], "mid", du)
+    assert own == pytest.approx(max(g_d @ cov @ g_d - shared, 0.0), rel=1e-9, abs=1e-12)
 
 
 @settings(max_examples=50, deadline=None)

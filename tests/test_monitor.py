@@ -84,6 +84,10 @@ def test_chart_splits_the_shared_part():
     assert c.limit == pytest.approx(m.limit_for_arl(m.LAMBDA, m.ARL0, round(c.offset, 3)))
     assert c.detectable_percent == pytest.approx(4.0 * m.detectable_shift(round(c.limit, 4)))
     assert m.chart([], [], base).detectable_percent is None
+    # a batch's shared part is at most its whole sd (then it has only the floor of its own)
+    most = m.chart([1.0], [(-1.0, 1.0)], base, baseline_sd=[9.0])
+    assert most.shared_sd_percent == pytest.approx(base.batch_sd((-1.0, 1.0)))
+    assert most.sd_percent == pytest.approx([m.SD_FLOOR_PERCENT])
     # no shared part known: the baselines' own scatter s / √n stands for it
     plain = m.chart([0.0], [None], base)
     assert plain.shared_sd_percent == pytest.approx(0.5 / np.sqrt(3))
