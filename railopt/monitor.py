@@ -113,32 +113,24 @@ def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -
 def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0, shift: float = 0.0) -> float:
     """The limit h at which :func:`arl` at ``shift`` (0: in control) is ``arl0``.
 
-    Regula falsi (Illinois) on ln ARL, nearly linear in h: about 10 solves of the chain.
+    Bracketed from below in steps of 0.25 from the shift (far above the root the chain's
+    ARL is astronomically large and its solve ill-posed), then Brent's method on ln ARL,
+    which is nearly linear in h: about 10-20 solves of the chain.
     """
+    from scipy.optimize import brentq
+
+    target = math.log(arl0)
 
     def f(h):
-        return math.log(arl(lam, h, shift)) - math.log(arl0)
+        if h <= 0:
+            return -target  # ARL 1: the first batch alarms
+        a = arl(lam, h, shift)
+        return min(math.log(a) - target, 40.0) if a > 0 and math.isfinite(a) else 40.0
 
-    lo, hi = 0.0, 0.25
-    f_lo, f_hi = -math.log(arl0), f(hi)
-    while f_hi < 0:  # bracket from below: far above it the chain is ill-posed
-        lo, f_lo, hi = hi, f_hi, 1.5 * hi
-        f_hi = f(hi)
-    side = 0
-    for _ in range(60):
-        h = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
-        fh = f(h)
-        if abs(fh) < 1e-9 or hi - lo < 1e-9:
-            break
-        if fh < 0:
-            lo, f_lo = h, fh
-            f_hi = f_hi / 2 if side == -1 else f_hi
-            side = -1
-        else:
-            hi, f_hi = h, fh
-            f_lo = f_lo / 2 if side == 1 else f_lo
-            side = 1
-    return h
+    lo, hi = 0.0, max(0.25, shift)
+    while f(hi) < 0:
+        lo, hi = hi, hi + 0.25
+    return float(brentq(f, lo, hi, xtol=1e-10))
 
 
 #: Batches within which :func:`detectable_shift` asks a step of D1 to be seen on average.
@@ -150,12 +142,17 @@ def detectable_shift(h: float, lam: float = LAMBDA, batches: float = DETECT_BATC
     """The step of the mean of z (σ units) whose ARL from Z = 0 is ``batches``: what a
     chart with limit ``h`` sees within that many batches on average (bisection on the
     Markov chain's ARL, which falls with the shift)."""
+
+    def longer(shift):  # an ARL the chain cannot solve is astronomically long
+        a = arl(lam, h, shift)
+        return not (0 < a < math.inf) or a > batches
+
     lo, hi = 0.0, 1.0
-    while arl(lam, h, hi) > batches:
+    while longer(hi):
         lo, hi = hi, 2 * hi
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if arl(lam, h, mid) > batches else (lo, mid)
+        lo, hi = (mid, hi) if longer(mid) else (lo, mid)
     return 0.5 * (lo + hi)
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from railopt import monitor as m
 
@@ -91,6 +93,30 @@ def test_chart_splits_the_shared_part():
     # no shared part known: the baselines' own scatter s / √n stands for it
     plain = m.chart([0.0], [None], base)
     assert plain.shared_sd_percent == pytest.approx(0.5 / np.sqrt(3))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.floats(-10, 10), min_size=2, max_size=4),
+    st.lists(
+        st.tuples(st.floats(-20, 20), st.floats(0.0, 10.0), st.none() | st.floats(0.0, 8.0)),
+        min_size=1,
+        max_size=12,
+    ),
+)
+def test_chart_parts_are_bounded(healthy, batches):
+    """Whatever the intervals and shared parts: each batch's own sd is between the floor
+    and its whole sd, the shared part between 0 and the largest whole sd, the limit at
+    least the nominal one."""
+    base = m.in_control(healthy)
+    d1 = [d for d, _, _ in batches]
+    ci = [(d - w, d + w) for d, w, _ in batches]
+    c = m.chart(d1, ci, base, [t for _, _, t in batches])
+    whole = np.array([base.batch_sd(x) for x in ci])
+    assert np.all(c.sd_percent >= m.SD_FLOOR_PERCENT - 1e-12)
+    assert np.all(c.sd_percent <= whole + 1e-9)
+    assert 0.0 <= c.shared_sd_percent <= whole.max() + 1e-9
+    assert c.limit >= m.limit_for_arl() - 1e-6 and np.all(np.isfinite(c.z))
 
 
 def test_detection_delay_and_false_alarms():
