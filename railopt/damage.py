@@ -356,10 +356,8 @@ def _indicator(il, baselines, route, what, adjust=False):
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
     # One unit, unnamed (railopt.unit_match): the batches are put at one load level
     # (never a half-car standing for a carriage's bogie: railopt.assess.analyse_batch).
-    match = None
-    if adjust:
-        weights = [il.n_runs] + [b.n_runs for b in baselines]
-        match = match_levels(il.vehicle, [b.vehicle for b in baselines], weights)
+    vehicles, runs = [b.vehicle for b in baselines], [b.n_runs for b in baselines]
+    match = match_levels(il.vehicle, vehicles, [il.n_runs, *runs]) if adjust else None
     f = match.factors if match is not None else [1.0] * (len(baselines) + 1)
     h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
     dvalue, db = _adjusted(il, route, what, beta, v_ref, shared, f[0])
@@ -368,23 +366,18 @@ def _indicator(il, baselines, route, what, adjust=False):
     if nb >= 10:
         reps = _equal_alpha(hb[:nb], db[:nb], beta, v_ref)
         ci = (float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5)))
-        ci = few_runs(dval, ci, db[:nb], hb[:nb], il.n_runs, [b.n_runs for b in baselines])
+        ci = few_runs(dval, ci, db[:nb], hb[:nb], il.n_runs, runs)
     else:
         ci = (float("nan"), float("nan"))
-    if match is not None:
-        var = match.var_log
-    else:
-        var = ratio_variance(
-            il.vehicle, [b.vehicle for b in baselines], [b.n_runs for b in baselines], what
-        )
+    var = match.var_log if match is not None else ratio_variance(il.vehicle, vehicles, runs, what)
     floor = METHOD_SD_LOG**2 if adjust else 0.0
     ci = widened(dval, ci, (var or 0.0) + floor)
-    shared = baseline_variance(hb[:nb], [b.n_runs for b in baselines], floor)
+    # What every later batch of the site shares: the baselines' runs and floor, and their
+    # vehicles less what the batch cancels of them (a batch of a baseline's own unit).
+    shared_var = baseline_variance(hb[:nb], runs, floor)
     if match is None:
-        # less what the batch cancels of it (a batch of a baseline's own unit)
-        vehicles, weights = [b.vehicle for b in baselines], [b.n_runs for b in baselines]
-        shared += pooled_variance(vehicles, weights, what, il.vehicle) or 0.0
-    return dval, ci, beta, var, match, shared
+        shared_var += pooled_variance(vehicles, runs, what, il.vehicle) or 0.0
+    return dval, ci, beta, var, match, shared_var
 
 
 def baseline_variance(hb, baseline_runs: Sequence[int], floor: float = 0.0) -> float:

@@ -324,10 +324,16 @@ def _check_baselines(store, new: list[tuple[Planned, object]], keys, model, meth
 
 
 def _commit(
-    store: Store, p: Planned, analysis, model: str, method: str, figures: dict | None = None
+    store: Store,
+    p: Planned,
+    analysis,
+    model: str,
+    method: str,
+    figures: dict | None = None,
+    guarantee: float = GUARANTEE,
 ) -> tuple[int, str | None]:
     """Write one batch in one transaction; (batches re-assessed, a note or None).
-    ``figures``: drawn by the worker (:func:`_task`)."""
+    ``figures``: drawn by the worker (:func:`_task`); ``guarantee``: a new store's."""
     site = p.batch.site.id
     baseline_change = p.batch.site.healthy is True or (p.old is not None and p.old.healthy)
     base = _baselines(store, site)
@@ -340,8 +346,8 @@ def _commit(
     note = None if base else f"{p.given}: {_no_baseline(site)}"
     reassessed = 0
     with store.transaction():
-        if "model" not in store.settings():
-            store.put_settings({"model": model, "method": method})
+        if not store.settings():  # a new store: its settings with its first batch
+            store.put_settings({"model": model, "method": method, "guarantee": guarantee})
         if p.old is not None:
             store.delete_batch(p.old.id)
         batch_id = store.insert_batch(_fields(p), pickle.dumps(keep(analysis)))
@@ -401,6 +407,8 @@ def ingest(
     InputError, BatchError, StoreError
         One line; the store is left as it was.
     """
+    from .status import guarantee_of
+
     t0 = time.perf_counter()
     store_dir = Path(store_dir)
     if dask is not None:
@@ -420,8 +428,6 @@ def ingest(
         check_settings(store, model, method)
         todo, same = plan(store, inputs, force)
         notes = []
-        from .status import guarantee_of
-
         if store is not None and guarantee is not None and guarantee != guarantee_of(store):
             notes.append(rechart(store, guarantee))
         healthy = [p for p in todo if p.batch.site.healthy is True]
@@ -452,10 +458,10 @@ def ingest(
             if store is None:
                 store = Store.create(store_dir)
                 stack.callback(store.close)
-                with store.transaction():
-                    store.put_settings({"guarantee": guarantee or GUARANTEE})
             try:
-                n, note = _commit(store, p, a, model, method, figures.pop(p.key))
+                n, note = _commit(
+                    store, p, a, model, method, figures.pop(p.key), guarantee or GUARANTEE
+                )
             except RailoptError as exc:
                 errors.append(f"{p.given}: {exc}")
                 continue

@@ -14,7 +14,7 @@ healthy baselines (each against them all, itself included: their own scatter; s 
 missing with one baseline), √(1 + 1/n) adds the baselines' own error to a later batch's,
 and the interval's half-width (which carries the runs and, since the fleet work, the
 vehicle units: ``vehicle_sd_percent``) replaces s where it is wider. Sᵢ is a batch's
-whole sd; τ (:func:`shared_sd`) is the part of it that every later batch of the site
+whole sd; τ (:func:`shared_parts`) is the part of it that every later batch of the site
 shares: the error of the pooled baselines' statistic (their runs, their units' load
 levels, the method's floor: ``baseline_sd_percent``), at least s/√n. That part is a
 persistent offset of the whole chart, not noise: σᵢ is the rest. The statistic::
@@ -56,6 +56,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.optimize import brentq
 from scipy.special import ndtr, ndtri
 
 #: EWMA weight of the newest batch.
@@ -72,10 +73,6 @@ GUARANTEE = 0.9
 #: Interval states of the Markov chain (the limit to about 1e-3).
 MARKOV_STATES = 400
 Z95 = 1.959964
-
-
-def _norm_cdf(x: np.ndarray) -> np.ndarray:
-    return ndtr(x)
 
 
 def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -> float:
@@ -101,7 +98,7 @@ def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -
     centre = np.concatenate([[0.0], (np.arange(states) + 0.5) * w])
     edges = np.arange(states + 1) * w  # upper edges of the atom and each interval
     y = (edges[None, :] - (1 - lam) * centre[:, None]) / lam - shift
-    cdf = _norm_cdf(y)
+    cdf = ndtr(y)
     q = np.empty((states + 1, states + 1))
     q[:, 0] = cdf[:, 0]
     q[:, 1:] = np.diff(cdf, axis=1)
@@ -109,28 +106,26 @@ def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -
     return float(lengths[0])
 
 
+def _log_arl_gap(lam: float, h: float, shift: float, target: float) -> float:
+    """ln ARL − ln ``target``, at most 40: far beyond the root the chain's ARL is
+    astronomically large and its solve ill-posed (a negative or infinite ARL)."""
+    if h <= 0:
+        return -math.log(target)  # ARL 1: the first batch alarms
+    a = arl(lam, h, shift)
+    return min(math.log(a) - math.log(target), 40.0) if 0 < a < math.inf else 40.0
+
+
 @lru_cache(maxsize=256)
 def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0, shift: float = 0.0) -> float:
     """The limit h at which :func:`arl` at ``shift`` (0: in control) is ``arl0``.
 
-    Bracketed from below in steps of 0.25 from the shift (far above the root the chain's
-    ARL is astronomically large and its solve ill-posed), then Brent's method on ln ARL,
-    which is nearly linear in h: about 10-20 solves of the chain.
+    Bracketed from below in steps of 0.25 from the shift (far above the root the chain is
+    ill-posed), then Brent's method on ln ARL, nearly linear in h: 10-20 solves of the chain.
     """
-    from scipy.optimize import brentq
-
-    target = math.log(arl0)
-
-    def f(h):
-        if h <= 0:
-            return -target  # ARL 1: the first batch alarms
-        a = arl(lam, h, shift)
-        return min(math.log(a) - target, 40.0) if a > 0 and math.isfinite(a) else 40.0
-
     lo, hi = 0.0, max(0.25, shift)
-    while f(hi) < 0:
+    while _log_arl_gap(lam, hi, shift, arl0) < 0:
         lo, hi = hi, hi + 0.25
-    return float(brentq(f, lo, hi, xtol=1e-10))
+    return float(brentq(lambda h: _log_arl_gap(lam, h, shift, arl0), lo, hi, xtol=1e-10))
 
 
 #: Batches within which :func:`detectable_shift` asks a step of D1 to be seen on average.
@@ -140,20 +135,12 @@ DETECT_BATCHES = 4.0
 @lru_cache(maxsize=256)
 def detectable_shift(h: float, lam: float = LAMBDA, batches: float = DETECT_BATCHES) -> float:
     """The step of the mean of z (σ units) whose ARL from Z = 0 is ``batches``: what a
-    chart with limit ``h`` sees within that many batches on average (bisection on the
-    Markov chain's ARL, which falls with the shift)."""
-
-    def longer(shift):  # an ARL the chain cannot solve is astronomically long
-        a = arl(lam, h, shift)
-        return not (0 < a < math.inf) or a > batches
-
+    chart with limit ``h`` sees within that many batches on average (Brent's method on
+    the Markov chain's ln ARL, which falls with the shift)."""
     lo, hi = 0.0, 1.0
-    while longer(hi):
+    while _log_arl_gap(lam, h, hi, batches) > 0:
         lo, hi = hi, 2 * hi
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if longer(mid) else (lo, mid)
-    return 0.5 * (lo + hi)
+    return float(brentq(lambda d: _log_arl_gap(lam, h, d, batches), lo, hi, xtol=1e-10))
 
 
 def ewma(z: np.ndarray, lam: float = LAMBDA) -> np.ndarray:
@@ -242,21 +229,17 @@ class Chart:
         return detectable_shift(round(self.limit, 4), self.lam) * float(np.median(self.sd_percent))
 
 
-def shared_sd(base: InControl, baseline_sd: Sequence) -> float:
-    """τ, the sd of the error every charted batch of a site shares (points; module doc).
-    :func:`chart` takes each batch's own (at most its whole sd) and this where it has none.
-
-    The largest of the median over the batches of their pooled baselines' sd
-    (``baseline_sd_percent`` of their assessments: the baselines' runs, vehicles and the
-    method's floor) and s/√n, the error of the baselines' mean by their own scatter.
-    """
-    parts = [0.0]
+def shared_parts(base: InControl, baseline_sd: Sequence, whole: np.ndarray) -> np.ndarray:
+    """τᵢ, the part of each charted batch's whole sd ``whole`` (points) that every later
+    batch of the site shares (module doc): its pooled baselines' sd
+    (``baseline_sd_percent``: their runs, vehicles and the method's floor; the median of
+    the others' where it has none), at least s/√n, the error of the baselines' mean by
+    their own scatter, and at most ``whole``."""
     known = [float(x) for x in baseline_sd if x is not None and math.isfinite(x)]
-    if known:
-        parts.append(float(np.median(known)))
-    if base.sd_percent is not None:
-        parts.append(base.sd_percent / math.sqrt(base.n))
-    return max(parts)
+    missing = float(np.median(known)) if known else 0.0
+    low = 0.0 if base.sd_percent is None else base.sd_percent / math.sqrt(base.n)
+    own = [missing if x is None or not math.isfinite(x) else float(x) for x in baseline_sd]
+    return np.minimum(np.maximum(np.asarray(own, dtype=float).reshape(len(whole)), low), whole)
 
 
 def chart(
@@ -272,15 +255,15 @@ def chart(
     sd of their pooled baselines' statistic (``baseline_sd_percent``, or None), its limit
     set for the offset at the ``guarantee`` quantile of their shared error."""
     total = np.array([base.batch_sd(c) for c in ci], dtype=float)
-    shared = list(baseline_sd) if baseline_sd is not None else [None] * len(total)
-    site = shared_sd(base, shared)  # for a batch without its own value
-    low = 0.0 if base.sd_percent is None else base.sd_percent / math.sqrt(base.n)
-    each = [site if x is None or not math.isfinite(x) else max(float(x), low) for x in shared]
-    taus = np.minimum(np.asarray(each, dtype=float).reshape(len(total)), total)  # ≤ the whole
+    taus = shared_parts(base, [None] * len(total) if baseline_sd is None else baseline_sd, total)
     sd = np.sqrt(np.maximum(total**2 - taus**2, SD_FLOOR_PERCENT**2))
     z = (np.asarray(d1, dtype=float) - base.mean_percent) / sd if len(sd) else np.zeros(0)
     stat = ewma(z, lam) if len(z) else np.zeros(0)
-    tau = float(np.median(taus)) if len(taus) else site
+    tau = (
+        float(np.median(taus))
+        if len(taus)
+        else float(shared_parts(base, [None], np.array([np.inf]))[0])
+    )
     offset = float(ndtri(guarantee)) * tau / float(np.median(sd)) if len(sd) else 0.0
     h = limit_for_arl(lam, arl0, round(offset, 3))
     above = np.flatnonzero(stat > h)
@@ -433,5 +416,5 @@ __all__ = [
     "limit_for_arl",
     "loss_history",
     "run_lengths",
-    "shared_sd",
+    "shared_parts",
 ]

@@ -368,6 +368,7 @@ def main(argv=None) -> int:
     table = scores_table(sites, scores)
     print("\n" + table)
     z_in = in_control_z(sites, scores, args.baselines)
+    spread = z_spread(z_in)
     summary = {
         "args": {k: str(v) for k, v in vars(args).items()},
         "sites": [asdict(s) for s in sites],
@@ -378,9 +379,9 @@ def main(argv=None) -> int:
         "batches": n_batches,
         "cores": cores,
         "batches_per_hour_per_core": n_batches / (sum(seconds) / 3600) / cores,
-        "in_control_z_sd_within": z_spread(z_in)[0],
-        "in_control_z_sd_site_means": z_spread(z_in)[1],
-        "in_control_z_n": z_spread(z_in)[2],
+        "in_control_z_sd_within": spread[0],
+        "in_control_z_sd_site_means": spread[1],
+        "in_control_z_n": spread[2],
     }
     notes = [
         f"ingest: {n_batches} batches in {sum(seconds):.0f} s on {cores} cores: "
