@@ -30,7 +30,7 @@ import numpy as np
 
 from .monitor import GUARANTEE, Chart, InControl, chart, in_control
 from .report import interval
-from .store import AssessmentRecord, Store
+from .store import AssessmentRecord, Store, StoreError
 
 #: Charted batches the trend's slope is fitted to.
 TREND_BATCHES = 8
@@ -79,7 +79,13 @@ class SiteChart:
 def guarantee_of(store: Store) -> float:
     """The store's guarantee of its alarm limits (``ingest --guarantee``; default
     :data:`railopt.monitor.GUARANTEE`)."""
-    return float(store.settings().get("guarantee", GUARANTEE))
+    value = store.settings().get("guarantee", GUARANTEE)
+    try:
+        return float(value)
+    except ValueError:
+        raise StoreError(
+            f"{store.folder}: its guarantee setting {value!r} is not a number"
+        ) from None
 
 
 def chart_of(store: Store, site: str) -> SiteChart:

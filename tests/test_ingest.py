@@ -420,6 +420,11 @@ def test_status_and_trend_of_a_site_that_degrades(standin, template, tmp_path, c
     err = capsys.readouterr().err.strip()
     assert "--guarantee" in err and "\n" not in err
     assert _guarantee(store) == 0.99
+    with sqlite3.connect(store / "railopt.sqlite") as c:  # a store edited by hand
+        c.execute("UPDATE settings SET value = 'high' WHERE key = 'guarantee'")
+    assert main(["status", "--store", str(store)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "guarantee" in err and "\n" not in err and "Traceback" not in err
 
 
 def _guarantee(store: Path) -> float:
