@@ -12,9 +12,22 @@ import numpy as np
 from .vehicles import LOCAL
 
 
+#: Margins of every figure, inches (left, right, bottom, top; the vertical gap between
+#: stacked axes): fixed, as matplotlib's tight layout measures every label and took a
+#: third of an assessment's figure time (docs/network.md, "Cost of a batch").
+MARGINS_IN = (0.85, 0.2, 0.55, 0.4, 0.45)
+
+
 def _save(fig, path: Path) -> Path:
-    """Lay out, write (120 dpi) and close a figure; its path."""
-    fig.tight_layout()
+    """Lay out (:data:`MARGINS_IN`), write (120 dpi) and close a figure; its path."""
+    w, h = fig.get_size_inches()
+    left, right, bottom, top, gap = MARGINS_IN
+    specs = [ax.get_subplotspec() for ax in fig.axes]
+    rows = max((s.get_geometry()[0] for s in specs if s is not None), default=1)
+    axes_h = (h - bottom - top - (rows - 1) * gap) / rows  # inches, each row of axes
+    fig.subplots_adjust(
+        left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, hspace=gap / axes_h
+    )
     fig.savefig(path, dpi=120)
     _plt().close(fig)
     return path

@@ -59,15 +59,15 @@ def _clear_memos() -> None:
         memo.clear()
 
 
-def run() -> dict:
-    from railopt.batch import read_batch
-    from railopt.ingest import analyse, compare, write_artefacts
-    from railopt.report import _plt
+#: Repetitions of the assessment; the least total is reported (as ``timeit`` does): on a
+#: shared machine the same code's CPU time varies by a quarter from one run to the next.
+REPEAT = 3
 
-    _plt()  # matplotlib's import: once per process (module doc)
-    _, base = _analysis(SAMPLE / "healthy")
-    path = SAMPLE / "later"
-    batch = read_batch(path)
+
+def _once(path: Path, batch, base) -> dict:
+    """One timed assessment of ``batch`` against ``base``, from empty memos."""
+    from railopt.ingest import analyse, compare, write_artefacts
+
     _clear_memos()
     clock = time.process_time
     t0 = clock()
@@ -79,15 +79,31 @@ def run() -> dict:
         write_artefacts(Path(tmp), "carriage", "ipopt", analysis, d)
     t3 = clock()
     return {
-        "sample": "short-culvert/later against short-culvert/healthy",
-        "runs": len(batch.runs),
         "assess_seconds_per_batch_10_runs": t3 - t0,
         "analysis_s": t1 - t0,
         "damage_s": t2 - t1,
         "report_and_figures_s": t3 - t2,
         "D1_percent": d.D1_percent,
         "D2_percent": d.D2_percent,
-        "clock": "time.process_time, one process, one BLAS thread",
+    }
+
+
+def run(repeat: int = REPEAT) -> dict:
+    from railopt.batch import read_batch
+    from railopt.report import _plt
+
+    _plt()  # matplotlib's import: once per process (module doc)
+    _, base = _analysis(SAMPLE / "healthy")
+    path = SAMPLE / "later"
+    batch = read_batch(path)
+    times = [_once(path, batch, base) for _ in range(repeat)]
+    best = min(times, key=lambda t: t["assess_seconds_per_batch_10_runs"])
+    return {
+        "sample": "short-culvert/later against short-culvert/healthy",
+        "runs": len(batch.runs),
+        **best,
+        "all_totals_s": [round(t["assess_seconds_per_batch_10_runs"], 3) for t in times],
+        "clock": f"time.process_time, one process, one BLAS thread; least of {repeat}",
     }
 
 

@@ -396,3 +396,26 @@ def test_centro_eigh_is_the_eigen_decomposition(seed, n, toeplitz_rows):
     np.testing.assert_allclose(V @ np.diag(ev) @ V.T, C, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(V.T @ V, np.eye(n), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ev, np.linalg.eigvalsh(C), rtol=0, atol=1e-12 * scale)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n=st.integers(12, 80),
+    rows=st.integers(1, 5),
+    cut=st.floats(0.5, 10.0),
+    x=st.floats(-1.0, 11.0),
+    seed=st.integers(0, 2**16),
+)
+def test_line_statistics_of_stacked_lines_are_each_lines_own(n, rows, cut, x, seed):
+    """The bootstrap's replicates go through the low-pass and the statistics at once: each
+    row must come out as that line alone does (and the mid-span read as ``np.interp``)."""
+    from railopt.influence.steps import _interp_weights
+
+    rng = np.random.default_rng(seed)
+    xk = np.sort(rng.uniform(0.0, 10.0, n))
+    xk[1:] += np.cumsum(np.full(n - 1, 1e-3))  # strictly increasing
+    lines = rng.normal(size=(rows, n))
+    stacked = lowpass(lines, 0.1, cut)
+    for r in range(rows):
+        np.testing.assert_allclose(stacked[r], lowpass(lines[r], 0.1, cut), rtol=0, atol=1e-12)
+        assert lines[r] @ _interp_weights(x, xk) == pytest.approx(np.interp(x, xk, lines[r]))

@@ -22,8 +22,8 @@ def lowpass(values, dx, cutoff_wavelength_m, order=4):
 
     Parameters
     ----------
-    values : ndarray (n,)
-        A line sampled every ``dx`` m.
+    values : ndarray (..., n)
+        A line sampled every ``dx`` m (or lines, along the last axis).
     cutoff_wavelength_m : float
         Wavelengths shorter than this are removed, m.
     """
@@ -33,6 +33,7 @@ def lowpass(values, dx, cutoff_wavelength_m, order=4):
     if cutoff_wavelength_m <= nyq_wavelength:
         return np.asarray(values, float)
     sos = _butter_lowpass(order, nyq_wavelength / cutoff_wavelength_m).copy()
-    pad = len(values)
-    z = np.concatenate([np.zeros(pad), values, np.zeros(pad)])
-    return sosfiltfilt(sos, z)[pad:-pad]
+    values = np.asarray(values, float)
+    pad = values.shape[-1]
+    z = np.pad(values, [(0, 0)] * (values.ndim - 1) + [(pad, pad)])
+    return sosfiltfilt(sos, z)[..., pad:-pad]

@@ -70,11 +70,26 @@ class _Fitting:
         return lowpass(v, self.h, self.lowpass_wavelength_m) if self.lowpass_wavelength_m else v
 
     def stats(self, xk, values, x_mid):
-        """Value at ``x_mid`` (read on the line low-passed at ``mid_cut``) and area."""
-        mid = np.interp(
-            x_mid, xk, lowpass(values, self.h, self.mid_cut) if self.mid_cut else values
-        )
-        return float(mid), float(np.trapezoid(values, xk))
+        """Value at ``x_mid`` (read on the line low-passed at ``mid_cut``) and area: floats
+        of one line, arrays of lines along the last axis (the bootstrap's replicates)."""
+        read = lowpass(values, self.h, self.mid_cut) if self.mid_cut else np.asarray(values)
+        mid = read @ _interp_weights(x_mid, xk)
+        area = np.trapezoid(values, xk, axis=-1)
+        return (float(mid), float(area)) if np.ndim(values) == 1 else (mid, area)
+
+
+def _interp_weights(x: float, xk: np.ndarray) -> np.ndarray:
+    """Weights of ``np.interp(x, xk, ·)`` on the ordinates at ``xk`` (ends held)."""
+    j = int(np.clip(np.searchsorted(xk, x) - 1, 0, len(xk) - 2))
+    t = float(np.clip((x - xk[j]) / (xk[j + 1] - xk[j]), 0.0, 1.0))
+    w = np.zeros(len(xk))
+    w[j], w[j + 1] = 1.0 - t, t
+    return w
+
+
+def _on(B, th):
+    """``B @ th`` of one coefficient vector, or of each row of ``th`` (n, nb)."""
+    return (B @ th.T).T
 
 
 def _setup(refs, L, lam, n_boot, seed, lowpass_wavelength_m, smooth_mid, solver, compress):
@@ -132,7 +147,8 @@ def _bridge_line(fit: _Fitting, refs):
     scale_j, lams = fit.scale_j, fit.lams
 
     def post_raw(th):
-        return (*fit.stats(xj, fit.filt(B @ th[:nb] * scale_j), fit.L / 2), th[nb] * scale_j)
+        line = _on(B, th[..., :nb]) * scale_j
+        return (*fit.stats(xj, fit.filt(line), fit.L / 2), th[..., nb] * scale_j)
 
     red, lams["raw"], th, fit.secs["raw"] = _fit(prob, fit.lam.get("raw"), fit.solver, fit.compress)
     j0_bridge = B @ th[:nb] * scale_j
@@ -287,7 +303,7 @@ def _cross_line(fit: _Fitting, route, probc, kg, lam_route):
     scale_j, lams = fit.scale_j, fit.lams
 
     def post_cross(th):
-        return (*fit.stats(xg, fit.filt(th * scale_j), x_mid), 0.0)
+        return (*fit.stats(xg, fit.filt(th * scale_j), x_mid), np.zeros(th.shape[:-1]))
 
     redc, lams[route], thc, fit.secs[route] = _fit(probc, lam_route, fit.solver, fit.compress)
     # One entry per run (its bogies together) for the bootstrap and per-run fits.
@@ -308,7 +324,8 @@ def _weights_line(fit: _Fitting, refs, kj) -> None:
     xj, nbw, scale_j, lams = kj * fit.h, Bw.shape[1], fit.scale_j, fit.lams
 
     def post_w(th):
-        return (*fit.stats(xj, fit.filt(Bw @ th[:nbw] * scale_j), fit.L / 2), th[nbw] * scale_j)
+        line = _on(Bw, th[..., :nbw]) * scale_j
+        return (*fit.stats(xj, fit.filt(line), fit.L / 2), th[..., nbw] * scale_j)
 
     redw, lams["weights"], thw, fit.secs["weights"] = _fit(
         probw, fit.lam.get("weights"), fit.solver, fit.compress
@@ -327,7 +344,8 @@ def _profile_line(fit: _Fitting, refs, kj) -> None:
     xj, scale_j, lams = kj * fit.h, fit.scale_j, fit.lams
 
     def post_prof(th):
-        return (*fit.stats(xj, fit.filt(Bj @ th[sj] * scale_j), fit.L / 2), th[sc][0] * scale_j)
+        line = _on(Bj, th[..., sj]) * scale_j
+        return (*fit.stats(xj, fit.filt(line), fit.L / 2), th[..., sc.start] * scale_j)
 
     redp, lams["profile"], thp, fit.secs["profile"] = _fit(
         probp, fit.lam.get("profile"), fit.solver, fit.compress

@@ -18,15 +18,17 @@ def _boot_joint(red: _Reduced, prob: _Problem, lam, idx, post):
     """Bootstrap over runs of a joint fit: resampled normal equations, same λ."""
     free = prob.free
     P, Q = prob.P[np.ix_(free, free)], prob.Q[np.ix_(free, free)]
-    out = []
-    for sel in idx:
+    th = np.zeros((len(idx), prob.p))
+    for j, sel in enumerate(idx):
         cnt = np.bincount(sel, minlength=red.A.shape[0]).astype(float)
         A = np.tensordot(cnt, red.A, 1)[np.ix_(free, free)]
-        b = (cnt @ red.b)[free]
-        th = np.zeros(prob.p)
-        th[free] = _solve_normal(A, b, P, Q, lam)
-        out.append(post(th))
-    return np.array(out).reshape(len(idx), 3).T
+        th[j, free] = _solve_normal(A, (cnt @ red.b)[free], P, Q, lam)
+    return _stats(post, th)
+
+
+def _stats(post, th):
+    """``post``'s three statistics of each row of ``th``, (3, rows); the rows at once."""
+    return np.array(np.broadcast_arrays(*post(th))).reshape(3, len(th))
 
 
 def _per_run(red: _Reduced, prob: _Problem, lam, post):
@@ -35,9 +37,7 @@ def _per_run(red: _Reduced, prob: _Problem, lam, post):
     free = prob.free
     P, Q = prob.P[np.ix_(free, free)], prob.Q[np.ix_(free, free)]
     n = red.A.shape[0]
-    out = []
+    th = np.zeros((n, prob.p))
     for i in range(n):
-        th = np.zeros(prob.p)
-        th[free] = _solve_normal(red.A[i][np.ix_(free, free)], red.b[i][free], P, Q, lam / n)
-        out.append(post(th))
-    return np.array(out).reshape(n, 3).T
+        th[i, free] = _solve_normal(red.A[i][np.ix_(free, free)], red.b[i][free], P, Q, lam / n)
+    return _stats(post, th)
