@@ -41,8 +41,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from scipy.special import ndtri  # noqa: E402
+
 from railopt.ingest import ingest  # noqa: E402
-from railopt.monitor import detection_delays, loss_history  # noqa: E402
+from railopt.monitor import (  # noqa: E402
+    detection_delays,
+    false_alarm_probability,
+    limit_for_arl,
+    loss_history,
+)
 from railopt.simulate.scenarios import simulate_scenario  # noqa: E402
 from railopt.status import site_chart  # noqa: E402
 from railopt.store import Store  # noqa: E402
@@ -150,9 +157,11 @@ def ingest_weeks(
     return seconds
 
 
-def score_site(site: SiteSpec, weeks: int, store: Store) -> dict:
-    """The site's alarm against its truth; delays in batches (weeks)."""
-    sc = site_chart(store.history(site.id))
+def score_site(site: SiteSpec, weeks: int, store: Store, guarantee: float | None = None) -> dict:
+    """The site's alarm against its truth; delays in batches (weeks). ``guarantee``: chart
+    it at that one instead of the store's (the same stored D)."""
+    history = store.history(site.id)
+    sc = site_chart(history) if guarantee is None else site_chart(history, guarantee)
     week_of = {date.fromisoformat(period(w)["end"]).isoformat(): w for w in range(weeks)}
     alarm_week = None if sc.alarm_since is None else week_of[sc.alarm_since]
     loss = site.loss(weeks)
@@ -178,13 +187,80 @@ def score_site(site: SiteSpec, weeks: int, store: Store) -> dict:
     if reach_week is not None and alarm_week is not None:
         out["delay_batches"] = alarm_week - reach_week
     if reach_week is not None and len(sc.chart.sd_percent):
-        mc = detection_delays(
-            loss, float(np.median(sc.chart.sd_percent)), THRESHOLD, 2000, h=sc.chart.limit
-        )
+        sigma, tau = float(np.median(sc.chart.sd_percent)), sc.chart.shared_sd_percent
+        mc = detection_delays(loss, sigma, THRESHOLD, 2000, h=sc.chart.limit, offset_sd=tau)
         out["mc_delay_median"] = float(np.nanmedian(mc))
         out["mc_within_4"] = float(np.mean((mc >= 0) & (mc <= 4)))
         out["mc_before_3"] = float(np.mean(mc < 0))
     return out
+
+
+#: Guarantees of the trade-off table (``ingest --guarantee``).
+GUARANTEES = (0.8, 0.9, 0.95, 0.99)
+
+
+def guarantee_rows(sites, scores, weeks: int, baselines: int, store: Store) -> list[dict]:
+    """Per guarantee: what the rule's model expects of this network (its median σ and τ,
+    each healthy site charted for ``weeks − baselines`` batches, each degradation kind)
+    and what the stored D gave when charted at it."""
+    sigma = float(np.median([np.median(sc["sd"]) for sc in scores if sc["sd"]]))
+    tau = float(np.median([sc["tau"] for sc in scores if sc["sd"]]))
+    n = weeks - baselines
+    kinds = sorted({(s.kind, s.size, s.onset) for s in sites if s.kind}, key=str)
+    healthy = sum(s.kind is None for s in sites)
+    rows = []
+    for g in GUARANTEES:
+        h = limit_for_arl(shift=float(ndtri(g)) * tau / sigma)
+        p_fa = false_alarm_probability(n, 20000, h=h, offset_sd=tau / sigma)
+        within = []
+        for kind, size, onset in kinds:
+            loss = loss_history(weeks, onset, kind, size)
+            d = detection_delays(loss, sigma, THRESHOLD, 2000, h=h, offset_sd=tau)
+            within.append(float(np.mean((d >= 0) & (d <= 4))))
+        measured = [score_site(s, weeks, store, g) for s in sites]
+        delays = [m["delay_batches"] for m, s in zip(measured, sites, strict=True) if s.kind]
+        rows.append(
+            {
+                "guarantee": g,
+                "h": h,
+                "p_false_alarm_site": p_fa,
+                "expected_false_alarm_sites": healthy * p_fa,
+                "p_within_4_worst": min(within) if within else None,
+                "p_within_4_mean": float(np.mean(within)) if within else None,
+                "delays": delays,
+                "false_alarms": [m["site"] for m in measured if m["false_alarm"]],
+                "sigma": sigma,
+                "tau": tau,
+                "batches": n,
+            }
+        )
+    return rows
+
+
+def guarantee_table(rows: list[dict], healthy: int) -> str:
+    """The trade-off of ``ingest --guarantee`` (markdown)."""
+    r0 = rows[0]
+    lines = [
+        f"The alarm's guarantee (`ingest --guarantee`), at this network's median σ "
+        f"{r0['sigma']:.2f} and τ {r0['tau']:.2f} points: the model's chance that a healthy "
+        f"site alarms within its {r0['batches']} charted batches, the false-alarm sites "
+        f"it expects of the {healthy} healthy, the chance that a degrading site alarms "
+        "within 4 batches of its loss reaching 3 % (the worst and the mean of the "
+        "degrading sites' histories), and what the stored D gave charted at it:",
+        "",
+        "| guarantee | h | P(false alarm) a site | expected false-alarm sites "
+        "| P(delay ≤ 4) worst / mean | measured delays | measured false alarms |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        worst, mean = r["p_within_4_worst"], r["p_within_4_mean"]
+        cells = [f"{r['guarantee']:.0%}", f"{r['h']:.2f}", f"{r['p_false_alarm_site']:.3f}"]
+        cells += [f"{r['expected_false_alarm_sites']:.2f}"]
+        cells += ["–" if worst is None else f"{worst:.2f} / {mean:.2f}"]
+        cells += [", ".join(_cell(d) for d in r["delays"]) or "–"]
+        cells += [", ".join(r["false_alarms"]) or "none"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def truth_d1(paths) -> list[float]:
@@ -364,8 +440,10 @@ def main(argv=None) -> int:
     n_batches = len(sites) * args.weeks
     store = Store.open(store_dir)
     scores = [score_site(s, args.weeks, store) for s in sites]
+    trade = guarantee_rows(sites, scores, args.weeks, args.baselines, store)
     store.close()
     table = scores_table(sites, scores)
+    table += "\n\n" + guarantee_table(trade, sum(s.kind is None for s in sites))
     print("\n" + table)
     z_in = in_control_z(sites, scores, args.baselines)
     spread = z_spread(z_in)
@@ -382,6 +460,7 @@ def main(argv=None) -> int:
         "in_control_z_sd_within": spread[0],
         "in_control_z_sd_site_means": spread[1],
         "in_control_z_n": spread[2],
+        "guarantees": trade,
     }
     notes = [
         f"ingest: {n_batches} batches in {sum(seconds):.0f} s on {cores} cores: "
