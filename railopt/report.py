@@ -11,7 +11,6 @@ import numpy as np
 
 from .vehicles import LOCAL
 
-
 #: Margins of every figure, inches (left, right, bottom, top; the vertical gap between
 #: stacked axes): fixed, as matplotlib's tight layout measures every label and took a
 #: third of an assessment's figure time (docs/network.md, "Cost of a batch").
