@@ -94,6 +94,14 @@ def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -
     float
         Expected batches until the first Z > h, starting from Z = 0.
     """
+    q = _transitions(lam, h, shift, states)
+    lengths = np.linalg.solve(np.eye(states + 1) - q, np.ones(states + 1))
+    return float(lengths[0])
+
+
+def _transitions(lam: float, h: float, shift: float, states: int) -> np.ndarray:
+    """The chain's transition probabilities among the in-control states (the atom Z = 0
+    first, then ``states`` intervals of (0, h]); each row's deficit is the alarm's."""
     w = h / states
     centre = np.concatenate([[0.0], (np.arange(states) + 0.5) * w])
     edges = np.arange(states + 1) * w  # upper edges of the atom and each interval
@@ -102,8 +110,35 @@ def arl(lam: float, h: float, shift: float = 0.0, states: int = MARKOV_STATES) -
     q = np.empty((states + 1, states + 1))
     q[:, 0] = cdf[:, 0]
     q[:, 1:] = np.diff(cdf, axis=1)
-    lengths = np.linalg.solve(np.eye(states + 1) - q, np.ones(states + 1))
-    return float(lengths[0])
+    return q
+
+
+#: Gauss-Hermite nodes over the baselines' offset in :func:`false_alarm_chance`.
+OFFSET_NODES = 24
+
+
+@lru_cache(maxsize=4096)
+def false_alarm_chance(
+    h: float, offset_sd: float = 0.0, batches: int = 52, lam: float = LAMBDA, states: int = 200
+) -> float:
+    """The chance that a healthy site alarms within ``batches`` batches of a fresh chart
+    with limit ``h``, its baselines off by a draw of N(0, ``offset_sd``²) (σ units): the
+    chain's run-length distribution, P(RL ≤ n) = 1 − e₀ᵀ Qⁿ 1, averaged over the offset
+    by Gauss-Hermite quadrature (deterministic; :func:`false_alarm_probability` is its
+    Monte Carlo)."""
+    from numpy.polynomial.hermite_e import hermegauss
+
+    nodes, weights = hermegauss(OFFSET_NODES if offset_sd > 0 else 1)
+    weights = weights / weights.sum()
+    chance = 0.0
+    for x, wgt in zip(nodes, weights, strict=True):
+        q = _transitions(lam, h, offset_sd * x, states)
+        alive = np.zeros(states + 1)
+        alive[0] = 1.0
+        for _ in range(batches):
+            alive = alive @ q
+        chance += wgt * (1.0 - float(alive.sum()))
+    return float(min(max(chance, 0.0), 1.0))
 
 
 def _log_arl_gap(lam: float, h: float, shift: float, target: float) -> float:
@@ -219,6 +254,15 @@ class Chart:
     #: τ, the shared sd (points), and the offset (σ units) the limit is set at.
     shared_sd_percent: float = 0.0
     offset: float = 0.0
+
+    def false_alarm_chance(self, batches: int = 52) -> float | None:
+        """The rule's model's chance that this site, if healthy, alarms within ``batches``
+        batches of a fresh chart: its limit, its baselines' error drawn as τ (at the
+        median σᵢ; :func:`false_alarm_chance`). None: no batches."""
+        if not len(self.sd_percent):
+            return None
+        r = self.shared_sd_percent / float(np.median(self.sd_percent))
+        return false_alarm_chance(round(self.limit, 3), round(r, 3), batches, self.lam)
 
     @property
     def detectable_percent(self) -> float | None:
@@ -411,6 +455,7 @@ __all__ = [
     "detectable_shift",
     "detection_delays",
     "ewma",
+    "false_alarm_chance",
     "false_alarm_probability",
     "in_control",
     "limit_for_arl",

@@ -13,8 +13,16 @@ chart of :mod:`railopt.monitor`: ``ingest`` stores its state, ``status`` reads i
                 "alarm": true | false, "alarm_since": <period_end or null>,
                 "ewma": Z, "limit": h, "shared_sd_percent": τ,
                 "detectable_percent": the step of D1 seen within 4 batches or null,
+                "false_alarm_chance_52": the model's chance of a false alarm or null,
                 "trend_points_per_week": slope or null,
-                "location": null}]}
+                "location": null}],
+     "expected_false_alarms_52": their sum}
+
+``false_alarm_chance_52`` is the chance, by the alarm rule's own model, that the site,
+were it healthy, would alarm within 52 batches of a fresh chart (its limit and its
+baselines' shared error: :meth:`railopt.monitor.Chart.false_alarm_chance`); their sum
+over the sites is the false alarms a year of weekly batches would bring if none were
+damaged: what the store's guarantee (``ingest --guarantee``) trades against detection.
 
 ``location`` is null: D1 and D2 are mid-span and area indicators of the whole span, and
 railopt does not locate damage. ``trend_points_per_week`` is the least-squares slope of
@@ -34,6 +42,8 @@ from .store import AssessmentRecord, Store, StoreError
 
 #: Charted batches the trend's slope is fitted to.
 TREND_BATCHES = 8
+#: Batches of the false-alarm chance in ``status`` (a year of weekly batches).
+YEAR_BATCHES = 52
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,6 +155,7 @@ def site_status(store: Store, site: str) -> dict:
         "limit": sc.chart.limit,
         "shared_sd_percent": sc.chart.shared_sd_percent,
         "detectable_percent": sc.chart.detectable_percent,
+        "false_alarm_chance_52": sc.chart.false_alarm_chance(YEAR_BATCHES),
         "trend_points_per_week": sc.trend_points_per_week(),
         "location": None,
     }
@@ -152,7 +163,9 @@ def site_status(store: Store, site: str) -> dict:
 
 def status_json(store: Store) -> dict:
     """``{"sites": [...]}`` of every site of the store."""
-    return {"sites": [site_status(store, s) for s in store.sites()]}
+    sites = [site_status(store, s) for s in store.sites()]
+    chances = [s["false_alarm_chance_52"] for s in sites if s["false_alarm_chance_52"] is not None]
+    return {"sites": sites, "expected_false_alarms_52": float(sum(chances))}
 
 
 def status_table(data: dict) -> str:
@@ -182,7 +195,14 @@ def status_table(data: dict) -> str:
         )
     header = ["site", "batches", "latest", "D1", "D1 95 %", "D2", "D2 95 %", "location"]
     header += ["trend D1", "EWMA / limit", "sees (4 batches)", "alarm"]
-    return markdown_table(header, rows)
+    watched = sum(s["false_alarm_chance_52"] is not None for s in data["sites"])
+    return markdown_table(header, rows) + (
+        f"\n\nFalse alarms the rule expects in {YEAR_BATCHES} batches of each of the "
+        f"{watched} charted sites were none damaged: "
+        f"{data['expected_false_alarms_52']:.2f} (its guarantee sets it: ingest --guarantee)"
+        if watched
+        else ""
+    )
 
 
 __all__ = [

@@ -60,6 +60,9 @@ FIRST_MONDAY = date(2026, 1, 5)
 DEGRADATIONS = (("sudden", 6.0), ("gradual", 3.0), ("gradual", 1.5), ("sudden", 4.0))
 SPANS_M = (10.2, 12.0)
 THRESHOLD = 3.0
+#: Largest loss of EI a degrading site reaches, %: a gradual loss stops there (long
+#: before, every rule alarms; the simulator takes losses below 100 %).
+MAX_LOSS = 30.0
 
 
 @dataclass(frozen=True)
@@ -76,7 +79,7 @@ class SiteSpec:
     def loss(self, weeks: int) -> np.ndarray:
         if self.kind is None:
             return np.zeros(weeks)
-        return loss_history(weeks, self.onset, self.kind, self.size)
+        return np.minimum(loss_history(weeks, self.onset, self.kind, self.size), MAX_LOSS)
 
 
 def network(n_sites: int, weeks: int, baselines: int, n_degrading: int, seed: int):
@@ -214,7 +217,7 @@ def guarantee_rows(sites, scores, weeks: int, baselines: int, store: Store) -> l
         p_fa = false_alarm_probability(n, 20000, h=h, offset_sd=tau / sigma)
         within = []
         for kind, size, onset in kinds:
-            loss = loss_history(weeks, onset, kind, size)
+            loss = np.minimum(loss_history(weeks, onset, kind, size), MAX_LOSS)
             d = detection_delays(loss, sigma, THRESHOLD, 2000, h=h, offset_sd=tau)
             within.append(float(np.mean((d >= 0) & (d <= 4))))
         measured = [score_site(s, weeks, store, g) for s in sites]

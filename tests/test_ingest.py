@@ -400,8 +400,13 @@ def test_status_and_trend_of_a_site_that_degrades(standin, template, tmp_path, c
     assert a["trend_points_per_week"] > 0.5
     b = {s["site_id"]: s for s in data["sites"]}["B"]
     assert b["alarm"] is False and b["alarm_since"] is None
+    # the false alarms a year would bring: A's chance (a charted site), B has no chart
+    assert 0 < a["false_alarm_chance_52"] < 1 and b["false_alarm_chance_52"] is None
+    assert data["expected_false_alarms_52"] == pytest.approx(a["false_alarm_chance_52"])
     assert main(["status", "--store", str(store)]) == 0
-    assert f"ALARM since {week6_end}" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert f"ALARM since {week6_end}" in table
+    assert f"of the 1 charted sites were none damaged: {a['false_alarm_chance_52']:.2f}" in table
     out = tmp_path / "trend"
     assert main(["trend", "A", "--store", str(store), "--out", str(out)]) == 0
     rows = (out / "trend.csv").read_text().splitlines()

@@ -70,6 +70,21 @@ def test_detectable_step_is_seen_within_four_batches(h):
     assert m.detectable_shift(h + 0.3) > shift
 
 
+@pytest.mark.parametrize(("h", "offset_sd", "batches"), [(0.921, 0.0, 52), (1.6, 0.6, 26)])
+def test_false_alarm_chance_is_the_run_length_distribution(h, offset_sd, batches):
+    """The chain's chance of an alarm within n batches, over the baselines' offset by
+    quadrature, against Monte Carlo of the same histories (its 4 standard errors); it
+    grows with n, and with no offset it is near the geometric 1 − (1 − 1/ARL)ⁿ (the
+    chart starts at Z = 0, so a little below it)."""
+    chance = m.false_alarm_chance(h, offset_sd, batches)
+    mc = m.false_alarm_probability(batches, 20000, h=h, offset_sd=offset_sd, seed=3)
+    assert abs(chance - mc) < 4 * np.sqrt(mc * (1 - mc) / 20000)
+    assert m.false_alarm_chance(h, offset_sd, 2 * batches) > chance
+    if offset_sd == 0:
+        geometric = 1 - (1 - 1 / m.arl(m.LAMBDA, h)) ** batches
+        assert 0.8 * geometric < chance < geometric
+
+
 def test_chart_splits_the_shared_part():
     """With τ of a batch's total σ shared, z is on the independent part
     √(σ² − τ²), and the limit is set for the offset z₀.₉ · τ / σ_ind; a higher guarantee
@@ -86,6 +101,10 @@ def test_chart_splits_the_shared_part():
     assert c.limit == pytest.approx(m.limit_for_arl(m.LAMBDA, m.ARL0, round(c.offset, 3)))
     assert c.detectable_percent == pytest.approx(4.0 * m.detectable_shift(round(c.limit, 4)))
     assert m.chart([], [], base).detectable_percent is None
+    assert c.false_alarm_chance(52) == pytest.approx(
+        m.false_alarm_chance(c.limit, 0.75, 52), abs=1e-3
+    )
+    assert m.chart([], [], base).false_alarm_chance() is None
     # a batch's shared part is at most its whole sd (then it has only the floor of its own)
     most = m.chart([1.0], [(-1.0, 1.0)], base, baseline_sd=[9.0])
     assert most.shared_sd_percent == pytest.approx(base.batch_sd((-1.0, 1.0)))
