@@ -21,7 +21,8 @@ factor per body property (``m_v``, ``I_v``: the ratios between runs stay the
 calibration's). Held: ``m_b`` (scaling every mass, stiffness and damping alike leaves the
 APs unchanged, so one of them must be; the bogie mass is the best known), ``m_w`` (it
 only enters the loads) and the geometry. Solved by ``scipy.optimize.least_squares``
-(trust-region reflective, finite-difference Jacobian, bounded to ±:data:`MAX_LOG_SCALE`);
+(trust-region reflective, forward-difference Jacobian, the last one spared:
+:mod:`railopt.calibration.lsq`; bounded to ±:data:`MAX_LOG_SCALE`);
 kept only where it lowers the residual and the refined properties let the compliance
 explain at least :data:`~railopt.influence.MIN_COMPLIANCE_R2` of the difference.
 """
@@ -31,11 +32,11 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from .apparent_profile import DriftFit
 from .batch import Batch
 from .calibration.globals import FIT_TOL
+from .calibration.lsq import forward_difference, least_squares
 from .influence import (
     CROSS_MARGIN_M,
     MIN_COMPLIANCE_R2,
@@ -51,6 +52,8 @@ from .properties import Properties, RunProperties
 REFINE_GLOBALS = ("k_p", "c_p", "k_s", "c_s", "I_b")
 #: Bound on every log-scale: the refinement corrects a calibration, it does not replace it.
 MAX_LOG_SCALE = 0.25
+#: Relative step of the forward differences in the log-scales (scipy's ``diff_step``).
+DIFF_STEP = 1e-3
 #: Least off-bridge track (m, per run and bogie, on average) for the refinement to run.
 MIN_OFFBRIDGE_M = 20.0
 #: Rows this close to an abutment are left out (rail continuity; as the cross route).
@@ -235,11 +238,11 @@ def refine_bogie(
         sol = least_squares(
             residual,
             np.zeros(nz),
+            forward_difference(residual, DIFF_STEP),
+            FIT_TOL,
             bounds=(-MAX_LOG_SCALE, MAX_LOG_SCALE),
-            diff_step=1e-3,
             x_scale=0.05,
             max_nfev=max_nfev,
-            ftol=FIT_TOL,
             xtol=FIT_TOL,
             gtol=FIT_TOL,
         )

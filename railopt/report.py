@@ -11,6 +11,12 @@ import numpy as np
 
 from .vehicles import LOCAL
 
+#: Titles sit at the top of their axes (``axes.titley``): matplotlib otherwise measures
+#: every axis's tick labels to lift them, a fifth of the figures' time (docs/network.md).
+TITLE_RC = {"axes.titley": 1.0}
+#: zlib level of the PNGs: 1 writes them in a fifth of the time of PIL's default 6, for
+#: files a third larger (docs/network.md, "Cost of a batch").
+PNG_COMPRESS = 1
 #: Margins of every figure, inches (left, right, bottom, top; the vertical gap between
 #: stacked axes): fixed, as matplotlib's tight layout measures every label and took a
 #: third of an assessment's figure time (docs/network.md, "Cost of a batch").
@@ -27,7 +33,7 @@ def _save(fig, path: Path) -> Path:
     fig.subplots_adjust(
         left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, hspace=gap / axes_h
     )
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, pil_kwargs={"compress_level": PNG_COMPRESS})
     _plt().close(fig)
     return path
 
@@ -233,7 +239,8 @@ def _drawer(fig_dir: Path, rendered: dict):
         if name in rendered:
             path.write_bytes(rendered[name])
             return path
-        return fn(path)
+        with _plt().rc_context(TITLE_RC):
+            return fn(path)
 
     return draw
 

@@ -4,7 +4,8 @@ Every run of a batch shares the same global properties. With wrong globals the o
 APs of runs at different speeds disagree in a speed-dependent way (the vehicle's transfer
 function is in time, the profile in position), so the objective of the local calibration
 (paper Eqs 11-12, :mod:`.problem`) also sees the globals. Here they are fitted jointly with
-the runs' locals (m_v, I_v, v) by ``scipy.optimize.least_squares``::
+the runs' locals (m_v, I_v, v) by ``scipy.optimize.least_squares`` (its last Jacobian spared,
+:mod:`.lsq`)::
 
     F(g, θ) = F_local(θ; g) + ½ Σ_k [ln(g_k / g_ref,k) / prior_sd]²
 
@@ -24,10 +25,10 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.ndimage import spline_filter1d
-from scipy.optimize import least_squares
 
 from ..batch import CARRIAGE, Batch
 from ..properties import Properties, RunProperties, default_properties
+from .lsq import least_squares
 from .problem import CalibrationError, CalibrationProblem, ProblemOptions
 from .transcription import _lowpass_decimate, _operator_parts, build_problem
 
@@ -204,18 +205,23 @@ def calibrate_fleet_globals(
     fit = _JointFit(keys, g_ref, parts, prior_sd)
     p0, lo, hi = fit.start_and_bounds(bound)
     f0 = 0.5 * float(np.sum(fit.fun(p0) ** 2))
+    tol = {"ftol": FIT_TOL, "xtol": FIT_TOL, "gtol": FIT_TOL, **lsq_options}
     res = least_squares(
         fit.fun,
         p0,
-        jac=fit.jac,
+        fit.jac,
+        tol.pop("ftol"),
         bounds=(lo, hi),
         x_scale="jac",
         method="trf",
         max_nfev=max_nfev,
-        **{"ftol": FIT_TOL, "xtol": FIT_TOL, "gtol": FIT_TOL, **lsq_options},
+        **tol,
     )
     ng = len(keys)
     try:
+        # res.jac: the last point's, or the previous one's where the last step changed
+        # the cost by less than FIT_TOL (railopt.calibration.lsq), a step too small to
+        # move the Gauss-Newton covariance.
         cov = np.linalg.pinv(res.jac.T @ res.jac)
         post = np.sqrt(np.clip(np.diag(cov)[:ng], 0, None))
     except np.linalg.LinAlgError:
