@@ -14,8 +14,8 @@ from .vehicles import LOCAL
 #: Titles sit at the top of their axes (``axes.titley``): matplotlib otherwise measures
 #: every axis's tick labels to lift them, a fifth of the figures' time (docs/network.md).
 TITLE_RC = {"axes.titley": 1.0}
-#: zlib level of the PNGs: 1 writes them in a fifth of the time of PIL's default 6, for
-#: files a third larger (docs/network.md, "Cost of a batch").
+#: zlib level of the PNGs: 1 encodes them in 60 % of the time of PIL's default 6, for
+#: files 10-20 % larger (docs/network.md, "Cost of a batch").
 PNG_COMPRESS = 1
 #: Margins of every figure, inches (left, right, bottom, top; the vertical gap between
 #: stacked axes): fixed, as matplotlib's tight layout measures every label and took a
