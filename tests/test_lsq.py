@@ -60,3 +60,15 @@ def test_forward_difference_takes_scipys_steps():
     from scipy.optimize._numdiff import approx_derivative  # scipy's own, as least_squares
 
     np.testing.assert_allclose(J, approx_derivative(fun, x, "2-point", rel_step=1e-3), rtol=1e-9)
+
+
+def test_without_ftol_every_jacobian_is_taken():
+    t = np.linspace(0, 5, 40)
+    y = _model((2.0, 0.7, 0.1), t)
+
+    def fun(p):
+        return _model(p, t) - y
+
+    res = least_squares(fun, [1.0, 1.0, 0.0], forward_difference(fun, 1e-6), None, xtol=1e-10)
+    assert res.njev_spared == 0
+    np.testing.assert_allclose(res.x, [2.0, 0.7, 0.1], rtol=1e-6)

@@ -21,7 +21,7 @@ class _SparedJacobian:
     """``fun`` and ``jac`` for scipy that remember each point's cost and skip the
     Jacobian after a step of too little reduction (module doc)."""
 
-    def __init__(self, fun, jac, ftol: float):
+    def __init__(self, fun, jac, ftol: float | None):
         self._fun, self._jac, self.ftol = fun, jac, ftol
         self.costs: dict = {}
         self.last = None  # (cost at the last Jacobian's point or the step since, J)
@@ -34,7 +34,7 @@ class _SparedJacobian:
 
     def jac(self, x, *_):
         cost = self.costs.get(np.asarray(x, dtype=float).tobytes())
-        if self.last is not None and cost is not None:
+        if self.ftol is not None and self.last is not None and cost is not None:
             before, J = self.last
             if before - cost < self.ftol * before:  # scipy's ftol test of this step
                 self.last = (cost, J)
@@ -45,7 +45,7 @@ class _SparedJacobian:
         return J
 
 
-def least_squares(fun, x0, jac, ftol: float, **options) -> optimize.OptimizeResult:
+def least_squares(fun, x0, jac, ftol: float | None, **options) -> optimize.OptimizeResult:
     """:func:`scipy.optimize.least_squares` with the last Jacobian spared (module doc).
 
     Parameters
@@ -54,8 +54,9 @@ def least_squares(fun, x0, jac, ftol: float, **options) -> optimize.OptimizeResu
     jac : callable
         ``jac(x)``, the Jacobian of ``fun`` at ``x`` (a callable: the point of this
         function is to skip calls of it).
-    ftol : float
-        scipy's ``ftol``, also the reduction below which the Jacobian is kept.
+    ftol : float or None
+        scipy's ``ftol``, also the reduction below which the Jacobian is kept (None:
+        scipy's test off, every Jacobian taken).
     **options
         Passed on to scipy (``bounds``, ``x_scale``, ``xtol``, ...).
 
