@@ -12,7 +12,7 @@ import numpy as np
 from .vehicles import LOCAL
 
 #: Titles sit at the top of their axes (``axes.titley``): matplotlib otherwise measures
-#: every axis's tick labels to lift them, a fifth of the figures' time (docs/network.md).
+#: every axis's tick labels to lift them (about 0.1 s of a report's nine figures).
 TITLE_RC = {"axes.titley": 1.0}
 #: zlib level of the PNGs: 1 encodes them in 60 % of the time of PIL's default 6, for
 #: files 10-20 % larger (docs/network.md, "Cost of a batch").
