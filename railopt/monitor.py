@@ -163,6 +163,15 @@ def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0, shift: float = 0.0) -
     return float(brentq(lambda h: _log_arl_gap(lam, h, shift, arl0), lo, hi, xtol=1e-10))
 
 
+def limit_for_guarantee(
+    tau_over_sigma: float, guarantee: float = GUARANTEE, lam: float = LAMBDA, arl0: float = ARL0
+) -> float:
+    """The limit h of a site whose baselines' shared error has sd ``tau_over_sigma`` of its
+    batches' own: the in-control ARL is ``arl0`` where the baselines are off by the
+    ``guarantee`` quantile of that error (module doc; the offset to 3 digits, as cached)."""
+    return limit_for_arl(lam, arl0, round(float(ndtri(guarantee)) * tau_over_sigma, 3))
+
+
 #: Batches within which :func:`detectable_shift` asks a step of D1 to be seen on average.
 DETECT_BATCHES = 4.0
 
@@ -308,8 +317,9 @@ def chart(
         if len(taus)
         else float(shared_parts(base, [None], np.array([np.inf]))[0])
     )
-    offset = float(ndtri(guarantee)) * tau / float(np.median(sd)) if len(sd) else 0.0
-    h = limit_for_arl(lam, arl0, round(offset, 3))
+    ratio = tau / float(np.median(sd)) if len(sd) else 0.0
+    offset = float(ndtri(guarantee)) * ratio
+    h = limit_for_guarantee(ratio, guarantee, lam, arl0)
     above = np.flatnonzero(stat > h)
     return Chart(sd, z, stat, h, int(above[0]) if len(above) else None, lam, arl0, tau, offset)
 
@@ -459,6 +469,7 @@ __all__ = [
     "false_alarm_probability",
     "in_control",
     "limit_for_arl",
+    "limit_for_guarantee",
     "loss_history",
     "run_lengths",
     "shared_parts",

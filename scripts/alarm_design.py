@@ -26,7 +26,6 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from scipy.special import ndtri
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -35,7 +34,7 @@ from railopt.monitor import (  # noqa: E402
     GUARANTEE,
     detection_delays,
     false_alarm_chance,
-    limit_for_arl,
+    limit_for_guarantee,
     loss_history,
 )
 
@@ -52,7 +51,7 @@ ONSET = 8
 
 def cell(sigma: float, tau: float, loss: float, batches: int, guarantee: float) -> dict:
     """The model's false-alarm and detection chances at one σ, τ."""
-    h = limit_for_arl(shift=float(ndtri(guarantee)) * tau / sigma)
+    h = limit_for_guarantee(tau / sigma, guarantee)
     p_fa = false_alarm_chance(h, tau / sigma, batches)
     history = loss_history(batches, ONSET, "sudden", loss)
     d = detection_delays(history, sigma, 3.0, DELAY_SIMS, h=h, offset_sd=tau)

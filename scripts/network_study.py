@@ -41,13 +41,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from scipy.special import ndtri  # noqa: E402
 
 from railopt.ingest import ingest  # noqa: E402
 from railopt.monitor import (  # noqa: E402
     detection_delays,
     false_alarm_probability,
-    limit_for_arl,
+    limit_for_guarantee,
     loss_history,
 )
 from railopt.simulate.scenarios import simulate_scenario  # noqa: E402
@@ -213,7 +212,7 @@ def guarantee_rows(sites, scores, weeks: int, baselines: int, store: Store) -> l
     healthy = sum(s.kind is None for s in sites)
     rows = []
     for g in GUARANTEES:
-        h = limit_for_arl(shift=float(ndtri(g)) * tau / sigma)
+        h = limit_for_guarantee(tau / sigma, g)
         p_fa = false_alarm_probability(n, 20000, h=h, offset_sd=tau / sigma)
         within = []
         for kind, size, onset in kinds:

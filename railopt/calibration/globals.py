@@ -205,17 +205,17 @@ def calibrate_fleet_globals(
     fit = _JointFit(keys, g_ref, parts, prior_sd)
     p0, lo, hi = fit.start_and_bounds(bound)
     f0 = 0.5 * float(np.sum(fit.fun(p0) ** 2))
-    tol = {"ftol": FIT_TOL, "xtol": FIT_TOL, "gtol": FIT_TOL, **lsq_options}
+    ftol = lsq_options.pop("ftol", FIT_TOL)
     res = least_squares(
         fit.fun,
         p0,
         fit.jac,
-        tol.pop("ftol"),
+        ftol,
         bounds=(lo, hi),
         x_scale="jac",
         method="trf",
         max_nfev=max_nfev,
-        **tol,
+        **{"xtol": FIT_TOL, "gtol": FIT_TOL, **lsq_options},
     )
     ng = len(keys)
     try:
