@@ -104,6 +104,10 @@ def main(argv=None) -> int:
     ap.add_argument("--guarantee", type=float, default=GUARANTEE)
     ap.add_argument("--page", default="docs/alarm-design.md")
     args = ap.parse_args(argv)
+    if not 0.5 <= args.guarantee < 1.0:
+        ap.error(f"--guarantee must be at least 0.5 and below 1, not {args.guarantee:g}")
+    if args.batches < 1 or not args.loss > 0:
+        ap.error("--batches must be at least 1 and --loss positive")
     text = page(args)
     Path(args.page).write_text(text)
     print(text)
