@@ -15,6 +15,8 @@ from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 from .batch import CARRIAGE, HALFCAR, Batch
 from .errors import RailoptError
 from .parallel import default_workers, process_pool
@@ -183,7 +185,10 @@ def analyse_batch(
         # points, which the load levels' uncertainty covers: it is not put at one level
         # with its baselines (railopt.unit_match).
         own_model = {"carriage": CARRIAGE, "halfcar": HALFCAR}.get(model) == batch.vehicle.model
-        il = replace(il, vehicle=for_batch(joint, unit, member, props, matchable=own_model))
+        vehicle = for_batch(joint, unit, member, props, matchable=own_model)
+        if own_model and model == "carriage" and not (refined is not None and refined.applied):
+            vehicle = _line_sensitivities(batch, props, il, vehicle)
+        il = replace(il, vehicle=vehicle)
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
     try:
@@ -192,6 +197,39 @@ def analyse_batch(
         tc, note = None, str(exc)
     seconds = time.perf_counter() - t0
     return BatchAnalysis(path, batch, props, calib, profiles, il, tc, seconds, refined, note)
+
+
+def _line_sensitivities(batch: Batch, props, il, vehicle):
+    """The vehicle's uncertainty with the line's own sensitivities (sigma points of its
+    posterior, :func:`railopt.vehicle_uncertainty.line_gradient`) in place of the static
+    loads' model, for a batch analysed with its fit's own properties (the within-bogie
+    refinement not applied).
+
+    Why: the loads' model holds where the refinement has pinned the within-bogie physics;
+    where it could not (sensor noise swamping the axles' off-bridge difference), what the
+    fit leaves of the ratios (k_s / m_v, k_p / m_b, ...) moves the line as well, on a
+    short stiff span by several times the loads' share (docs/fleet.md, "Unrefined
+    batches"). The cross line of the batch (its λ, no bootstrap) is evaluated at the
+    sigma points; without a cross line the loads' model stays.
+    """
+    from .influence import mr_il
+    from .vehicle_uncertainty import line_gradient, perturbed
+
+    if "cross" not in il.lines:
+        return vehicle
+    lam = {k: v for k, v in il.lam.items() if k in ("raw", "cross") and np.isscalar(v)}
+    dynamic = bool(il.lam.get("dynamic_loads", 0.0))
+    L = batch.site.bridge_length_m
+
+    def stats_at(step):
+        ap = profile_batch(batch, perturbed(props, step), "carriage")
+        line = mr_il(
+            ap, L, routes=("cross",), lam=lam, n_boot=0, solver="numpy", dynamic_loads=dynamic
+        ).lines["cross"]
+        return {"mid": line.mid, "area": line.area}
+
+    grad = line_gradient(stats_at, vehicle.cov)
+    return replace(vehicle, grad=grad, sensitivity="line")
 
 
 #: Batches of one unit whose off-bridge data calibrate its global properties jointly
@@ -452,6 +490,12 @@ def baseline_disagreements(result: Assessment) -> list[str]:
 VEHICLE_NOTE_SD_PERCENT = 0.5
 
 
+def _line_sensitive(b: BatchAssessment) -> bool:
+    """Whether the batch's vehicle uncertainty carries the line's own sensitivities."""
+    vehicle = getattr(b.analysis.influence, "vehicle", None) if b.analysis else None
+    return getattr(vehicle, "sensitivity", "load") == "line"
+
+
 def assessment_json(result: Assessment) -> dict:
     """The fixed ``assessment.json`` schema (issue 6)."""
     rows = []
@@ -496,6 +540,12 @@ def assessment_json(result: Assessment) -> dict:
                     "recorded by one named unit, and the axle loads of a unit are fixed only "
                     "by the priors of its globals (docs/fleet.md); included in the intervals"
                 )
+                if _line_sensitive(b):
+                    row["vehicle_note"] += (
+                        "; the within-bogie refinement could not be applied, so what the fit "
+                        "leaves of the vehicle's ratios moves the line too (its own "
+                        "sensitivities, docs/fleet.md)"
+                    )
         if b.analysis is not None:
             tc = b.analysis.track
             row["track_sd_d1_mm"] = None if tc is None else tc.sd_d1_mm

@@ -66,6 +66,9 @@ class VehicleUncertainty:
     #: :func:`railopt.unit_match.match_levels`; empty in analyses stored before them.
     log_globals: dict = field(default_factory=dict)
     load_parts: dict = field(default_factory=dict)
+    #: Where ``grad`` came from: ``"load"`` (:func:`load_gradient`) or ``"line"`` (the
+    #: line's own sigma-point differences, :func:`line_gradient`).
+    sensitivity: str = "load"
 
     @property
     def cov(self) -> np.ndarray:
@@ -94,6 +97,7 @@ class VehicleUncertainty:
         sd = np.sqrt(np.clip(np.diag(self.cov), 0, None))
         return {
             "unit": self.unit,
+            "sensitivity_from": self.sensitivity,
             "sd_percent": dict(zip(self.keys, map(float, 100 * sd), strict=True)),
             "sensitivity": {
                 w: dict(zip(self.keys, map(float, g), strict=True)) for w, g in self.grad.items()
@@ -128,6 +132,35 @@ def load_gradient(props: Properties) -> dict:
     total = sum(parts.values())
     grad = np.array([-parts.get(k, 0.0) / total for k in PHI_KEYS])
     return {w: grad for w in STATS}
+
+
+def line_gradient(stats_at, cov: np.ndarray, floor: float = 1e-12) -> dict:
+    """∂ ln s / ∂ ln φ of a line's statistics from sigma points of the posterior.
+
+    Along each principal axis v_k of ``cov`` (variance λ_k) the statistics are taken at
+    ln φ ± √λ_k v_k, ``d_k = (ln |s₊| − ln |s₋|) / 2``, and ``g = Σ_k d_k v_k / √λ_k``:
+    then ``gᵀ cov g = Σ_k d_k²``, the variance the posterior gives the statistic to first
+    order, with steps of the posterior's own size (the line's response is not smooth
+    enough for derivatives at small steps: docs/fleet.md). Axes with λ_k at most ``floor``
+    are skipped.
+
+    Parameters
+    ----------
+    stats_at : callable
+        ``stats_at(step)`` → ``{"mid": s, "area": s}`` at ln φ moved by ``step``
+        (:data:`PHI_KEYS` order; the line's units).
+    cov : ndarray (9, 9)
+        Posterior covariance of ln φ.
+    """
+    lam, vec = np.linalg.eigh(np.asarray(cov, float))
+    grad = {w: np.zeros(len(lam)) for w in STATS}
+    for k in np.flatnonzero(lam > floor):
+        step = np.sqrt(lam[k]) * vec[:, k]
+        plus, minus = stats_at(step), stats_at(-step)
+        for w in STATS:
+            d = 0.5 * (np.log(abs(plus[w])) - np.log(abs(minus[w])))
+            grad[w] += d * vec[:, k] / np.sqrt(lam[k])
+    return grad
 
 
 def load_parts(props: Properties) -> dict:
@@ -198,6 +231,7 @@ def _variance(terms, what: str) -> float:
 __all__ = [
     "VehicleUncertainty",
     "for_batch",
+    "line_gradient",
     "load_parts",
     "load_gradient",
     "perturbed",

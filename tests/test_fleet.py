@@ -287,3 +287,45 @@ def test_a_halfcar_standing_for_a_carriage_is_never_put_at_one_level():
     a, b = (for_batch(np.zeros((9, 9)), None, 0, props, matchable=m) for m in (True, False))
     assert a.log_globals and not b.log_globals and a.load_parts == b.load_parts
     assert match_levels(a, [a], [5, 5]) is not None and match_levels(b, [a], [5, 5]) is None
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    arrays(np.float64, (9, 9), elements=st.floats(-1, 1)),
+    arrays(np.float64, 9, elements=st.floats(-3, 3)),
+    arrays(np.float64, 9, elements=st.floats(-3, 3)),
+)
+def test_sigma_points_recover_a_linear_lines_gradient(a, g_mid, g_area):
+    """For a line whose ln s is linear in ln φ, the sigma points give its gradient back
+    (a full-rank posterior) and so the posterior's variance of ln s, gᵀ Σ g, exactly."""
+    from railopt.vehicle_uncertainty import line_gradient
+
+    cov = 1e-3 * (a @ a.T + 0.1 * np.eye(9))
+    calls = []
+
+    def stats_at(step):
+        calls.append(step)
+        return {"mid": -2e-9 * np.exp(g_mid @ step), "area": 3e-8 * np.exp(g_area @ step)}
+
+    grad = line_gradient(stats_at, cov)
+    assert len(calls) == 18  # ± along each of the nine axes
+    for g, want in ((grad["mid"], g_mid), (grad["area"], g_area)):
+        assert g == pytest.approx(want, abs=1e-8)
+        assert g @ cov @ g == pytest.approx(want @ cov @ want, rel=1e-9, abs=1e-15)
+
+
+def test_unrefined_batch_takes_the_lines_own_sensitivities():
+    """With the refinement off, a batch is analysed with its fit's own properties: its
+    vehicle uncertainty then carries the line's sigma-point sensitivities, not only the
+    static loads' shares (finite, with a positive variance of each statistic)."""
+    from railopt.assess import analyse_batch
+
+    path = CULVERT / "later"
+    an = analyse_batch(str(path), read_batch(path), calibrate_globals=True, refine=False)
+    vu = an.influence.vehicle
+    assert vu.sensitivity == "line"
+    assert vu.to_json()["sensitivity_from"] == "line"
+    for what in ("mid", "area"):
+        g = vu.grad[what]
+        assert np.all(np.isfinite(g))
+        assert g @ vu.cov @ g > 0
