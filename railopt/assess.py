@@ -208,7 +208,7 @@ def _line_sensitivities(batch: Batch, props, il, vehicle):
     Why: the loads' model holds where the refinement has pinned the within-bogie physics;
     where it could not (sensor noise swamping the axles' off-bridge difference), what the
     fit leaves of the ratios (k_s / m_v, k_p / m_b, ...) moves the line as well, on a
-    short stiff span by several times the loads' share (docs/fleet.md, "Unrefined
+    short stiff span by several times the loads' share (docs/coverage.md, "Unrefined
     batches"). The cross line of the batch (its λ, no bootstrap) is evaluated at the
     sigma points; without a cross line the loads' model stays.
     """
@@ -544,7 +544,7 @@ def assessment_json(result: Assessment) -> dict:
                     row["vehicle_note"] += (
                         "; the within-bogie refinement could not be applied, so what the fit "
                         "leaves of the vehicle's ratios moves the line too (its own "
-                        "sensitivities, docs/fleet.md)"
+                        "sensitivities, docs/coverage.md)"
                     )
         if b.analysis is not None:
             tc = b.analysis.track

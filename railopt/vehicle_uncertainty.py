@@ -127,7 +127,9 @@ def load_gradient(props: Properties) -> dict:
     this is what the line does (tests/test_fleet.py), and on the blind tests the errors
     of D follow the batches' load levels with a correlation of 0.95-0.99 (docs/). The
     line's differences along each property alone were tried: large and erratic on short
-    spans (intervals ±20 points on a 6 m culvert whose errors stayed under 1)."""
+    spans (intervals ±20 points on a 6 m culvert whose errors stayed under 1), with the
+    refined properties; where the refinement is not applied the line's own sigma points
+    are taken instead (:func:`line_gradient`, :func:`railopt.assess.analyse_batch`)."""
     parts = load_parts(props)
     total = sum(parts.values())
     grad = np.array([-parts.get(k, 0.0) / total for k in PHI_KEYS])
@@ -140,9 +142,9 @@ def line_gradient(stats_at, cov: np.ndarray, floor: float = 1e-12) -> dict:
     Along each principal axis v_k of ``cov`` (variance λ_k) the statistics are taken at
     ln φ ± √λ_k v_k, ``d_k = (ln |s₊| − ln |s₋|) / 2``, and ``g = Σ_k d_k v_k / √λ_k``:
     then ``gᵀ cov g = Σ_k d_k²``, the variance the posterior gives the statistic to first
-    order, with steps of the posterior's own size (the line's response is not smooth
-    enough for derivatives at small steps: docs/fleet.md). Axes with λ_k at most ``floor``
-    are skipped.
+    order, with steps of the posterior's own size (along every axis of a noisy 8 m
+    culvert's posterior the line moved linearly out to ±1 sd: docs/coverage.md). Axes
+    with λ_k at most ``floor`` are skipped.
 
     Parameters
     ----------

@@ -494,6 +494,14 @@ def page_coverage(out: Path) -> None:
     text += markdown_table(["scenario", "largest |error|", "held", "median width"], rows)
     if n:
         text += f"\n\nOver all: {held} of {n} damaged indicators ({100 * held / n:.0f} %).\n"
+    indicators = _indicators()
+    if indicators:
+        text += (
+            f"Median width of the {len(indicators)} damaged indicators' intervals: "
+            f"{np.median([v[3] for v in indicators]):.1f} points; where the batch and its "
+            "baselines were one unit's (`fleet-units-unnamed`, `fleet-few-runs`): "
+            f"{np.median([v[3] for v in indicators if v[0] in ONE_UNIT]):.1f}.\n"
+        )
     left = {k: v for k, v in found.items() if v.get("left_rms") is not None}
     clean = [v["left_rms"] for v in left.values() if not v.get("noise")]
     if clean:
@@ -510,7 +518,84 @@ def page_coverage(out: Path) -> None:
                              [[k, v.get("noise"), v["left_rms"]] for k, v in left.items()])
             + "\n"
         )  # fmt: skip
+    text += _line_sensitive_section(indicators) + _sigma_point_section()
     (out / "coverage.md").write_text(text)
+
+
+#: Scenarios whose batches and baselines are one unit's (named or matched).
+ONE_UNIT = ("fleet-units-unnamed", "fleet-few-runs")
+#: The batch whose line is followed along its posterior's axes (a noisy stiff culvert).
+SIGMA_POINT_BATCH = ("fleet-culvert-8m-noisy", "profile-1_state-2")
+
+
+def _sigma_point_section() -> str:
+    """The cross line along each axis of one unrefined batch's posterior
+    (``scripts/sigma_points.py``): is it linear out to ±1 sd, as the sigma points take?"""
+    import sigma_points
+
+    name, batch = SIGMA_POINT_BATCH
+    path = ROOT / "out" / "validate" / name / "batches" / batch
+    if not path.exists():
+        return ""
+    return (
+        f"\n## The line at the sigma points\n\n`{name}`, batch `{batch}` (refinement "
+        f"off), `python scripts/sigma_points.py out/validate/{name}/batches/{batch}`: "
+        "per axis of its posterior of ln φ, its sd, its largest components, and the change "
+        "of ln(mid) and ln(area) of its cross line at −1, −½, +½ and +1 sd (%). Where "
+        "the four are proportional the line is linear there, which the sigma points "
+        "assume:\n\n" + "\n".join(sigma_points.axes(path)) + "\n"
+    )
+
+
+def _indicators() -> list:
+    """(scenario, sensitivities, held, width, |error|) of every damaged indicator of the
+    scenario pages (their assessment.json and truth)."""
+    out = []
+    for name in SCENARIOS:
+        f = ROOT / "out" / "validate" / name / "carriage" / "assessment.json"
+        if not f.exists():
+            continue
+        for b in json.loads(f.read_text())["batches"]:
+            if b.get("healthy") or b.get("D1_ci95") is None or "vehicle" not in b:
+                continue
+            t = _truth(Path(b["path"]))
+            kind = b["vehicle"].get("sensitivity_from", "load")
+            for k, tk in (("D1", "d1_true"), ("D2", "d2_true")):
+                lo, hi = b[f"{k}_ci95"]
+                err = abs(b[f"{k}_percent"] - t[tk])
+                out.append((name, kind, lo <= t[tk] <= hi, hi - lo, err))
+    return out
+
+
+def _line_sensitive_section(indicators) -> str:
+    """Per scenario: the damaged batches whose vehicle uncertainty took the line's own
+    sensitivities (the refinement not applied), their coverage and widths, against the
+    rest."""
+    rows = []
+    for name in SCENARIOS:
+        for kind in ("load", "line"):
+            vals = [v for v in indicators if v[0] == name and v[1] == kind]
+            if vals:
+                held = sum(v[2] for v in vals)
+                rows.append([name, kind, f"{held} / {len(vals)}",
+                             float(np.median([v[3] for v in vals])),
+                             float(max(v[4] for v in vals))])  # fmt: skip
+    if not rows:
+        return ""
+    return (
+        "\n## Unrefined batches: the line's own sensitivities\n\n"
+        "Where the within-bogie refinement could not be applied (sensor noise swamps the "
+        "axles' off-bridge difference), a batch keeps its fit's own properties, and what "
+        "the fit leaves of the vehicle's ratios moves the line as well as the loads do: "
+        "its interval then takes the line's sensitivities at the posterior's sigma points "
+        "(`railopt/vehicle_uncertainty.py`, `line_gradient`; 'line' below) instead of the "
+        "static loads' shares ('load'). Damaged indicators of each kind, their coverage, "
+        "median width and largest error (points):\n\n"
+        + markdown_table(
+            ["scenario", "sensitivities", "held", "median width", "largest |error|"], rows
+        )  # fmt: skip
+        + "\n"
+    )
 
 
 #: The solver page's batches: (scenario, runs, methods).
@@ -593,6 +678,7 @@ def page_solvers(out: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sys.path.insert(0, str(ROOT / "scripts"))
     ap.add_argument("--pages", default=",".join(["fleet", *SCENARIOS, "solvers", "coverage"]))
     args = ap.parse_args(argv)
     DOCS.mkdir(exist_ok=True)
