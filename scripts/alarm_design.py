@@ -88,7 +88,7 @@ def page(args) -> str:
         f"sets it at the {args.guarantee * 100:g} % guarantee. With a unit of the fleet per "
         "batch τ falls as 1 / √n with n baselines of as many units; batches of their "
         "baselines' own units have the smallest σ and τ. What a network measured of both: "
-        "`docs/network-study.md` (median σ and τ), `docs/network.md` (\"Few runs\"). The "
+        '`docs/network-study.md` (median σ and τ), `docs/network.md` ("Few runs"). The '
         "rule and its model: `railopt/monitor.py`.\n",
     ]
     for loss in losses:

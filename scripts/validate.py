@@ -499,8 +499,10 @@ def page_coverage(out: Path) -> None:
         text += (
             f"Median width of the {len(indicators)} damaged indicators' intervals: "
             f"{np.median([v[3] for v in indicators]):.1f} points; where the batch and its "
-            "baselines were one unit's (`fleet-units-unnamed`, `fleet-few-runs`): "
-            f"{np.median([v[3] for v in indicators if v[0] in ONE_UNIT]):.1f}.\n"
+            "baselines were one unit's (named or matched; the vehicles' share below "
+            "`assess.VEHICLE_NOTE_SD_PERCENT`): "
+            f"{np.median([v[3] for v in indicators if v[5]]):.1f} "
+            f"({sum(v[5] for v in indicators)} indicators).\n"
         )
     left = {k: v for k, v in found.items() if v.get("left_rms") is not None}
     clean = [v["left_rms"] for v in left.values() if not v.get("noise")]
@@ -522,8 +524,6 @@ def page_coverage(out: Path) -> None:
     (out / "coverage.md").write_text(text)
 
 
-#: Scenarios whose batches and baselines are one unit's (named or matched).
-ONE_UNIT = ("fleet-units-unnamed", "fleet-few-runs")
 #: The batch whose line is followed along its posterior's axes (a noisy stiff culvert).
 SIGMA_POINT_BATCH = ("fleet-culvert-8m-noisy", "profile-1_state-2")
 
@@ -548,8 +548,10 @@ def _sigma_point_section() -> str:
 
 
 def _indicators() -> list:
-    """(scenario, sensitivities, held, width, |error|) of every damaged indicator of the
-    scenario pages (their assessment.json and truth)."""
+    """(scenario, sensitivities, held, width, |error|, one unit) of every damaged
+    indicator of the scenario pages (their assessment.json and truth); one unit: the
+    vehicles' share of its interval below the note's threshold (no ``vehicle_note``: the
+    batch and its baselines one unit's, named or matched)."""
     out = []
     for name in SCENARIOS:
         f = ROOT / "out" / "validate" / name / "carriage" / "assessment.json"
@@ -563,7 +565,7 @@ def _indicators() -> list:
             for k, tk in (("D1", "d1_true"), ("D2", "d2_true")):
                 lo, hi = b[f"{k}_ci95"]
                 err = abs(b[f"{k}_percent"] - t[tk])
-                out.append((name, kind, lo <= t[tk] <= hi, hi - lo, err))
+                out.append((name, kind, lo <= t[tk] <= hi, hi - lo, err, "vehicle_note" not in b))
     return out
 
 
@@ -616,8 +618,8 @@ its exact sparse Jacobian and Lagrangian Hessian generated once and mapped over 
 runs); `ipopt-condensed` eliminates the states
 (`condensed.py`: IPOPT on the runs' properties, exact gradient, Gauss-Newton Hessian);
 `lsq` is scipy's `least_squares` on the condensed residuals; `ce` the paper's
-Cross-Entropy. CPU seconds (`time.process_time`, the problem's build included) on a
-machine shared with other jobs; errors: medians over the runs against `truth.json`.
+Cross-Entropy. CPU seconds (`time.process_time`, the problem's build included; one
+BLAS thread, railopt's default); errors: medians over the runs against `truth.json`.
 
 """
 

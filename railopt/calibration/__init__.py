@@ -55,15 +55,14 @@ __all__ = [
 METHODS = ("ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce")
 
 #: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ within 1e-8
-#: of its sd, F to 1e-14). The constrained NLP (multiple shooting, :mod:`.constrained`)
-#: took 4.6-7.6 s CPU on the 10-run blind-test batch and 13-22 s on the 50-run one
-#: (other jobs at load 5-11 on 2 cores); the condensed problem 2.3-8.1 s and 8-23 s
-#: with numpy's default BLAS threads, whose waiting counts as CPU time under load, but
-#: 1.5-2.4 s and 4.2-7.9 s with one thread (the constrained NLP 6.1-6.9 s and 16.9 s
-#: then): 3-4 and 2-4 times, against the 1.5 asked. Its build, 3-5 s whatever the runs,
-#: is most of it on 10 runs. And with a node every 200 samples instead of 150 IPOPT
-#: stopped in a second minimum on the 50-run batch (F 886 against 181). So the condensed
-#: problem stays the default (README, Commands; ``scripts/compare_solvers.py`` measures it).
+#: of its sd, F to 1e-15). On a free machine (one BLAS thread) the constrained NLP
+#: (multiple shooting, :mod:`.constrained`) took 7.9 times the condensed problem's CPU
+#: time on the 10-run blind-test batch and 3.3 on the 50-run one (4.6 on the coach, 19 on
+#: the 6 m culvert), against the 1.5 asked: its build, 2.5-4 s whatever the runs, exceeds
+#: the condensed problem's whole solve on 10 runs (docs/solvers.md, measured by
+#: ``scripts/compare_solvers.py``). And with a node every 200 samples instead of 150
+#: IPOPT stopped in a second minimum on the 50-run batch (F 886 against 181). So the
+#: condensed problem stays the default (README, Commands).
 IPOPT_FORMULATION = "condensed"
 
 #: What each method solves: the same optimum (the objective of :mod:`.problem`), posed
