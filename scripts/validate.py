@@ -271,7 +271,9 @@ def page_fleet(out: Path) -> None:
         "share of P; beside it the property's posterior sd (%) and their product (% of the "
         "line). Along the uniform scaling of the vehicle the line's own finite differences "
         "give the same (tests/test_fleet.py); the blind-test pages show D's errors following "
-        "the batches' load levels.\n\n"
+        "the batches' load levels. It holds for batches whose within-bogie refinement was "
+        "applied (these samples'); the others take the line's own sensitivities "
+        "(`docs/coverage.md`, 'Unrefined batches').\n\n"
         + markdown_table(
             ["batch", "property", "∂ mid", "∂ area", "sd %", "|∂ mid| sd"], _sensitivity_rows(sens)
         )  # fmt: skip
