@@ -59,6 +59,10 @@ SCENARIOS = {
     "fleet-bearings": "fleet-bearings.toml",
     "fleet-culvert-6m": "fleet-culvert-6m.toml",
     "fleet-culvert-8m-noisy": "fleet-culvert-8m-noisy.toml",
+    "fleet-deck-track-noisy": "fleet-deck-track-noisy.toml",
+    "fleet-transition-noisy": "fleet-transition-noisy.toml",
+    "fleet-bearings-noisy": "fleet-bearings-noisy.toml",
+    "fleet-culvert-6m-noisy": "fleet-culvert-6m-noisy.toml",
     "fleet-units-unnamed": "fleet-units-unnamed.toml",
     "fleet-few-runs": "fleet-few-runs.toml",
 }
