@@ -125,12 +125,13 @@ def _vu(cov, g, unit=None, member=None):
     return VehicleUncertainty(cov, unit, member, {"mid": g, "area": g})
 
 
+#: A factor of a 9 × 9 covariance and a sensitivity vector (ln φ of PHI_KEYS).
+FACTOR = arrays(np.float64, (9, 9), elements=st.floats(-1, 1))
+GRADIENT = arrays(np.float64, 9, elements=st.floats(-3, 3))
+
+
 @settings(max_examples=30, deadline=None)
-@given(
-    arrays(np.float64, (9, 9), elements=st.floats(-1, 1)),
-    arrays(np.float64, 9, elements=st.floats(-2, 2)),
-    arrays(np.float64, 9, elements=st.floats(-2, 2)),
-)
+@given(FACTOR, GRADIENT, GRADIENT)
 def test_ratio_variance_algebra(a, g_d, g_h):
     """Independent units add their variances; a batch against itself cancels; a batch
     against a baseline of its own unit with the same sensitivities cancels the shared
@@ -290,11 +291,7 @@ def test_a_halfcar_standing_for_a_carriage_is_never_put_at_one_level():
 
 
 @settings(max_examples=40, deadline=None)
-@given(
-    arrays(np.float64, (9, 9), elements=st.floats(-1, 1)),
-    arrays(np.float64, 9, elements=st.floats(-3, 3)),
-    arrays(np.float64, 9, elements=st.floats(-3, 3)),
-)
+@given(FACTOR, GRADIENT, GRADIENT)
 def test_sigma_points_recover_a_linear_lines_gradient(a, g_mid, g_area):
     """For a line whose ln s is linear in ln φ, the sigma points give its gradient back
     (a full-rank posterior) and so the posterior's variance of ln s, gᵀ Σ g, exactly."""
