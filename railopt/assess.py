@@ -210,12 +210,13 @@ def _line_sensitivities(batch: Batch, props, il, vehicle):
     fit leaves of the ratios (k_s / m_v, k_p / m_b, ...) moves the line as well, on a
     short stiff span by several times the loads' share (docs/coverage.md, "Unrefined
     batches"). The cross line of the batch (its λ, no bootstrap) is evaluated at the
-    sigma points; without a cross line the loads' model stays.
+    sigma points; without a cross line, a finite posterior or a line at every sigma
+    point, the loads' model stays.
     """
     from .influence import mr_il
     from .vehicle_uncertainty import line_gradient, perturbed
 
-    if "cross" not in il.lines:
+    if "cross" not in il.lines or not np.all(np.isfinite(vehicle.cov)):
         return vehicle
     lam = {k: v for k, v in il.lam.items() if k in ("raw", "cross") and np.isscalar(v)}
     dynamic = bool(il.lam.get("dynamic_loads", 0.0))
@@ -228,7 +229,12 @@ def _line_sensitivities(batch: Batch, props, il, vehicle):
         ).lines["cross"]
         return {"mid": line.mid, "area": line.area}
 
-    grad = line_gradient(stats_at, vehicle.cov)
+    try:
+        grad = line_gradient(stats_at, vehicle.cov)
+    except (RailoptError, ValueError, np.linalg.LinAlgError):  # a sigma point the data refuse
+        return vehicle
+    if not all(np.all(np.isfinite(g)) for g in grad.values()):
+        return vehicle
     return replace(vehicle, grad=grad, sensitivity="line")
 
 

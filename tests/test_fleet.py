@@ -326,3 +326,19 @@ def test_unrefined_batch_takes_the_lines_own_sensitivities():
         g = vu.grad[what]
         assert np.all(np.isfinite(g))
         assert g @ vu.cov @ g > 0
+
+
+def test_no_line_sensitivities_without_a_posterior_or_a_cross_line():
+    """A failed fit's covariance (NaN) or a batch without a cross line keeps the loads'
+    model: nothing is evaluated, the uncertainty is returned as it was."""
+    from types import SimpleNamespace
+
+    from railopt.assess import _line_sensitivities
+
+    g = np.full(9, -0.1)
+    nan = _vu(np.full((9, 9), np.nan), g)
+    finite = _vu(np.eye(9) * 1e-4, g)
+    with_cross = SimpleNamespace(lines={"cross": None}, lam={})
+    without = SimpleNamespace(lines={"bridge": None}, lam={})
+    assert _line_sensitivities(None, None, with_cross, nan) is nan
+    assert _line_sensitivities(None, None, without, finite) is finite
