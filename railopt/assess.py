@@ -340,6 +340,63 @@ def _naming(path, batch: Batch, msg: str) -> str:
     return msg if str(path) in msg or str(batch.path) in msg else f"{path}: {msg}"
 
 
+def _analyse_all(batches, model, method, progress, options_of, workers, executor) -> list:
+    """Every batch's analysis (or its error), in batch order: in this process, worker
+    processes or ``executor``'s."""
+    n_workers = default_workers(len(batches), workers)
+    analyses: list[BatchAnalysis | BatchAssessment]
+    if executor is None and n_workers <= 1:
+        it = progress(batches) if progress else batches
+        analyses = [
+            _analyse_or_error(path, batch, model, method, progress, options_of(batch))
+            for path, batch in it
+        ]
+    else:
+        with nullcontext(executor) if executor is not None else process_pool(n_workers) as pool:
+            futures = [  # no progress bar of their own in the workers
+                pool.submit(_analyse_or_error, path, batch, model, method, None, options_of(batch))
+                for path, batch in batches
+            ]
+            try:
+                it = progress(futures) if progress else futures
+                analyses = [f.result() for f in it]
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+    return analyses
+
+
+def _path_of(a) -> str:
+    return a.path
+
+
+#: Prefix of the unit_id given to batches taken as one unit by their fits.
+INFERRED_UNIT = "inferred:"
+
+
+def inferred_unit_ids(analyses) -> dict:
+    """``{path: unit_id}`` for the unnamed carriage batches that their fitted globals show
+    to be one unit (:func:`railopt.unit_match.infer_units`, healthy baselines first), per
+    site and across sites; the id names the group's first batch."""
+    from .unit_match import infer_units
+
+    members = [
+        (a.path, a.properties.global_)
+        for a in sorted(
+            (a for a in analyses if isinstance(a, BatchAnalysis)),
+            key=lambda a: a.batch.site.healthy is not True,
+        )
+        if a.batch.vehicle.unit_id is None and a.batch.vehicle.model == CARRIAGE
+    ]
+    return {p: f"{INFERRED_UNIT}{g[0]}" for g in infer_units(members) for p in g}
+
+
+def with_unit(batch: Batch, unit_id: str) -> Batch:
+    """The batch with ``vehicle.unit_id`` set (a unit its fits showed)."""
+    return replace(batch, vehicle=replace(batch.vehicle, unit_id=unit_id))
+
+
 def assess(
     batches: Sequence[tuple[str, Batch]],
     model: str = "carriage",
@@ -408,27 +465,23 @@ def assess(
             unit_cov=None if unit is None else unit.covariance(batch),
         )
 
-    n_workers = default_workers(len(batches), workers)
-    analyses: list[BatchAnalysis | BatchAssessment]
-    if executor is None and n_workers <= 1:
-        it = progress(batches) if progress else batches
-        analyses = [
-            _analyse_or_error(path, batch, model, method, progress, options_of(batch))
-            for path, batch in it
-        ]
-    else:
-        with nullcontext(executor) if executor is not None else process_pool(n_workers) as pool:
-            futures = [  # no progress bar of their own in the workers
-                pool.submit(_analyse_or_error, path, batch, model, method, None, options_of(batch))
-                for path, batch in batches
-            ]
-            try:
-                it = progress(futures) if progress else futures
-                analyses = [f.result() for f in it]
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
+    def run(pairs):
+        return _analyse_all(pairs, model, method, progress, options_of, workers, executor)
+
+    analyses = run(batches)
+    if globals_mode == "unit":
+        # Unnamed batches that their fits show to be one unit get what a named unit's
+        # get: one joint fit of its globals, shared, so its errors cancel between them.
+        inferred = inferred_unit_ids(analyses)
+        if inferred:
+            named = [(p, with_unit(b, inferred[p])) for p, b in batches if p in inferred]
+            more = fleet_globals_or_empty(named, method)
+            if more:
+                fleet = fleet | more
+                redo = dict(
+                    zip([p for p, _ in named], run(with_fleet_globals(named, more)), strict=True)
+                )
+                analyses = [redo.get(_path_of(a), a) for a in analyses]
     ok = [a for a in analyses if isinstance(a, BatchAnalysis)]
     out = []
     for a in analyses:
@@ -533,6 +586,13 @@ def assessment_json(result: Assessment) -> dict:
             sd = b.damage.vehicle_sd_percent
             row["vehicle_sd_percent"] = list(sd)
             row["baseline_sd_percent"] = list(b.damage.baseline_sd_percent)
+            unit_id = b.analysis.batch.vehicle.unit_id if b.analysis else None
+            if unit_id is not None and unit_id.startswith(INFERRED_UNIT):
+                row["one_unit"] = (
+                    "the batch names no unit, but its fitted global properties and those of "
+                    f"{unit_id[len(INFERRED_UNIT) :]} differ by one factor only: taken as one "
+                    "unit, whose globals were fitted jointly on its batches (docs/fleet.md)"
+                )
             if b.damage.one_unit_rms_percent is not None:
                 row["one_unit"] = (
                     "the batch and its baselines name no unit, but their global properties "

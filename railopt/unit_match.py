@@ -22,7 +22,13 @@ which scales as ``1 / P``, by ``P / P'``. What is left of the level is one key's
 Of a site's baselines, those of the batch's own unit are used when there are any
 (:func:`railopt.damage.damage`), as those on its own track are. Batches that name their
 units (``vehicle.unit_id``) are left to the names: their globals
-come from one joint fit per unit (:func:`railopt.assess.fleet_globals`).
+come from one joint fit per unit (:func:`railopt.assess.fleet_globals`). And batches that
+name none but are one unit by their fits (:func:`infer_units`) are then given what a named
+unit's get, one joint fit, in a second pass of :func:`railopt.assess.assess`: the level
+match above stays for a batch whose group did not form (and for the fit's own tests); with
+one shared fit, the errors of the vehicle's ratios cancel as well, which a half-car standing
+for the carriage's bogie needs (sample-bridge: 8.30 / 8.53 against 9.27 / 9.05, each batch
+its own fit 6.35 / 5.53).
 """
 
 from __future__ import annotations
@@ -135,12 +141,44 @@ def match_levels(batch, baselines: Sequence, weights: Sequence[float]) -> UnitMa
     return UnitMatch(factors, rho, float((share * rho) ** 2 * n / (n - 1)))
 
 
+def log_globals(global_: dict) -> dict:
+    """``{key: ln θ}`` of the keys of :data:`UNIT_KEYS` in a set of globals (SI units)."""
+    return {k: float(np.log(global_[k])) for k in UNIT_KEYS if k in global_ and global_[k] > 0}
+
+
+def infer_units(members: Sequence[tuple[str, dict]]) -> list[tuple[str, ...]]:
+    """Groups of unnamed batches that are one unit by their fitted globals.
+
+    A batch joins the first group with every member of which it is one unit (its fitted
+    globals differ from theirs by one factor, the rest at most :data:`SAME_UNIT_RMS` RMS:
+    :func:`level_gap`); groups of one are left out.
+
+    Parameters
+    ----------
+    members : sequence of (name, globals)
+        Each batch's name and fitted global properties (SI units), in the order to group
+        them (healthy baselines first).
+    """
+    groups: list[list[tuple[str, dict]]] = []
+    for name, glob in members:
+        logs = log_globals(glob)
+        for g in groups:
+            if all(level_gap(logs, other)[1] <= SAME_UNIT_RMS for _, other in g):
+                g.append((name, logs))
+                break
+        else:
+            groups.append([(name, logs)])
+    return [tuple(n for n, _ in g) for g in groups if len(g) > 1]
+
+
 __all__ = [
     "LOAD_KEYS",
     "SAME_UNIT_RMS",
     "UNIT_KEYS",
     "UnitMatch",
+    "infer_units",
     "level_gap",
+    "log_globals",
     "match_levels",
     "one_unit",
 ]

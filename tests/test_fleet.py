@@ -342,3 +342,23 @@ def test_no_line_sensitivities_without_a_posterior_or_a_cross_line():
     without = SimpleNamespace(lines={"bridge": None}, lam={})
     assert _line_sensitivities(None, None, with_cross, nan) is nan
     assert _line_sensitivities(None, None, without, finite) is finite
+
+
+@pytest.mark.slow
+def test_halfcar_with_the_carriages_masses_on_one_unnamed_unit():
+    """sample-bridge as given (one unit, not named): its batches are taken as one unit by
+    their fits and share one joint fit, so the half-car standing for the carriage's bogie
+    with the carriage's masses reads within 2 points (issue 16's target; measured 8.30 /
+    8.53 against 9.27 / 9.05; each batch its own fit: 6.35 / 5.53), its interval holding
+    the truth."""
+    from railopt.assess import INFERRED_UNIT, assess, assessment_json
+
+    pairs = [(str(SAMPLES / b), read_batch(SAMPLES / b)) for b in ("healthy", "later")]
+    result = assess(pairs, model="halfcar", halfcar_masses="calibrated", workers=2)
+    later = assessment_json(result)["batches"][1]
+    d1, d2 = _truth(SAMPLES / "later")
+    assert abs(later["D1_percent"] - d1) < 2.0 and abs(later["D2_percent"] - d2) < 2.0
+    assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
+    assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
+    assert result.batches[1].analysis.batch.vehicle.unit_id.startswith(INFERRED_UNIT)
+    assert "one_unit" in later
