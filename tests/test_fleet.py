@@ -362,3 +362,27 @@ def test_halfcar_with_the_carriages_masses_on_one_unnamed_unit():
     assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
     assert result.batches[1].analysis.batch.vehicle.unit_id.startswith(INFERRED_UNIT)
     assert "one_unit" in later
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.floats(-0.05, 0.05), min_size=2, max_size=4),
+    arrays(np.float64, 6, elements=st.floats(-1.0, 1.0)),
+)
+def test_one_units_batches_at_any_levels_are_grouped_two_units_apart(levels, eps):
+    """Batches of one unit, each at its own load level (every global scaled by one factor),
+    form one group; a second unit whose globals differ from the first's by a few per cent
+    property by property forms its own; a lone batch none."""
+    from railopt.unit_match import UNIT_KEYS, infer_units
+
+    # a second unit: 3 % up and down property by property, and up to 1 % more each
+    dev = 0.03 * np.array([1, -1, 1, -1, 1, -1]) + 0.01 * eps
+    other = {k: _GLOBALS[k] * float(np.exp(e)) for k, e in zip(UNIT_KEYS, dev, strict=True)}
+    members = [(f"a{i}", {k: v * float(np.exp(u)) for k, v in _GLOBALS.items()})
+               for i, u in enumerate(levels)]  # fmt: skip
+    lone = {k: v * (1.03 if k == "k_p" else 0.97) for k, v in _GLOBALS.items()}
+    members += [("b0", other), ("b1", {k: 1.01 * v for k, v in other.items()}), ("c", lone)]
+    groups = infer_units(members)
+    assert tuple(f"a{i}" for i in range(len(levels))) in groups
+    assert ("b0", "b1") in groups
+    assert all("c" not in g for g in groups)
