@@ -469,9 +469,13 @@ def assess(
         return _analyse_all(pairs, model, method, progress, options_of, workers, executor)
 
     analyses = run(batches)
-    if globals_mode == "unit":
-        # Unnamed batches that their fits show to be one unit get what a named unit's
-        # get: one joint fit of its globals, shared, so its errors cancel between them.
+    if globals_mode == "unit" and model == "halfcar":
+        # A half-car standing for the carriage's bogie: its own model error follows the
+        # vehicle's ratios, so unnamed batches that their fits show to be one unit get
+        # what a named unit's get, one joint fit of its globals, shared between them. (The
+        # carriage's ratios are pinned by the refinement; its load level is matched in
+        # railopt.damage: on fleet-units-unnamed the joint fit took its largest error from
+        # 0.61 to 0.94 points and its intervals from 1.4 to 4.3 wide, docs/fleet.md.)
         inferred = inferred_unit_ids(analyses)
         if inferred:
             named = [(p, with_unit(b, inferred[p])) for p, b in batches if p in inferred]

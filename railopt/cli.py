@@ -127,9 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--globals",
         choices=("unit", "batch", "off"),
         default="unit",
-        help="calibrate the global vehicle properties once per unit, named "
-        "(vehicle.unit_id) or shown by the batches' own fits, and in every other batch on "
-        "its own (default), in every batch, or not at all (the reference taken as exact)",
+        help="calibrate the global vehicle properties once per named unit (vehicle.unit_id; "
+        "a half-car analysis also per unit its batches' own fits show) and in every other "
+        "batch on its own (default), in every batch, or not at all (the reference taken as "
+        "exact)",
     )
     _halfcar_masses_option(q)
     q.add_argument(

@@ -23,12 +23,11 @@ Of a site's baselines, those of the batch's own unit are used when there are any
 (:func:`railopt.damage.damage`), as those on its own track are. Batches that name their
 units (``vehicle.unit_id``) are left to the names: their globals
 come from one joint fit per unit (:func:`railopt.assess.fleet_globals`). And batches that
-name none but are one unit by their fits (:func:`infer_units`) are then given what a named
-unit's get, one joint fit, in a second pass of :func:`railopt.assess.assess`: the level
-match above stays for a batch whose group did not form (and for the fit's own tests); with
-one shared fit, the errors of the vehicle's ratios cancel as well, which a half-car standing
-for the carriage's bogie needs (sample-bridge: 8.30 / 8.53 against 9.27 / 9.05, each batch
-its own fit 6.35 / 5.53).
+name none but are one unit by their fits (:func:`infer_units`) are, in a half-car analysis,
+given what a named unit's get, one joint fit, in a second pass of
+:func:`railopt.assess.assess`: with one shared fit the errors of the vehicle's ratios cancel
+as well, which a half-car standing for the carriage's bogie needs (sample-bridge: 8.30 /
+8.53 against 9.27 / 9.05; each batch its own fit 6.35 / 5.53).
 """
 
 from __future__ import annotations

@@ -94,12 +94,13 @@ Batches that name no unit may still be one unit's: then the level errors of thei
 are the whole difference of their fitted globals, one factor for every property, while
 two units differ property by property. `railopt/unit_match.py` takes a batch and its
 baselines as one unit when that difference, less its mean, is at most `SAME_UNIT_RMS`
-RMS (the table "One unit, unnamed" below is where that threshold comes from), and gives
-them what a named unit's batches get: one joint fit of the globals (a second pass of
-`railopt.assess.assess`), so that the errors of the vehicle's ratios cancel between them
-as well as the level's (which a half-car standing for the carriage's bogie needs). Where
-no group forms, a batch matched to its baselines is put at their load level and keeps
-only what is left of the difference in the interval.
+RMS (the table "One unit, unnamed" below is where that threshold comes from), puts them
+at one load level and keeps only what is left of the difference in the interval. A
+half-car analysis goes further and gives them a named unit's joint fit of the globals (a
+second pass of `railopt.assess.assess`): its own model error follows the vehicle's
+ratios, which then cancel between them as well (the carriage's are pinned by the
+refinement; on `fleet-units-unnamed` the joint fit took the carriage's largest error from
+0.61 to 0.94 points and its intervals from 1.4 to 4.3 points wide).
 
 """
 

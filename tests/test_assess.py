@@ -123,12 +123,11 @@ def test_assess_samples_within_half_a_point(sample_assessment):
     """The damaged independent sample batch, calibrated (each batch its own globals: the
     batches name no unit), refined on the within-bogie agreement and assessed with the
     dynamic loads: D1, D2 within half a point of the truth (the issue's target; measured
-    9.23 / 9.34 against 9.27 / 9.05), with intervals that hold it. One unit recorded
+    9.22 / 9.31 against 9.27 / 9.05), with intervals that hold it. One unit recorded
     both batches: their fitted globals differ by one factor (the rest 0.22 % RMS), which
-    :mod:`railopt.unit_match` sees, so they are taken as one unit and its globals fitted
-    jointly (without it 10.05 / 10.18: the fits' load levels, fixed only by the priors;
-    at one level but each its own fit, 9.36 / 9.50). The refinement must have raised the
-    share of the off-bridge axle difference that the track compliance explains."""
+    :mod:`railopt.unit_match` sees and cancels (without it 10.05 / 10.18: the fits' load
+    levels, fixed only by the priors). The refinement must have raised the share of the
+    off-bridge axle difference that the track compliance explains."""
     status, out = sample_assessment
     assert status == 0
     rows = {
@@ -260,8 +259,7 @@ def _close(a, b, rel=1e-9, atol=0.0, pct_atol=1e-12):
 def test_assess_in_worker_processes_equals_sequential():
     """Batches analysed in two worker processes give the sequential results (to the
     round-off of the BLAS thread count), in batch order, with one progress item per
-    batch and pass; the fleet globals passed in are those that ``assess`` would calibrate
-    itself."""
+    batch; the fleet globals passed in are those that ``assess`` would calibrate itself."""
     from railopt.assess import assess, fleet_globals_or_empty
     from railopt.batch import read_batch
 
@@ -276,9 +274,7 @@ def test_assess_in_worker_processes_equals_sequential():
 
     seq = assess(batches, method="lsq", workers=1, progress=bar)
     par = assess(batches, method="lsq", fleet=fleet, workers=2, progress=bar)
-    # each assess: a pass over the batches, then one over the two its fits showed to
-    # be one unit (their joint fit; railopt.assess.inferred_unit_ids)
-    assert seen == [2, 2, 2, 2]
+    assert seen == [2, 2]
     assert [b.path for b in par.batches] == [p for p, _ in batches]
     # The within-bogie refinement's finite-difference Jacobian turns that round-off into
     # differences of ~1e-6 relative (1e-5 points of D).
