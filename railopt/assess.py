@@ -367,10 +367,6 @@ def _analyse_all(batches, model, method, progress, options_of, workers, executor
     return analyses
 
 
-def _path_of(a) -> str:
-    return a.path
-
-
 #: Prefix of the unit_id given to batches taken as one unit by their fits.
 INFERRED_UNIT = "inferred:"
 
@@ -485,7 +481,7 @@ def assess(
                 redo = dict(
                     zip([p for p, _ in named], run(with_fleet_globals(named, more)), strict=True)
                 )
-                analyses = [redo.get(_path_of(a), a) for a in analyses]
+                analyses = [redo.get(a.path, a) for a in analyses]
     ok = [a for a in analyses if isinstance(a, BatchAnalysis)]
     out = []
     for a in analyses:
