@@ -213,11 +213,26 @@ def _line_sensitivities(batch: Batch, props, il, vehicle):
     sigma points; without a cross line, a finite posterior or a line at every sigma
     point, the loads' model stays.
     """
-    from .influence import mr_il
-    from .vehicle_uncertainty import line_gradient, perturbed
+    from .vehicle_uncertainty import line_gradient
 
     if "cross" not in il.lines or not np.all(np.isfinite(vehicle.cov)):
         return vehicle
+    try:
+        grad = line_gradient(cross_stats_at(batch, props, il), vehicle.cov)
+    except (RailoptError, ValueError, np.linalg.LinAlgError):  # a sigma point the data refuse
+        return vehicle
+    if not all(np.all(np.isfinite(g)) for g in grad.values()):
+        return vehicle
+    return replace(vehicle, grad=grad, sensitivity="line")
+
+
+def cross_stats_at(batch: Batch, props, il):
+    """``stats_at(step)`` → ``{"mid", "area"}`` of the batch's cross line (m/N, m²/N) with
+    ln φ of ``props`` moved by ``step`` (:data:`railopt.vehicle_uncertainty.PHI_KEYS`):
+    the carriage's inverse again, the line at ``il``'s λ and dynamic loads, no bootstrap."""
+    from .influence import mr_il
+    from .vehicle_uncertainty import perturbed
+
     lam = {k: v for k, v in il.lam.items() if k in ("raw", "cross") and np.isscalar(v)}
     dynamic = bool(il.lam.get("dynamic_loads", 0.0))
     L = batch.site.bridge_length_m
@@ -229,13 +244,7 @@ def _line_sensitivities(batch: Batch, props, il, vehicle):
         ).lines["cross"]
         return {"mid": line.mid, "area": line.area}
 
-    try:
-        grad = line_gradient(stats_at, vehicle.cov)
-    except (RailoptError, ValueError, np.linalg.LinAlgError):  # a sigma point the data refuse
-        return vehicle
-    if not all(np.all(np.isfinite(g)) for g in grad.values()):
-        return vehicle
-    return replace(vehicle, grad=grad, sensitivity="line")
+    return stats_at
 
 
 #: Batches of one unit whose off-bridge data calibrate its global properties jointly

@@ -177,10 +177,9 @@ def for_batch(joint, unit, member, props: Properties, matchable=True) -> Vehicle
     """A batch's :class:`VehicleUncertainty` from its fit's covariance and properties
     (without its log-globals unless ``matchable``: then never put at one load level with
     another batch, :func:`railopt.unit_match.match_levels`)."""
-    from .unit_match import UNIT_KEYS
+    from .unit_match import log_globals
 
-    glob = props.global_ if matchable else {}
-    logs = {k: float(np.log(glob[k])) for k in UNIT_KEYS if k in glob}
+    logs = log_globals(props.global_) if matchable else {}
     return VehicleUncertainty(
         joint, unit, member, load_gradient(props), log_globals=logs, load_parts=load_parts(props)
     )

@@ -20,11 +20,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from railopt.assess import analyse_batch  # noqa: E402
+from railopt.assess import analyse_batch, cross_stats_at  # noqa: E402
 from railopt.batch import read_batch  # noqa: E402
-from railopt.influence import mr_il  # noqa: E402
-from railopt.profiles import profile_batch  # noqa: E402
-from railopt.vehicle_uncertainty import PHI_KEYS, perturbed  # noqa: E402
+from railopt.errors import RailoptError  # noqa: E402
+from railopt.vehicle_uncertainty import PHI_KEYS  # noqa: E402
 
 FRACTIONS = (-1.0, -0.5, 0.5, 1.0)
 
@@ -33,14 +32,11 @@ def axes(path: Path) -> list[str]:
     batch = read_batch(path)
     an = analyse_batch(str(path), batch, calibrate_globals=True, refine=False)
     il = an.influence
-    lam = {k: v for k, v in il.lam.items() if k in ("raw", "cross") and np.isscalar(v)}
-    dyn = bool(il.lam.get("dynamic_loads", 0.0))
+    stats_at = cross_stats_at(batch, an.properties, il)
 
     def stats(step):
-        ap = profile_batch(batch, perturbed(an.properties, step), "carriage")
-        line = mr_il(ap, batch.site.bridge_length_m, routes=("cross",), lam=lam, n_boot=0,
-                     solver="numpy", dynamic_loads=dyn).lines["cross"]  # fmt: skip
-        return np.log(np.abs([line.mid, line.area]))
+        s = stats_at(step)
+        return np.log(np.abs([s["mid"], s["area"]]))
 
     s0 = stats(np.zeros(len(PHI_KEYS)))
     w, V = np.linalg.eigh(il.vehicle.cov)
@@ -62,7 +58,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("batch", type=Path)
     args = ap.parse_args(argv)
-    print("\n".join(axes(args.batch)))
+    try:
+        print("\n".join(axes(args.batch)))
+    except RailoptError as exc:  # a batch that cannot be read or analysed: one line
+        print(f"sigma_points: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -691,7 +691,6 @@ def page_solvers(out: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sys.path.insert(0, str(ROOT / "scripts"))
     ap.add_argument("--pages", default=",".join(["fleet", *SCENARIOS, "solvers", "coverage"]))
     args = ap.parse_args(argv)
     DOCS.mkdir(exist_ok=True)
