@@ -595,6 +595,7 @@ def assessment_json(result: Assessment) -> dict:
             sd = b.damage.vehicle_sd_percent
             row["vehicle_sd_percent"] = list(sd)
             row["baseline_sd_percent"] = list(b.damage.baseline_sd_percent)
+            row["baseline_vehicle_sd_percent"] = list(b.damage.baseline_vehicle_sd_percent)
             unit_id = b.analysis.batch.vehicle.unit_id if b.analysis else None
             if unit_id is not None and unit_id.startswith(INFERRED_UNIT):
                 row["one_unit"] = (

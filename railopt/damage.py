@@ -147,6 +147,9 @@ class DamageIndicators:
     #: floor), % (D1, D2): the part of the interval every later batch of the site shares
     #: (:func:`baseline_variance`; the alarm chart's persistent offset).
     baseline_sd_percent: tuple = (None, None)
+    #: Of that, the baselines' vehicles' part, % (D1, D2; None where they carry none):
+    #: what a network's estimate of their units' levels replaces (railopt.unit_levels).
+    baseline_vehicle_sd_percent: tuple = (None, None)
 
     def to_json(self) -> dict:
         """The fields of ``assessment.json`` (issue 6) plus the per-route values."""
@@ -164,6 +167,7 @@ class DamageIndicators:
             "vehicle_sd_percent": list(self.vehicle_sd_percent),
             "one_unit_rms_percent": self.one_unit_rms_percent,
             "baseline_sd_percent": list(self.baseline_sd_percent),
+            "baseline_vehicle_sd_percent": list(self.baseline_vehicle_sd_percent),
         }
 
 
@@ -375,9 +379,9 @@ def _indicator(il, baselines, route, what, adjust=False):
     # What every later batch of the site shares: the baselines' runs and floor, and their
     # vehicles less what the batch cancels of them (a batch of a baseline's own unit).
     shared_var = baseline_variance(hb[:nb], runs, floor)
-    if match is None:
-        shared_var += pooled_variance(vehicles, runs, what, il.vehicle) or 0.0
-    return dval, ci, beta, var, match, shared_var
+    pooled = None if match is not None else pooled_variance(vehicles, runs, what, il.vehicle)
+    shared_var += pooled or 0.0
+    return dval, ci, beta, var, match, shared_var, pooled
 
 
 def baseline_variance(hb, baseline_runs: Sequence[int], floor: float = 0.0) -> float:
@@ -511,8 +515,8 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    d1, c1, b1, v1, match, s1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
-    d2, c2, b2, v2, _, s2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
+    d1, c1, b1, v1, match, s1, pv1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
+    d2, c2, b2, v2, _, s2, pv2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
     p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
     p2, pc2, *_ = _indicator(il, baseline_ils, "paper", "area")
     by_route = {}
@@ -543,4 +547,7 @@ def damage(
         vehicle_sd_percent=tuple(None if v is None else 100 * float(np.sqrt(v)) for v in (v1, v2)),
         one_unit_rms_percent=None if match is None else 100 * match.rms,
         baseline_sd_percent=(100 * float(np.sqrt(s1)), 100 * float(np.sqrt(s2))),
+        baseline_vehicle_sd_percent=tuple(
+            None if v is None else 100 * float(np.sqrt(v)) for v in (pv1, pv2)
+        ),
     )

@@ -288,19 +288,42 @@ def reassess_site(store: Store, site: str, model: str, method: str) -> int:
     return len(records)
 
 
-def update_alarm(store: Store, site: str) -> None:
-    """The site's alarm state (:mod:`railopt.monitor`) from its stored assessments."""
+def update_alarm(store: Store, site: str, every=None, sticky: bool = True) -> None:
+    """The site's alarm state (:mod:`railopt.monitor`) from its stored assessments (and
+    the network's others: ``every``, :func:`railopt.status.histories`). ``sticky``: an
+    alarm once raised stays, from the batch it was raised at, until a healthy baseline
+    after it restarts the chart, even where the network's later batches move that
+    batch's unit's level (:mod:`railopt.unit_levels`): a raised alarm is acted on."""
     from .status import chart_of
 
-    store.put_alarm(site, chart_of(store, site).alarm_state())
+    state = chart_of(store, site, every).alarm_state()
+    old = store.alarm(site) if sticky else None
+    if old and old["alarm"] and not state["alarm"]:
+        restarted = any(
+            r.healthy is True and r.period_end > old["alarm_since"]
+            for r in store.batches(site)
+        )  # fmt: skip
+        if not restarted:
+            state |= {"alarm": 1, "alarm_since": old["alarm_since"]}
+    store.put_alarm(site, state)
+
+
+def update_alarms(store: Store, sticky: bool = True) -> None:
+    """Every site's alarm (inside a transaction): a batch of one site moves the network's
+    estimate of its unit's level, and with it the charts of the others."""
+    from .status import histories
+
+    every = histories(store)
+    for site in every:
+        update_alarm(store, site, every, sticky)
 
 
 def rechart(store: Store, guarantee: float) -> str:
-    """Set the store's guarantee and every site's alarm at it (one transaction); a note."""
+    """Set the store's guarantee and every site's alarm at it afresh (one transaction);
+    a note."""
     with store.transaction():
         store.put_settings({"guarantee": guarantee})
-        for site in store.sites():
-            update_alarm(store, site)
+        update_alarms(store, sticky=False)
     return f"{store.folder}: every site re-charted at a guarantee of {guarantee:g}"
 
 
@@ -471,6 +494,9 @@ def ingest(
             cal = getattr(a, "calibration", None)
             if cal is not None and not cal.converged:
                 slow.append(p.given)
+        if done:
+            with store.transaction():
+                update_alarms(store)
     return IngestResult(
         ingested=tuple(p.given for p in done if p.old is None),
         replaced=tuple(p.given for p in done if p.old is not None),

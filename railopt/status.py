@@ -39,6 +39,7 @@ import numpy as np
 from .monitor import GUARANTEE, Chart, InControl, chart, in_control
 from .report import interval
 from .store import AssessmentRecord, Store, StoreError
+from .unit_levels import corrected_history, fit_levels
 
 #: Charted batches the trend's slope is fitted to.
 TREND_BATCHES = 8
@@ -98,15 +99,27 @@ def guarantee_of(store: Store) -> float:
         ) from None
 
 
-def chart_of(store: Store, site: str) -> SiteChart:
-    """:func:`site_chart` of a site of ``store``, at the store's guarantee."""
-    return site_chart(store.history(site), guarantee_of(store))
+def histories(store: Store) -> dict:
+    """Every site's history (:meth:`Store.history`), by site."""
+    return {s: store.history(s) for s in store.sites()}
 
 
-def site_chart(history, guarantee: float = GUARANTEE) -> SiteChart:
+def network_chart(all_histories: dict, site: str, guarantee: float = GUARANTEE) -> SiteChart:
+    """:func:`site_chart` of ``site`` with its units' load levels from the network's other
+    sites (:mod:`railopt.unit_levels`; as assessed where they do not tell them)."""
+    return site_chart(all_histories[site], guarantee, fit_levels(all_histories, left_out=site))
+
+
+def chart_of(store: Store, site: str, all_histories: dict | None = None) -> SiteChart:
+    """:func:`network_chart` of a site of ``store``, at the store's guarantee."""
+    return network_chart(all_histories or histories(store), site, guarantee_of(store))
+
+
+def site_chart(history, guarantee: float = GUARANTEE, levels=None) -> SiteChart:
     """The chart of a site (:mod:`railopt.monitor`): its batches that are not baselines,
-    have a D1 and end after its latest healthy baseline."""
-    history = tuple(history)
+    have a D1 and end after its latest healthy baseline; with ``levels``
+    (:class:`railopt.unit_levels.UnitLevels`) their units' level differences taken out."""
+    history = corrected_history(history, levels)
     healthy = [r for r in history if r.batch.healthy is True]
     last = max((r.batch.period_end for r in healthy), default=None)
     charted = tuple(
@@ -139,9 +152,9 @@ def _latest(r: AssessmentRecord) -> dict:
     }
 
 
-def site_status(store: Store, site: str) -> dict:
+def site_status(store: Store, site: str, all_histories: dict | None = None) -> dict:
     """The ``status --json`` entry of one site (module doc)."""
-    sc = chart_of(store, site)
+    sc = chart_of(store, site, all_histories)
     state = store.alarm(site) or sc.alarm_state()
     stat = sc.chart.statistic
     return {
@@ -163,7 +176,8 @@ def site_status(store: Store, site: str) -> dict:
 
 def status_json(store: Store) -> dict:
     """``{"sites": [...]}`` of every site of the store."""
-    sites = [site_status(store, s) for s in store.sites()]
+    every = histories(store)
+    sites = [site_status(store, s, every) for s in store.sites()]
     chances = [s["false_alarm_chance_52"] for s in sites if s["false_alarm_chance_52"] is not None]
     return {"sites": sites, "expected_false_alarms_52": float(sum(chances))}
 
@@ -209,6 +223,8 @@ __all__ = [
     "SiteChart",
     "chart_of",
     "guarantee_of",
+    "histories",
+    "network_chart",
     "site_chart",
     "site_status",
     "status_json",

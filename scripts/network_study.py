@@ -98,10 +98,33 @@ def network(n_sites: int, weeks: int, baselines: int, n_degrading: int, seed: in
     return sites
 
 
-def scenario_toml(site: SiteSpec, weeks: int, runs: int, units: str = "per-batch") -> str:
+def fleet_size(units: str) -> int | None:
+    """N of ``--units fleet:N`` (one fleet of N units for the whole network), else None."""
+    return int(units.split(":", 1)[1]) if units.startswith("fleet:") else None
+
+
+def roster(site: SiteSpec, weeks: int, units: str, seed: int) -> list[int]:
+    """The unit (1..N) of the network's fleet that records each week at ``site``: drawn
+    per site and week, as the routes' timetables put the units on the line."""
+    n = fleet_size(units)
+    rng = np.random.default_rng([seed, 1, int(site.id.split("-")[-1])])
+    return [int(u) for u in rng.integers(1, n + 1, weeks)]
+
+
+def scenario_toml(
+    site: SiteSpec, weeks: int, runs: int, units: str = "per-batch", seed: int = 0
+) -> str:
     loss = [round(float(x), 4) for x in site.loss(weeks)]
     names = [f"week-{w + 1:02d}" for w in range(weeks)]
-    fleet = "" if units == "per-batch" else f"\n[vehicle]\nunits = {int(units)}\n"
+    if units == "per-batch":
+        fleet = ""
+    elif fleet_size(units):  # one fleet for the whole network: its own seed, a roster
+        fleet = (
+            f"\n[vehicle]\nunits = {fleet_size(units)}\nfleet_seed = {seed}\n"
+            f"roster = {roster(site, weeks, units, seed)}\n"
+        )
+    else:
+        fleet = f"\n[vehicle]\nunits = {int(units)}\n"
     return (
         f'extends = "{BASE}"\n\n[scenario]\nseed = {site.seed}\nruns = {runs}\n\n'
         f'[site]\nid = "{site.id}"\n\n[bridge]\nspan_m = {site.span_m}\n'
@@ -116,12 +139,19 @@ def period(week: int) -> dict:
 
 
 def simulate_site(
-    site: SiteSpec, weeks: int, runs: int, baselines: int, out: Path, units: str = "per-batch"
+    site: SiteSpec,
+    weeks: int,
+    runs: int,
+    baselines: int,
+    out: Path,
+    units: str = "per-batch",
+    seed: int = 0,
 ) -> list[Path]:
-    """The site's batches (cached), each with its period, flag and its unit's id."""
+    """The site's batches (cached), each with its period, flag and its unit's id (a
+    site's own fleet: prefixed with the site; the network's: ``fleet-unit-k``)."""
     folder = out / site.id
     toml = out / f"{site.id}.toml"
-    text = scenario_toml(site, weeks, runs, units)
+    text = scenario_toml(site, weeks, runs, units, seed)
     paths = [folder / f"profile-1_week-{w + 1:02d}" for w in range(weeks)]  # the simulator's
     cached = toml.exists() and toml.read_text() == text
     if not (cached and all((p / "truth.json").is_file() for p in paths)):
@@ -133,8 +163,9 @@ def simulate_site(
         meta = json.loads((p / "batch.json").read_text())
         meta["period"] = period(w)
         meta["site"]["healthy"] = True if w < baselines else None
-        unit = str(meta["vehicle"]["unit_id"])
-        meta["vehicle"]["unit_id"] = unit if unit.startswith(site.id) else f"{site.id}-{unit}"
+        unit = str(meta["vehicle"]["unit_id"]).split("unit-")[-1]
+        owner = "fleet" if fleet_size(units) else site.id
+        meta["vehicle"]["unit_id"] = f"{owner}-unit-{unit}"
         (p / "batch.json").write_text(json.dumps(meta, indent=1) + "\n")
     return paths
 
@@ -409,14 +440,19 @@ def parse(argv):
     ap.add_argument("--guarantee", type=float, help="the store's alarm guarantee (ingest)")
     ap.add_argument("--units", default="per-batch",
                     help="each site's fleet: 'per-batch' (a new unit every batch) or its size N "
-                         "(each batch by one of N units, so units recur)")  # fmt: skip
+                         "(each batch by one of N units, so units recur); 'fleet:N': one "
+                         "fleet of N units for the whole network, each week's batch of a "
+                         "site by one of them")  # fmt: skip
+    ap.add_argument("--score-only", action="store_true",
+                    help="score the store OUT/store as it is (no ingest)")  # fmt: skip
     ap.add_argument("--dask", help="ingest on Dask (local, local:N, tcp://...)")
     ap.add_argument("--speedup-batches", type=int, default=0, help="0: no speed-up run")
     ap.add_argument("--speedup-only", action="store_true", help="simulate (cached), speed-up")
     ap.add_argument("--page", type=Path, help="write the measurement page (docs/network-study.md)")
     args = ap.parse_args(argv)
-    if args.units != "per-batch" and not (args.units.isdigit() and int(args.units) >= 1):
-        ap.error(f"--units must be 'per-batch' or a fleet size >= 1, got {args.units!r}")
+    n = args.units.removeprefix("fleet:")
+    if args.units != "per-batch" and not (n.isdigit() and int(n) >= 1):
+        ap.error(f"--units must be 'per-batch', N or fleet:N (N >= 1), got {args.units!r}")
     return args
 
 
@@ -427,7 +463,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     out_b = args.out / "batches"
     paths = {
-        s.id: simulate_site(s, args.weeks, args.runs, args.baselines, out_b, args.units)
+        s.id: simulate_site(
+            s, args.weeks, args.runs, args.baselines, out_b, args.units, args.seed
+        )
         for s in sites
     }
     t_sim = time.perf_counter() - t0
@@ -436,8 +474,11 @@ def main(argv=None) -> int:
         print(speedup_line(speedup(first_batches(paths, sites, args), args.out)))
         return 0
     store_dir = args.out / "store"
-    shutil.rmtree(store_dir, ignore_errors=True)
-    seconds = ingest_weeks(paths, args.weeks, store_dir, args.dask, args.guarantee)
+    if args.score_only:
+        seconds = json.loads((args.out / "summary.json").read_text())["ingest_seconds"]
+    else:
+        shutil.rmtree(store_dir, ignore_errors=True)
+        seconds = ingest_weeks(paths, args.weeks, store_dir, args.dask, args.guarantee)
     cores = min(os.cpu_count() or 1, args.sites)
     n_batches = len(sites) * args.weeks
     store = Store.open(store_dir)

@@ -39,7 +39,11 @@ optional and defaults as shown in :data:`DEFAULTS`):
   each batch recorded by another unit, its globals drawn anew with
   ``global_noise_sd``, as batches of a fleet come; an integer N: a fleet of N units,
   each batch recorded by one of them drawn at random, so units recur), ``name_units``
-  (write the unit as ``vehicle.unit_id``; false: the records do not say which unit ran).
+  (write the unit as ``vehicle.unit_id``; false: the records do not say which unit ran),
+  ``fleet_seed`` (with a fleet of N units: their globals drawn from this seed instead of
+  the scenario's, so scenarios of several sites share one fleet, as a network's routes
+  do) and ``roster`` (with a fleet: the unit, 1..N, that records each batch, in the
+  simulator's batch order, instead of a random one).
 - ``[gps]`` ``sd`` (relative speed error), ``large_probability``, ``large_range``
   (relative size of an occasional large error).
 - ``[noise]`` ``relative_rms`` (white noise, fraction of each channel's RMS),
@@ -102,6 +106,8 @@ DEFAULTS = {
         "same_fleet": False,
         "units": "one",
         "name_units": True,
+        "fleet_seed": None,
+        "roster": None,
     },
     "gps": {"sd": 0.0, "large_probability": 0.0, "large_range": [0.05, 0.10]},
     "noise": {"relative_rms": 0.0, "acc_bias_mps2": 0.0, "rate_bias_radps": 0.0},
@@ -310,6 +316,19 @@ def _validate_vehicle(veh: dict, path: Path) -> None:
         )
     if not isinstance(veh["name_units"], bool):
         raise InputError(f"{path}: vehicle.name_units must be true or false")
+    seed = veh["fleet_seed"]
+    if seed is not None and (not fleet or not isinstance(seed, int) or isinstance(seed, bool)):
+        raise InputError(f"{path}: vehicle.fleet_seed must be an integer, with units = N")
+    roster = veh["roster"]
+    if roster is not None and not (
+        fleet
+        and isinstance(roster, list)
+        and roster
+        and all(isinstance(u, int) and not isinstance(u, bool) and 1 <= u <= units for u in roster)
+    ):
+        raise InputError(
+            f"{path}: vehicle.roster must be a non-empty list of units 1..N, with units = N"
+        )
     rng = veh["speed_range_mps"]
     if not isinstance(rng, list) or len(rng) != 2 or rng[0] > rng[1]:
         raise InputError(f"{path}: vehicle.speed_range_mps must be [low, high]")

@@ -106,13 +106,16 @@ def _unit_globals(seed: int, unit: int, vehicle, sd: float) -> dict:
     return actual if model == CARRIAGE else actual | {"m_w": float(vehicle.m_w)}
 
 
-def _unit_of(units, b: int, seed: int) -> int:
+def _unit_of(units, b: int, seed: int, roster=None) -> int:
     """The unit that records batch ``b``: 0 (the one unit), ``b + 1`` (a unit per batch)
-    or, for a fleet of N units, one of 1..N drawn from the fleet's own stream."""
+    or, for a fleet of N units, the roster's (cycled) or one of 1..N drawn from the
+    fleet's own stream."""
     if units == "one":
         return 0
     if units == "per-batch":
         return b + 1
+    if roster:
+        return int(roster[b % len(roster)])
     return 1 + int(_rng(seed, _FLEET, b).integers(int(units)))
 
 
@@ -187,6 +190,8 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
     model = vehicle.model
     sd = veh_cfg["global_noise_sd"]
     actual_full = _unit_globals(seed, 0, vehicle, sd)
+    # A fleet shared by several scenarios (sites) draws its units from its own seed.
+    fleet_seed = seed if veh_cfg["fleet_seed"] is None else int(veh_cfg["fleet_seed"])
     local_mean = {k: float(getattr(vehicle, k)) for k in LOCAL_KEYS[model]}
     length = float(vehicle.system().axle_offsets_m[-1])
     span = float(br["span_m"])
@@ -208,7 +213,7 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
         for v_fixed in speed_axis:
             for s, d in enumerate(damage):
                 b = len(batches)
-                unit = _unit_of(veh_cfg["units"], b, seed)
+                unit = _unit_of(veh_cfg["units"], b, seed, veh_cfg["roster"])
                 parts = ([f"profile-{p + 1}"] if with_profile else []) + (
                     [f"speed-{v_fixed:g}"] if v_fixed is not None else []
                 )
@@ -229,7 +234,9 @@ def plan_scenario(problem, runs: int | None = None, seed: int | None = None) -> 
                         healthy=True if d == 0 else None,
                         runs=plans,
                         unit_id=f"unit-{max(unit, 1)}" if veh_cfg["name_units"] else None,
-                        actual=_unit_globals(seed, unit, vehicle, sd) if unit else actual_full,
+                        actual=_unit_globals(fleet_seed, unit, vehicle, sd)
+                        if unit
+                        else actual_full,
                     )
                 )
     return Plan(
