@@ -150,7 +150,7 @@ def _log_arl_gap(lam: float, h: float, shift: float, target: float) -> float:
     return min(math.log(a) - math.log(target), 40.0) if 0 < a < math.inf else 40.0
 
 
-@lru_cache(maxsize=256)
+@lru_cache(maxsize=4096)  # a network's replay charts hundreds of sites' offsets
 def limit_for_arl(lam: float = LAMBDA, arl0: float = ARL0, shift: float = 0.0) -> float:
     """The limit h at which :func:`arl` at ``shift`` (0: in control) is ``arl0``.
 

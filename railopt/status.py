@@ -9,7 +9,8 @@ chart of :mod:`railopt.monitor`: ``ingest`` stores its state, ``status`` reads i
     {"sites": [{"site_id": ..., "batches": n, "baselines": n,
                 "latest": {"path": ..., "period_start": ..., "period_end": ...,
                            "healthy": ..., "D1_percent": ..., "D2_percent": ...,
-                           "D1_ci95": [lo, hi], "D2_ci95": [lo, hi], "error": ...},
+                           "D1_ci95": [lo, hi], "D2_ci95": [lo, hi], "error": ...,
+                           "network_level": null | {"delta_percent": ..., ...}},
                 "alarm": true | false, "alarm_since": <period_end or null>,
                 "ewma": Z, "limit": h, "shared_sd_percent": τ,
                 "detectable_percent": the step of D1 seen within 4 batches or null,
@@ -23,6 +24,12 @@ were it healthy, would alarm within 52 batches of a fresh chart (its limit and i
 baselines' shared error: :meth:`railopt.monitor.Chart.false_alarm_chance`); their sum
 over the sites is the false alarms a year of weekly batches would bring if none were
 damaged: what the store's guarantee (``ingest --guarantee``) trades against detection.
+
+Where the batches name their units and the units run over other sites of the store,
+D1, D2 and their intervals (in ``latest``, the chart and ``trend``) have the unit's load
+level against its baselines' taken out (:mod:`railopt.unit_levels`): ``network_level``
+gives the level difference taken out (``delta_percent``, its sd) and the values as
+assessed (``as_assessed``); null where the network cannot tell the levels.
 
 ``location`` is null: D1 and D2 are mid-span and area indicators of the whole span, and
 railopt does not locate damage. ``trend_points_per_week`` is the least-squares slope of
@@ -149,6 +156,7 @@ def _latest(r: AssessmentRecord) -> dict:
         "D1_ci95": None if r.d1_ci is None else list(r.d1_ci),
         "D2_ci95": None if r.d2_ci is None else list(r.d2_ci),
         "error": r.error,
+        "network_level": r.row.get("network_level"),
     }
 
 

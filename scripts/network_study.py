@@ -36,7 +36,8 @@ from dataclasses import asdict, dataclass
 from datetime import date, timedelta
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: the Markov chains' solves
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -50,7 +51,7 @@ from railopt.monitor import (  # noqa: E402
     loss_history,
 )
 from railopt.simulate.scenarios import simulate_scenario  # noqa: E402
-from railopt.status import site_chart  # noqa: E402
+from railopt.status import guarantee_of, histories, network_chart  # noqa: E402
 from railopt.store import Store  # noqa: E402
 
 BASE = ROOT / "problems" / "blind-test.toml"
@@ -190,13 +191,28 @@ def ingest_weeks(
     return seconds
 
 
-def score_site(site: SiteSpec, weeks: int, store: Store, guarantee: float | None = None) -> dict:
-    """The site's alarm against its truth; delays in batches (weeks). ``guarantee``: chart
-    it at that one instead of the store's (the same stored D)."""
-    history = store.history(site.id)
-    sc = site_chart(history) if guarantee is None else site_chart(history, guarantee)
-    week_of = {date.fromisoformat(period(w)["end"]).isoformat(): w for w in range(weeks)}
-    alarm_week = None if sc.alarm_since is None else week_of[sc.alarm_since]
+def replay(store: Store, weeks: int, guarantee: float | None = None) -> tuple[dict, dict]:
+    """Each site's alarm as ``railopt status`` would have shown it week by week: the week
+    (0-based) its alarm was first raised, charting each week with the store's batches up
+    to that week's end (the network's unit levels fitted again each week, so no batch's
+    correction uses a later one), and each site's chart at the last week."""
+    every = histories(store)
+    g = guarantee_of(store) if guarantee is None else guarantee
+    raised, last = {}, {}
+    for w in range(weeks):
+        end = period(w)["end"]
+        now = {s: [r for r in h if r.batch.period_end <= end] for s, h in every.items()}
+        for s in now:
+            last[s] = network_chart(now, s, g)
+            if s not in raised and last[s].chart.alarm_index is not None:
+                raised[s] = w
+    return raised, last
+
+
+def score_site(site: SiteSpec, weeks: int, raised: dict, sc) -> dict:
+    """The site's alarm against its truth; delays in batches (weeks). ``raised``: the
+    week each site's alarm was first raised (:func:`replay`); ``sc``: its last chart."""
+    alarm_week = raised.get(site.id)
     loss = site.loss(weeks)
     reach = np.flatnonzero(loss >= THRESHOLD)
     reach_week = int(reach[0]) if len(reach) else None
@@ -212,6 +228,11 @@ def score_site(site: SiteSpec, weeks: int, store: Store, guarantee: float | None
             alarm_week is not None and (site.kind is None or alarm_week < site.onset)
         ),
         "D1": [r.d1 for r in sc.history],
+        "D1_as_assessed": [
+            (r.row.get("network_level") or {}).get("as_assessed", {}).get("D1_percent", r.d1)
+            for r in sc.history
+        ],
+        "corrected": sum("network_level" in r.row for r in sc.charted),
         "sd": [float(x) for x in sc.chart.sd_percent],
         "z": [float(x) for x in sc.chart.z],
         "tau": sc.chart.shared_sd_percent,
@@ -226,6 +247,13 @@ def score_site(site: SiteSpec, weeks: int, store: Store, guarantee: float | None
         out["mc_within_4"] = float(np.mean((mc >= 0) & (mc <= 4)))
         out["mc_before_3"] = float(np.mean(mc < 0))
     return out
+
+
+def score_all(sites, weeks: int, store: Store, guarantee: float | None = None) -> list[dict]:
+    """:func:`score_site` of every site, from one :func:`replay` (at ``guarantee``: the
+    store's by default; the same stored D)."""
+    raised, last = replay(store, weeks, guarantee)
+    return [score_site(s, weeks, raised, last[s.id]) for s in sites]
 
 
 #: Guarantees of the trade-off table (``ingest --guarantee``).
@@ -250,7 +278,7 @@ def guarantee_rows(sites, scores, weeks: int, baselines: int, store: Store) -> l
             loss = np.minimum(loss_history(weeks, onset, kind, size), MAX_LOSS)
             d = detection_delays(loss, sigma, THRESHOLD, 2000, h=h, offset_sd=tau)
             within.append(float(np.mean((d >= 0) & (d <= 4))))
-        measured = [score_site(s, weeks, store, g) for s in sites]
+        measured = score_all(sites, weeks, store, g)
         delays = [m["delay_batches"] for m, s in zip(measured, sites, strict=True) if s.kind]
         rows.append(
             {
@@ -373,10 +401,15 @@ def scores_table(sites: list[SiteSpec], scores: list[dict]) -> str:
 
 PAGE_INTRO = """\
 Each site is a scenario of `problems/blind-test.toml` with its own seed (its own track
-and vehicles) and span, recorded week by week by its fleet (`--units`); the first
-`--baselines` weeks are marked healthy, the degrading sites lose EI from an onset week
-on, sudden or gradual. One `ingest` per week into one store, then each site's alarm
-against the truth: the delay in batches from the week its loss reaches 3 % to the alarm,
+and vehicles) and span, recorded week by week (`--units`: a new unit every batch, a
+fleet of N units per site, or `fleet:N`, one fleet of N named units for the whole
+network, each site's batch of a week by one of them); the first `--baselines` weeks
+are marked healthy, the degrading sites lose EI from an onset week on, sudden or
+gradual. One `ingest` per week into one store, then each site's alarm against the
+truth, as `railopt status` showed it week by week (each week charted with the batches
+up to its end, the network's unit levels fitted again: `railopt/unit_levels.py`, which
+takes a named unit's level out where it ran over three or more other sites): the delay
+in batches from the week its loss reaches 3 % to the week the alarm was first raised,
 and false alarms (healthy sites, or before onset). The MC columns are what the alarm
 rule gives where D1 is the loss plus N(0, σ²) noise at the site's median σ, the part
 of a batch's error its own (runs, unit), with the site's limit h, set for the shared
@@ -463,9 +496,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     out_b = args.out / "batches"
     paths = {
-        s.id: simulate_site(
-            s, args.weeks, args.runs, args.baselines, out_b, args.units, args.seed
-        )
+        s.id: simulate_site(s, args.weeks, args.runs, args.baselines, out_b, args.units, args.seed)
         for s in sites
     }
     t_sim = time.perf_counter() - t0
@@ -482,7 +513,7 @@ def main(argv=None) -> int:
     cores = min(os.cpu_count() or 1, args.sites)
     n_batches = len(sites) * args.weeks
     store = Store.open(store_dir)
-    scores = [score_site(s, args.weeks, store) for s in sites]
+    scores = score_all(sites, args.weeks, store)
     trade = guarantee_rows(sites, scores, args.weeks, args.baselines, store)
     store.close()
     table = scores_table(sites, scores)
@@ -519,6 +550,12 @@ def main(argv=None) -> int:
             + ("–" if means is None else f"{means:.2f}")
             + f" (against the median τ/σ {np.median(tau_ratio(scores)):.2f}, the shared part)"
         )
+    n_corr = sum(sc["corrected"] for sc in scores)
+    n_chart = sum(len(sc["z"]) for sc in scores)
+    notes.append(
+        f"charted batches whose unit's level the network's other sites took out "
+        f"(railopt/unit_levels.py): {n_corr} of {n_chart}"
+    )
     false = [sc["site"] for sc in scores if sc["false_alarm"]]
     notes.append(f"false alarms: {', '.join(false) if false else 'none'}")
     if args.speedup_batches:

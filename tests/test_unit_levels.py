@@ -127,7 +127,7 @@ def test_what_the_records_cannot_tell_is_left_alone():
     out = corrected_history(hist["site-01"], lv)
     assert out[20] is lone and out[21] is not hist["site-01"][21]
     # units seen at fewer than MIN_SITES other sites
-    few = {s: hist[s] for s in list(hist)[: MIN_SITES]}
+    few = {s: hist[s] for s in list(hist)[:MIN_SITES]}
     lv_few = fit_levels(few, left_out="site-01")
     assert lv_few is None or not any(lv_few.usable(u) for u in lv_few.units)
     # unnamed units: nothing to fit, nothing changed
