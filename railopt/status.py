@@ -218,12 +218,24 @@ def status_table(data: dict) -> str:
     header = ["site", "batches", "latest", "D1", "D1 95 %", "D2", "D2 95 %", "location"]
     header += ["trend D1", "EWMA / limit", "sees (4 batches)", "alarm"]
     watched = sum(s["false_alarm_chance_52"] is not None for s in data["sites"])
-    return markdown_table(header, rows) + (
-        f"\n\nFalse alarms the rule expects in {YEAR_BATCHES} batches of each of the "
-        f"{watched} charted sites were none damaged: "
-        f"{data['expected_false_alarms_52']:.2f} (its guarantee sets it: ingest --guarantee)"
-        if watched
+    levelled = sum(bool((s["latest"] or {}).get("network_level")) for s in data["sites"])
+    note = (
+        f"\n\nThe latest D1, D2 of {levelled} site(s): their unit's load level against their "
+        "baselines' taken out, from the units' batches at the other sites (network_level "
+        "in --json)"
+        if levelled
         else ""
+    )
+    return (
+        markdown_table(header, rows)
+        + note
+        + (
+            f"\n\nFalse alarms the rule expects in {YEAR_BATCHES} batches of each of the "
+            f"{watched} charted sites were none damaged: "
+            f"{data['expected_false_alarms_52']:.2f} (its guarantee sets it: ingest --guarantee)"
+            if watched
+            else ""
+        )
     )
 
 

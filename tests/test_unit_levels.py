@@ -6,14 +6,16 @@ cannot tell is left alone, and the corrected intervals hold."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from datetime import date, timedelta
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from railopt.ingest import update_alarm
-from railopt.status import network_chart, site_chart
+from railopt.status import network_chart, site_chart, status_json, status_table
 from railopt.store import AssessmentRecord, BatchRecord, Store
 from railopt.unit_levels import (
     MIN_SITES,
@@ -118,9 +120,7 @@ def test_what_the_records_cannot_tell_is_left_alone():
     hist, _, _ = network(5)
     # a unit seen at no other site: the records of it stay as assessed
     lone = hist["site-01"][20]
-    lone = AssessmentRecord(
-        BatchRecord(**{**lone.batch.__dict__, "unit_id": "unit-new"}), *list(lone.__dict__.values())[1:]
-    )  # fmt: skip
+    lone = replace(lone, batch=replace(lone.batch, unit_id="unit-new"))
     hist["site-01"][20] = lone
     lv = fit_levels(hist, left_out="site-01")
     assert not lv.usable("unit-new")
@@ -167,14 +167,39 @@ def test_a_4_percent_step_alarms_within_4_batches_with_the_network_not_without()
     assert all(network_chart(hist, s).chart.alarm_index is None for s in list(hist)[1:])
 
 
-def test_an_alarm_stays_until_a_baseline_after_it(tmp_path):
-    store = Store.create(tmp_path / "st")
-    hist, _, _ = network(2, n_sites=1, weeks=12, losses={"site-01": step(12, 6, 8.0)})
+def _store(folder, hist) -> Store:
+    """A store holding the records of ``hist`` as their assessments."""
+    store = Store.create(folder)
     with store.transaction():
-        for r in hist["site-01"]:
-            fields = {k: v for k, v in r.batch.__dict__.items() if k != "id"}
-            bid = store.insert_batch(fields, b"")
-            store.put_assessment(bid, {"D1_percent": r.d1, "D1_ci95": list(r.d1_ci)} | r.row, 4)
+        for recs in hist.values():
+            for r in recs:
+                fields = {k: v for k, v in r.batch.__dict__.items() if k != "id"}
+                bid = store.insert_batch(fields, b"")
+                row = {"D1_percent": r.d1, "D1_ci95": list(r.d1_ci)}
+                row |= {"D2_percent": r.d2, "D2_ci95": list(r.d2_ci)} | r.row
+                store.put_assessment(bid, row, 4)
+    return store
+
+
+def test_status_gives_the_levelled_d_and_what_was_taken_out(tmp_path):
+    hist, _, _ = network(8, n_sites=8, weeks=20)
+    store = _store(tmp_path / "st", hist)
+    data = status_json(store)
+    latest = {s["site_id"]: s["latest"] for s in data["sites"]}
+    for site, recs in hist.items():
+        lv = fit_levels(hist, left_out=site)
+        want = lv.correct(recs[-1], baseline_shares(recs))
+        got = latest[site]
+        assert got["D1_percent"] == pytest.approx(want.d1)
+        assert got["network_level"]["as_assessed"]["D1_percent"] == pytest.approx(recs[-1].d1)
+    assert "unit's load level" in status_table(data)
+    store.close()
+
+
+def test_an_alarm_stays_until_a_baseline_after_it(tmp_path):
+    hist, _, _ = network(2, n_sites=1, weeks=12, losses={"site-01": step(12, 6, 8.0)})
+    store = _store(tmp_path / "st", hist)
+    with store.transaction():
         update_alarm(store, "site-01")
     first = store.alarm("site-01")
     assert first["alarm"] == 1
