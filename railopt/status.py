@@ -17,7 +17,9 @@ chart of :mod:`railopt.monitor`: ``ingest`` stores its state, ``status`` reads i
                 "false_alarm_chance_52": the model's chance of a false alarm or null,
                 "trend_points_per_week": slope or null,
                 "location": null}],
-     "expected_false_alarms_52": their sum}
+     "expected_false_alarms_52": their sum,
+     "units": [{"unit_id": ..., "level_percent": ..., "sd_percent": ..., "sites": n,
+                "batches": n}]}
 
 ``false_alarm_chance_52`` is the chance, by the alarm rule's own model, that the site,
 were it healthy, would alarm within 52 batches of a fresh chart (its limit and its
@@ -29,7 +31,9 @@ Where the batches name their units and the units run over other sites of the sto
 D1, D2 and their intervals (in ``latest``, the chart and ``trend``) have the unit's load
 level against its baselines' taken out (:mod:`railopt.unit_levels`): ``network_level``
 gives the level difference taken out (``delta_percent``, its sd) and the values as
-assessed (``as_assessed``); null where the network cannot tell the levels.
+assessed (``as_assessed``); null where the network cannot tell the levels. ``units``
+lists each named unit's level (its load against the fleet's mean, from every site's
+batches; empty where the records name too few units).
 
 ``location`` is null: D1 and D2 are mid-span and area indicators of the whole span, and
 railopt does not locate damage. ``trend_points_per_week`` is the least-squares slope of
@@ -44,9 +48,9 @@ from datetime import date
 import numpy as np
 
 from .monitor import GUARANTEE, Chart, InControl, chart, in_control
-from .report import interval
+from .report import interval, markdown_table
 from .store import AssessmentRecord, Store, StoreError
-from .unit_levels import corrected_history, fit_levels
+from .unit_levels import corrected_history, fit_levels, unit_table
 
 #: Charted batches the trend's slope is fitted to.
 TREND_BATCHES = 8
@@ -187,12 +191,15 @@ def status_json(store: Store) -> dict:
     every = histories(store)
     sites = [site_status(store, s, every) for s in store.sites()]
     chances = [s["false_alarm_chance_52"] for s in sites if s["false_alarm_chance_52"] is not None]
-    return {"sites": sites, "expected_false_alarms_52": float(sum(chances))}
+    return {
+        "sites": sites,
+        "expected_false_alarms_52": float(sum(chances)),
+        "units": unit_table(fit_levels(every)),
+    }
 
 
 def status_table(data: dict) -> str:
     """The sites as a Markdown table (``railopt status`` without ``--json``)."""
-    from .report import markdown_table
 
     rows = []
     for s in data["sites"]:
@@ -226,17 +233,32 @@ def status_table(data: dict) -> str:
         if levelled
         else ""
     )
-    return (
-        markdown_table(header, rows)
-        + note
-        + (
-            f"\n\nFalse alarms the rule expects in {YEAR_BATCHES} batches of each of the "
-            f"{watched} charted sites were none damaged: "
-            f"{data['expected_false_alarms_52']:.2f} (its guarantee sets it: ingest --guarantee)"
-            if watched
-            else ""
-        )
+    false = (
+        f"\n\nFalse alarms the rule expects in {YEAR_BATCHES} batches of each of the "
+        f"{watched} charted sites were none damaged: "
+        f"{data['expected_false_alarms_52']:.2f} (its guarantee sets it: ingest --guarantee)"
+        if watched
+        else ""
     )
+    return markdown_table(header, rows) + note + false + _units_table(data.get("units"))
+
+
+def _units_table(units) -> str:
+    """The fleet's units of ``status --json`` as a Markdown table ('' without)."""
+    if not units:
+        return ""
+    rows = [
+        [
+            u["unit_id"],
+            f"{u['level_percent']:+.2f} %",
+            f"{u['sd_percent']:.2f}",
+            u["sites"],
+            u["batches"],
+        ]  # fmt: skip
+        for u in units
+    ]
+    head = ["unit", "load level against the fleet's mean", "sd (points)", "sites", "batches"]
+    return "\n\nThe fleet's units, from every site's batches:\n\n" + markdown_table(head, rows)
 
 
 __all__ = [

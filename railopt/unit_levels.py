@@ -251,6 +251,23 @@ def fit_levels(histories: Mapping[str, Sequence], left_out: str | None = None):
     )
 
 
+def unit_table(levels: UnitLevels | None) -> list[dict]:
+    """Each unit's fitted level, % (its load against the fleet's mean: what a fleet's
+    manager may weigh), with its sd and the sites and batches it was seen at."""
+    if levels is None:
+        return []
+    return [
+        {
+            "unit_id": u,
+            "level_percent": 100.0 * float(np.expm1(lev)),
+            "sd_percent": 100.0 * math.sqrt(max(var, 0.0)),
+            "sites": int(levels.sites[u]),
+            "batches": int(levels.records[u]),
+        }
+        for u, lev, var in zip(levels.units, levels.level, np.diag(levels.cov), strict=True)
+    ]
+
+
 def corrected_history(history: Sequence, levels: UnitLevels | None) -> tuple:
     """A site's history with every record :meth:`UnitLevels.correct`-ed (as it is
     without ``levels``)."""
@@ -268,4 +285,5 @@ __all__ = [
     "baseline_shares",
     "corrected_history",
     "fit_levels",
+    "unit_table",
 ]

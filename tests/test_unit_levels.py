@@ -182,7 +182,7 @@ def _store(folder, hist) -> Store:
 
 
 def test_status_gives_the_levelled_d_and_what_was_taken_out(tmp_path):
-    hist, _, _ = network(8, n_sites=8, weeks=20)
+    hist, levels, _ = network(8, n_sites=8, weeks=20)
     store = _store(tmp_path / "st", hist)
     data = status_json(store)
     latest = {s["site_id"]: s["latest"] for s in data["sites"]}
@@ -193,6 +193,12 @@ def test_status_gives_the_levelled_d_and_what_was_taken_out(tmp_path):
         assert got["D1_percent"] == pytest.approx(want.d1)
         assert got["network_level"]["as_assessed"]["D1_percent"] == pytest.approx(recs[-1].d1)
     assert "unit's load level" in status_table(data)
+    # the units' levels: each against the fleet's mean, as drawn (within its sd)
+    true = dict(zip([f"unit-{k + 1}" for k in range(8)], levels - levels.mean(), strict=True))
+    for u in data["units"]:
+        want = 100 * np.expm1(true[u["unit_id"]])
+        assert abs(u["level_percent"] - want) <= 5 * u["sd_percent"] + 0.05
+    assert "The fleet's units" in status_table(data)
     store.close()
 
 
