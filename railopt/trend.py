@@ -4,9 +4,13 @@
 ``period_start``, ``period_end``, ``healthy``, ``charted`` (on the alarm chart: not a
 baseline, after the latest one), ``D1_percent``, ``D1_lo``, ``D1_hi``, ``D2_percent``,
 ``D2_lo``, ``D2_hi`` (%), and for charted batches ``sd_percent`` (σᵢ, points), ``z``,
-``ewma`` (Zᵢ), ``limit`` (h) and ``alarm`` (1 from the batch that raised it on).
+``ewma`` (Zᵢ), ``limit`` (h) and ``alarm`` (1 from the batch that raised it on), then
+``unit_id``, and where the network's other sites told the batch's unit's load level
+(:mod:`railopt.unit_levels`) the level difference taken out, ``level_delta_percent``,
+and D1 as assessed, ``D1_as_assessed``.
 ``trend.png``: D1 and D2 with their 95 % intervals against period end (baselines
-hollow), the alarm's first batch marked; below, the EWMA statistic with its limit.
+hollow; D1 as assessed grey where the unit's level was taken out), the alarm's first
+batch marked; below, the EWMA statistic with its limit.
 """
 
 from __future__ import annotations
@@ -36,6 +40,9 @@ COLUMNS = (
     "ewma",
     "limit",
     "alarm",
+    "unit_id",
+    "level_delta_percent",
+    "D1_as_assessed",
 )
 
 
@@ -58,7 +65,12 @@ def trend_rows(sc: SiteChart) -> list[dict]:
             "D2_percent": r.d2,
             "D2_lo": r.d2_ci[0] if r.d2_ci else None,
             "D2_hi": r.d2_ci[1] if r.d2_ci else None,
+            "unit_id": r.batch.unit_id,
         }
+        level = r.row.get("network_level")
+        if level:
+            row["level_delta_percent"] = level["delta_percent"]
+            row["D1_as_assessed"] = level["as_assessed"]["D1_percent"]
         if i is not None:
             row |= {
                 "sd_percent": float(sc.chart.sd_percent[i]),
@@ -110,6 +122,11 @@ def fig_trend(sc: SiteChart, rows: list[dict], path: Path, site: str) -> Path:
     fig, (ax, bx) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, height_ratios=(2, 1))
     _errorbars(ax, rows, "D1", "C0", "D1", -0.6)
     _errorbars(ax, rows, "D2", "C1", "D2", 0.6)
+    moved = [r for r in rows if r.get("D1_as_assessed") is not None]
+    if moved:
+        x = [date2num(date.fromisoformat(r["period_end"])) - 0.6 for r in moved]
+        ax.plot(x, [r["D1_as_assessed"] for r in moved], ".", color="0.6", ms=4,
+                label="D1 as assessed (its unit's level since taken out)")  # fmt: skip
     ax.axhline(0.0, color="0.6", lw=0.6)
     ax.set_ylabel("loss of EI, D (%)")
     ax.set_title(f"Site {site}: D over time, EWMA chart of D1")

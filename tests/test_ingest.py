@@ -411,7 +411,8 @@ def test_status_and_trend_of_a_site_that_degrades(standin, template, tmp_path, c
     assert main(["trend", "A", "--store", str(store), "--out", str(out)]) == 0
     rows = (out / "trend.csv").read_text().splitlines()
     assert len(rows) == 9 and rows[0].startswith("path,period_start,period_end")
-    assert [r.split(",")[-1] for r in rows[3:]] == ["0", "0", "0", "1", "1", "1"]
+    k = rows[0].split(",").index("alarm")
+    assert [r.split(",")[k] for r in rows[3:]] == ["0", "0", "0", "1", "1", "1"]
     assert (out / "trend.png").stat().st_size > 10_000
     # a stricter guarantee: the store keeps it and every site is re-charted at it
     limit = a["limit"]
