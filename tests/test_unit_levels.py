@@ -5,6 +5,7 @@ cannot tell is left alone, and the corrected intervals hold."""
 
 from __future__ import annotations
 
+import csv
 import math
 from dataclasses import replace
 from datetime import date, timedelta
@@ -17,6 +18,7 @@ from hypothesis import strategies as st
 from railopt.ingest import update_alarm
 from railopt.status import network_chart, site_chart, status_json, status_table
 from railopt.store import AssessmentRecord, BatchRecord, Store
+from railopt.trend import write_trend
 from railopt.unit_levels import (
     MIN_SITES,
     baseline_shares,
@@ -199,6 +201,16 @@ def test_status_gives_the_levelled_d_and_what_was_taken_out(tmp_path):
         want = 100 * np.expm1(true[u["unit_id"]])
         assert abs(u["level_percent"] - want) <= 5 * u["sd_percent"] + 0.05
     assert "The fleet's units" in status_table(data)
+    # trend.csv: the level difference taken out, and D1 as it was assessed
+    csv_path, png = write_trend(store, "site-02", tmp_path / "trend")
+    rows = list(csv.DictReader(csv_path.open()))
+    assert float(rows[-1]["D1_as_assessed"]) == pytest.approx(hist["site-02"][-1].d1)
+    delta = float(rows[-1]["level_delta_percent"]) / 100
+    as_assessed = float(rows[-1]["D1_as_assessed"]) / 100
+    assert float(rows[-1]["D1_percent"]) == pytest.approx(
+        100 * (1 - (1 - as_assessed) * math.exp(delta))
+    )  # y' = y − δ on y = −ln(1 − D)
+    assert png.stat().st_size > 10_000
     store.close()
 
 
