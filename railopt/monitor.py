@@ -168,8 +168,21 @@ def limit_for_guarantee(
 ) -> float:
     """The limit h of a site whose baselines' shared error has sd ``tau_over_sigma`` of its
     batches' own: the in-control ARL is ``arl0`` where the baselines are off by the
-    ``guarantee`` quantile of that error (module doc; the offset to 3 digits, as cached)."""
-    return limit_for_arl(lam, arl0, round(float(ndtri(guarantee)) * tau_over_sigma, 3))
+    ``guarantee`` quantile of that error (module doc). Interpolated linearly between the
+    cached limits at offsets :data:`OFFSET_STEP` apart (h is smooth in the offset: the
+    interpolation is within 1e-5 of the chain's own h, which a network's weekly charts,
+    each at its own offset, would otherwise solve for afresh)."""
+    offset = max(float(ndtri(guarantee)) * tau_over_sigma, 0.0)
+    k = math.floor(offset / OFFSET_STEP)
+    f = offset / OFFSET_STEP - k
+    h0 = limit_for_arl(lam, arl0, round(k * OFFSET_STEP, 9))
+    if f < 1e-12:
+        return h0
+    return h0 + f * (limit_for_arl(lam, arl0, round((k + 1) * OFFSET_STEP, 9)) - h0)
+
+
+#: Offsets (σ units) between the cached limits :func:`limit_for_guarantee` interpolates.
+OFFSET_STEP = 0.01
 
 
 #: Batches within which :func:`detectable_shift` asks a step of D1 to be seen on average.

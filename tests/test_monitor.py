@@ -98,7 +98,7 @@ def test_chart_splits_the_shared_part():
     assert c.offset == pytest.approx(Z90 * 0.75)
     strict = m.chart([0.0, 4.0, 0.0, 8.0], ci, base, [3.0] * 4, guarantee=0.99)
     assert strict.offset == pytest.approx(2.326348 * 0.75) and strict.limit > c.limit
-    assert c.limit == pytest.approx(m.limit_for_arl(m.LAMBDA, m.ARL0, round(c.offset, 3)))
+    assert c.limit == pytest.approx(m.limit_for_arl(m.LAMBDA, m.ARL0, c.offset), abs=1e-5)
     assert c.detectable_percent == pytest.approx(4.0 * m.detectable_shift(round(c.limit, 4)))
     assert m.chart([], [], base).detectable_percent is None
     assert c.false_alarm_chance(52) == pytest.approx(
