@@ -505,8 +505,9 @@ def main(argv=None) -> int:
         print(speedup_line(speedup(first_batches(paths, sites, args), args.out)))
         return 0
     store_dir = args.out / "store"
-    if args.score_only:
-        seconds = json.loads((args.out / "summary.json").read_text())["ingest_seconds"]
+    if args.score_only:  # the store's own run: its simulation and ingest times
+        before = json.loads((args.out / "summary.json").read_text())
+        seconds, t_sim = before["ingest_seconds"], before["simulate_seconds"]
     else:
         shutil.rmtree(store_dir, ignore_errors=True)
         seconds = ingest_weeks(paths, args.weeks, store_dir, args.dask, args.guarantee)
@@ -564,8 +565,10 @@ def main(argv=None) -> int:
     for n in notes:
         print(n)
     if args.page:
-        write_page(args.page, argv if argv is not None else sys.argv[1:],
-                   time.perf_counter() - t0, table, notes)  # fmt: skip
+        given = argv if argv is not None else sys.argv[1:]
+        spent = time.perf_counter() - t0 + (t_sim + sum(seconds) if args.score_only else 0.0)
+        # the page's command is the whole run's (a scoring alone gives the same page)
+        write_page(args.page, [a for a in given if a != "--score-only"], spent, table, notes)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"wrote {args.out / 'summary.json'}; railopt status --store {store_dir}")
     return 0
