@@ -6,20 +6,23 @@ against baselines of other units carries the difference (docs/fleet.md). But a u
 runs over many bridges, and its error is its own, the same on each: in a store of many
 sites, the batches a named unit (``vehicle.unit_id``) recorded share it. On the scale
 the vehicle acts on, y = −ln(1 − D1/100) (the log-ratio of a batch's line to its
-baselines' pooled one, :func:`railopt.damage.widened`), a record r of site s is::
+baselines' pooled one, :func:`railopt.damage.widened`), a batch r of site s that is not
+a baseline is::
 
-    y_r = β_s + ℓ_u(r) − Σ_V w_s,V ℓ_V + loss_r + e_r
+    y_r = b_s + ℓ_u(r) − Σ_V w_s,V ℓ_V + loss_r + e_r  =  β_s + ℓ_u(r) + loss_r + e_r
 
 with ℓ_u the level of unit u (ln), w_s,V the share (by runs) of unit V in the site's
-healthy baselines (against which every batch of the site, baselines included, is
-assessed), β_s the site's own offset (what the method leaves at that site, in the
-chart's μ₀ too), and e_r the rest (the runs, the unit's other properties). Only the
-levels' differences are identified (Σ ℓ = 0 here).
+healthy baselines (against which every later batch of the site is assessed), b_s what
+the method leaves at that site, and e_r the rest (the runs, the unit's other
+properties); β_s gathers the site's constants. A baseline's own D is its comparison with
+itself, 0, and tells nothing of its unit. Only the levels' differences are identified
+(Σ ℓ = 0 here).
 
 :func:`fit_levels` fits ℓ and β by robust least squares (scipy's ``least_squares``,
 soft-L1 loss at the residuals' own scale, so that damaged sites' records weigh little)
-over every site but the one to be charted (its own loss never enters its correction),
-then the covariance of ℓ from ordinary least squares on the inliers (|e| ≤ 3 scale).
+over the later batches of every site but the one to be charted (its own loss never
+enters its correction), then the covariance of ℓ from ordinary least squares on the
+inliers (|e| ≤ 3 scale).
 :meth:`UnitLevels.correct` takes a record's level difference δ_r = ℓ_u − Σ w ℓ_V out
 (y' = y − δ_r) and swaps the vehicles' part of its interval (``vehicle_sd_percent``)
 and of its baselines' shared error (``baseline_vehicle_sd_percent``) for what the
@@ -139,7 +142,7 @@ class UnitLevels:
         the whole line; module doc), or ``r`` itself where it, a baseline or the units do
         not allow it."""
         u = r.batch.unit_id
-        if _log_ratio(r.d1) is None or not shares:
+        if r.batch.healthy is True or _log_ratio(r.d1) is None or not shares:
             return r
         if not self.usable(u) or not all(map(self.usable, shares)):
             return r
@@ -200,7 +203,7 @@ def _rows(histories: Mapping[str, Sequence], left_out: str | None):
             continue
         for r in histories[s]:
             y = _log_ratio(r.d1)
-            if y is not None and r.batch.unit_id:
+            if y is not None and r.batch.unit_id and r.batch.healthy is not True:
                 vsd = _nth(r.row, "vehicle_sd_percent", 0)
                 out.append((k, r.batch.unit_id, shares, y, _run_var(r.d1, r.d1_ci, vsd)))
     return out, sites
@@ -210,7 +213,7 @@ def fit_levels(histories: Mapping[str, Sequence], left_out: str | None = None):
     """:class:`UnitLevels` from the stored histories of a network's sites (module doc),
     leaving ``left_out`` out; None where the records name too few units or sites."""
     rows, sites = _rows(histories, left_out)
-    units = sorted({r[1] for r in rows} | {v for r in rows for v in r[2]})
+    units = sorted({r[1] for r in rows})
     used_sites = sorted({r[0] for r in rows})
     if len(units) < 2 or len(rows) < 2 * (len(units) + len(used_sites)):
         return None
@@ -219,12 +222,9 @@ def fit_levels(histories: Mapping[str, Sequence], left_out: str | None = None):
     # Unknowns: ℓ of every unit but the first (ℓ_0 = 0, centred after), β of each site.
     A = np.zeros((len(rows), len(units) - 1 + len(used_sites)))
     y = np.array([r[3] for r in rows])
-    for i, (k, u, shares, _, _) in enumerate(rows):
-        g = np.zeros(len(units))
-        g[iu[u]] += 1.0
-        for v, w in shares.items():
-            g[iu[v]] -= w
-        A[i, : len(units) - 1] = g[1:]
+    for i, (k, u, *_) in enumerate(rows):
+        if iu[u]:
+            A[i, iu[u] - 1] = 1.0
         A[i, isite[k]] = 1.0
     x_ls, *_ = np.linalg.lstsq(A, y, rcond=None)
     scale = max(1.4826 * float(np.median(np.abs(A @ x_ls - y))), 1e-6)

@@ -51,7 +51,8 @@ def network(seed, n_sites=12, n_units=8, weeks=30, n_base=4, level_sd=0.02, run_
             losses=None, named=True, site_sd=0.0):  # fmt: skip
     """Histories of a network whose records follow the module's model: unit levels ℓ
     (sd ``level_sd``), site offsets (``site_sd``), losses (site → y per week) and run
-    scatter. Returns (histories, levels, true y of each record without ℓ)."""
+    scatter; each baseline's D is its comparison with itself, 0, as railopt's. Returns
+    (histories, levels, true y of each record without ℓ)."""
     rng = np.random.default_rng(seed)
     levels = rng.normal(0, level_sd, n_units)
     losses = losses or {}
@@ -64,10 +65,14 @@ def network(seed, n_sites=12, n_units=8, weeks=30, n_base=4, level_sd=0.02, run_
         loss = losses.get(site, np.zeros(weeks))
         recs = []
         for w in range(weeks):
+            unit = f"unit-{roster[w] + 1}" if named else None
+            if w < n_base:
+                recs.append(_record(site, w, unit, True, 0.0, run_sd, 0.0))
+                truth[(site, w)] = 0.0
+                continue
             clean = beta + loss[w]
             y = clean + levels[roster[w]] - base + rng.normal(0, run_sd)
-            unit = f"unit-{roster[w] + 1}" if named else None
-            recs.append(_record(site, w, unit, w < n_base, y, run_sd, math.sqrt(2) * level_sd))
+            recs.append(_record(site, w, unit, False, y, run_sd, math.sqrt(2) * level_sd))
             truth[(site, w)] = clean
         hist[site] = recs
     return hist, levels, truth
@@ -145,6 +150,9 @@ def test_corrected_intervals_hold_and_narrow():
     for site in hist:
         lv = fit_levels(hist, left_out=site)
         for r0, r in zip(hist[site], corrected_history(hist[site], lv), strict=True):
+            if r0.batch.healthy:  # a baseline against itself: left as it is
+                assert r is r0
+                continue
             d_true = 100 * (1 - math.exp(-truth[(site, r.batch.id)]))
             held += r.d1_ci[0] <= d_true <= r.d1_ci[1]
             n += 1
