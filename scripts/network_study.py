@@ -505,6 +505,7 @@ def main(argv=None) -> int:
         print(speedup_line(speedup(first_batches(paths, sites, args), args.out)))
         return 0
     store_dir = args.out / "store"
+    before = {}
     if args.score_only:  # the store's own run: its simulation and ingest times
         before = json.loads((args.out / "summary.json").read_text())
         seconds, t_sim = before["ingest_seconds"], before["simulate_seconds"]
@@ -559,7 +560,10 @@ def main(argv=None) -> int:
     )
     false = [sc["site"] for sc in scores if sc["false_alarm"]]
     notes.append(f"false alarms: {', '.join(false) if false else 'none'}")
-    if args.speedup_batches:
+    if args.speedup_batches and args.score_only and "speedup" in before:
+        summary["speedup"] = before["speedup"]  # measured with the run: a scoring is not one
+        notes.append(speedup_line(summary["speedup"]))
+    elif args.speedup_batches:
         summary["speedup"] = speedup(first_batches(paths, sites, args), args.out)
         notes.append(speedup_line(summary["speedup"]))
     for n in notes:
