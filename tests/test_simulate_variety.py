@@ -352,6 +352,52 @@ def test_few_runs_scenario_has_recurring_named_units():
     assert len(healthy) == 3 * len(plan.profiles) and len(plan.profiles) == 2
 
 
+def _fleet_site(folder, seed, roster, fleet_seed=7):
+    p = folder / f"site-{seed}.toml"
+    p.write_text(
+        f'extends = "{PROBLEMS / "blind-test.toml"}"\n[scenario]\nseed = {seed}\n'
+        f"[profile]\ncount = 1\n[vehicle]\nunits = 4\nfleet_seed = {fleet_seed}\n"
+        f"roster = {roster}\n"
+    )
+    return plan_scenario(p, runs=1)
+
+
+def test_one_fleet_over_several_sites(tmp_path):
+    """``fleet_seed``: the same unit has the same globals in scenarios of other seeds (one
+    fleet over a network's sites); ``roster``: the unit of each batch, in batch order."""
+    a = _fleet_site(tmp_path, 1, [1, 2, 3, 4, 1, 2, 3])
+    b = _fleet_site(tmp_path, 2, [3, 3, 1, 4, 2, 2, 1])
+    assert [x.unit_id for x in a.batches] == [f"unit-{u}" for u in (1, 2, 3, 4, 1, 2, 3)]
+    by_unit = {}
+    for x in a.batches + b.batches:
+        by_unit.setdefault(x.unit_id, set()).add(tuple(sorted(x.actual.items())))
+    assert all(len(v) == 1 for v in by_unit.values()) and len(by_unit) == 4
+    # units differ from each other, and another fleet's unit 1 from this one's
+    assert len({next(iter(v)) for v in by_unit.values()}) == 4
+    other = _fleet_site(tmp_path, 1, [1, 2, 3, 4, 1, 2, 3], fleet_seed=8)
+    assert other.batches[0].actual != a.batches[0].actual
+    # the tracks are the sites' own
+    assert not np.array_equal(a.profiles[0].r, b.profiles[0].r)
+
+
+@pytest.mark.parametrize(
+    "keys, message",
+    [
+        ("units = 4\nroster = [1, 5]", "vehicle.roster must be"),
+        ("units = 4\nroster = []", "vehicle.roster must be"),
+        ('units = "per-batch"\nroster = [1]', "vehicle.roster must be"),
+        ('units = "one"\nfleet_seed = 3', "vehicle.fleet_seed must be"),
+        ("units = 3\nfleet_seed = 2.5", "vehicle.fleet_seed must be"),
+    ],
+)
+def test_bad_fleet_keys_give_one_line_errors(tmp_path, keys, message):
+    p = tmp_path / "bad.toml"
+    p.write_text(f'extends = "{PROBLEMS / "blind-test.toml"}"\n[vehicle]\n{keys}\n')
+    with pytest.raises(InputError, match=message) as exc:
+        load_scenario(p)
+    assert "\n" not in str(exc.value)
+
+
 @pytest.mark.parametrize("units", ['"some"', "0", "true", "2.5"])
 def test_bad_units_give_one_line_errors(tmp_path, units):
     p = tmp_path / "bad.toml"
