@@ -147,14 +147,17 @@ def simulate_site(
     out: Path,
     units: str = "per-batch",
     seed: int = 0,
+    reuse: bool = False,
 ) -> list[Path]:
     """The site's batches (cached), each with its period, flag and its unit's id (a
-    site's own fleet: prefixed with the site; the network's: ``fleet-unit-k``)."""
+    site's own fleet: prefixed with the site; the network's: ``fleet-unit-k``).
+    ``reuse``: batches already there are kept whatever scenario file made them (a
+    scoring of a store reads only their truth)."""
     folder = out / site.id
     toml = out / f"{site.id}.toml"
     text = scenario_toml(site, weeks, runs, units, seed)
     paths = [folder / f"profile-1_week-{w + 1:02d}" for w in range(weeks)]  # the simulator's
-    cached = toml.exists() and toml.read_text() == text
+    cached = reuse or (toml.exists() and toml.read_text() == text)
     if not (cached and all((p / "truth.json").is_file() for p in paths)):
         shutil.rmtree(folder, ignore_errors=True)
         out.mkdir(parents=True, exist_ok=True)

@@ -380,24 +380,6 @@ def test_one_fleet_over_several_sites(tmp_path):
     assert not np.array_equal(a.profiles[0].r, b.profiles[0].r)
 
 
-@pytest.mark.parametrize(
-    "keys, message",
-    [
-        ("units = 4\nroster = [1, 5]", "vehicle.roster must be"),
-        ("units = 4\nroster = []", "vehicle.roster must be"),
-        ('units = "per-batch"\nroster = [1]', "vehicle.roster must be"),
-        ('units = "one"\nfleet_seed = 3', "vehicle.fleet_seed must be"),
-        ("units = 3\nfleet_seed = 2.5", "vehicle.fleet_seed must be"),
-    ],
-)
-def test_bad_fleet_keys_give_one_line_errors(tmp_path, keys, message):
-    p = tmp_path / "bad.toml"
-    p.write_text(f'extends = "{PROBLEMS / "blind-test.toml"}"\n[vehicle]\n{keys}\n')
-    with pytest.raises(InputError, match=message) as exc:
-        load_scenario(p)
-    assert "\n" not in str(exc.value)
-
-
 @pytest.mark.parametrize("units", ['"some"', "0", "true", "2.5"])
 def test_bad_units_give_one_line_errors(tmp_path, units):
     p = tmp_path / "bad.toml"
@@ -435,6 +417,11 @@ def test_deck_overrides_merge_along_extends(tmp_path):
         ("[bridge.bearing]\nc = 1e5\n", "bridge.bearing.c needs bridge.bearing.k"),
         ("[bridge.bearing]\nk = 0.0\n", "bridge.bearing.k must be a positive"),
         ("[bridge.soil]\nk_far = -3e7\n", "bridge.soil.k_far must be a positive"),
+        ("[vehicle]\nunits = 4\nroster = [1, 5]\n", "vehicle.roster must be"),
+        ("[vehicle]\nunits = 4\nroster = []\n", "vehicle.roster must be"),
+        ('[vehicle]\nunits = "per-batch"\nroster = [1]\n', "vehicle.roster must be"),
+        ('[vehicle]\nunits = "one"\nfleet_seed = 3\n', "vehicle.fleet_seed must be"),
+        ("[vehicle]\nunits = 3\nfleet_seed = 2.5\n", "vehicle.fleet_seed must be"),
     ],
 )
 def test_bad_variety_keys_give_one_line_errors(tmp_path, text, msg):
