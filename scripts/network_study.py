@@ -499,7 +499,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     out_b = args.out / "batches"
     paths = {
-        s.id: simulate_site(s, args.weeks, args.runs, args.baselines, out_b, args.units, args.seed)
+        s.id: simulate_site(
+            s, args.weeks, args.runs, args.baselines, out_b, args.units, args.seed,
+            reuse=args.score_only,
+        )  # fmt: skip
         for s in sites
     }
     t_sim = time.perf_counter() - t0
