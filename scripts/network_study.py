@@ -500,7 +500,13 @@ def main(argv=None) -> int:
     out_b = args.out / "batches"
     paths = {
         s.id: simulate_site(
-            s, args.weeks, args.runs, args.baselines, out_b, args.units, args.seed,
+            s,
+            args.weeks,
+            args.runs,
+            args.baselines,
+            out_b,
+            args.units,
+            args.seed,
             reuse=args.score_only,
         )  # fmt: skip
         for s in sites
