@@ -193,26 +193,25 @@ class UnitLevels:
                        row=row)  # fmt: skip
 
 
-def _rows(histories: Mapping[str, Sequence], left_out: str | None):
-    """(site index, unit, baseline shares, y, run var) of every usable record."""
+def _rows(histories: Mapping[str, Sequence], left_out: str | None) -> list[tuple]:
+    """(site, unit, y, run var) of every later batch, naming its unit, of the sites but
+    ``left_out`` whose baselines name theirs."""
     out = []
-    sites = [s for s in histories if s != left_out]
-    for k, s in enumerate(sites):
-        shares = baseline_shares(histories[s])
-        if shares is None:
+    for s, history in histories.items():
+        if s == left_out or baseline_shares(history) is None:
             continue
-        for r in histories[s]:
+        for r in history:
             y = _log_ratio(r.d1)
             if y is not None and r.batch.unit_id and r.batch.healthy is not True:
                 vsd = _nth(r.row, "vehicle_sd_percent", 0)
-                out.append((k, r.batch.unit_id, shares, y, _run_var(r.d1, r.d1_ci, vsd)))
-    return out, sites
+                out.append((s, r.batch.unit_id, y, _run_var(r.d1, r.d1_ci, vsd)))
+    return out
 
 
 def fit_levels(histories: Mapping[str, Sequence], left_out: str | None = None):
     """:class:`UnitLevels` from the stored histories of a network's sites (module doc),
     leaving ``left_out`` out; None where the records name too few units or sites."""
-    rows, sites = _rows(histories, left_out)
+    rows = _rows(histories, left_out)
     units = sorted({r[1] for r in rows})
     used_sites = sorted({r[0] for r in rows})
     if len(units) < 2 or len(rows) < 2 * (len(units) + len(used_sites)):
@@ -221,7 +220,7 @@ def fit_levels(histories: Mapping[str, Sequence], left_out: str | None = None):
     isite = {s: len(units) - 1 + i for i, s in enumerate(used_sites)}
     # Unknowns: ℓ of every unit but the first (ℓ_0 = 0, centred after), β of each site.
     A = np.zeros((len(rows), len(units) - 1 + len(used_sites)))
-    y = np.array([r[3] for r in rows])
+    y = np.array([r[2] for r in rows])
     for i, (k, u, *_) in enumerate(rows):
         if iu[u]:
             A[i, iu[u] - 1] = 1.0
@@ -242,7 +241,7 @@ def fit_levels(histories: Mapping[str, Sequence], left_out: str | None = None):
     cov_l = np.zeros((len(units), len(units)))
     cov_l[1:, 1:] = cov_x[: len(units) - 1, : len(units) - 1]
     C = np.eye(len(units)) - 1.0 / len(units)
-    run_vars = [r[4] for r, ok in zip(rows, inl, strict=True) if ok and r[4] is not None]
+    run_vars = [r[3] for r, ok in zip(rows, inl, strict=True) if ok and r[3] is not None]
     rest = max(s2 - float(np.median(run_vars)), 0.0) if run_vars else s2
     seen_sites = {u: len({r[0] for r in rows if r[1] == u}) for u in units}
     seen = {u: sum(r[1] == u for r in rows) for u in units}

@@ -486,6 +486,8 @@ def parse(argv):
     ap.add_argument("--speedup-only", action="store_true", help="simulate (cached), speed-up")
     ap.add_argument("--page", type=Path, help="write the measurement page (docs/network-study.md)")
     args = ap.parse_args(argv)
+    if args.score_only and not (args.out / "summary.json").is_file():
+        ap.error(f"--score-only: {args.out / 'summary.json'} is missing (run the study first)")
     n = args.units.removeprefix("fleet:")
     if args.units != "per-batch" and not (n.isdigit() and int(n) >= 1):
         ap.error(f"--units must be 'per-batch', N or fleet:N (N >= 1), got {args.units!r}")
