@@ -73,8 +73,8 @@ def _method_option(q) -> None:
         "--method",
         choices=METHODS,
         default="ipopt",
-        help="solver of the runs' m_v, I_v and speeds: IPOPT (default, the condensed "
-        "problem), IPOPT on the Newmark-constrained CasADi NLP or on the condensed "
+        help="solver of the runs' m_v, I_v and speeds: IPOPT (default, on the "
+        "Newmark-constrained CasADi NLP), the same explicitly, IPOPT on the condensed "
         "problem, scipy least_squares, Cross-Entropy; the same optimum. The unit's "
         "globals (fitted jointly with the runs) and the within-bogie refinement are "
         "always solved by scipy least_squares: their residuals are the inverse "

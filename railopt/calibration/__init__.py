@@ -9,12 +9,11 @@ Public API::
 Methods (:data:`METHODS`; each names its formulation, :data:`FORMULATIONS`, which
 ``calibration.json`` states): ``"ipopt-constrained"`` (IPOPT through CasADi on the
 Newmark-constrained NLP, :mod:`.constrained`: multiple shooting, the body states at
-nodes and the mean profile as variables, the Newmark steps between the nodes composed
-and their continuity as constraints, exact sparse derivatives), ``"ipopt-condensed"``
+nodes as variables, the Newmark steps between the nodes composed and their continuity
+as constraints, the mean profile and nuisances projected out), ``"ipopt-condensed"``
 (IPOPT on the condensed problem, :mod:`.condensed`: states, mean profile and nuisances
 eliminated, exact gradient, Gauss-Newton Hessian), ``"ipopt"`` (the default: IPOPT on
-:data:`IPOPT_FORMULATION`, the condensed problem until the constrained one is within
-1.5 times its time), ``"lsq"``
+:data:`IPOPT_FORMULATION`, the Newmark-constrained NLP), ``"lsq"``
 (``scipy.optimize.least_squares`` on the condensed residuals, analytic Jacobian) and
 ``"ce"`` (Cross-Entropy, as the paper, on the condensed objective). All minimise
 the same objective (:mod:`.problem`). ``analysis="halfcar"``: the half-car standing for
@@ -54,16 +53,10 @@ __all__ = [
 
 METHODS = ("ipopt", "ipopt-constrained", "ipopt-condensed", "lsq", "ce")
 
-#: The formulation ``--method ipopt`` solves. Both reach the same optimum (θ within 1e-8
-#: of its sd, F to 1e-15). On a free machine (one BLAS thread) the constrained NLP
-#: (multiple shooting, :mod:`.constrained`) took 7.9 times the condensed problem's CPU
-#: time on the 10-run blind-test batch and 3.3 on the 50-run one (4.6 on the coach, 19 on
-#: the 6 m culvert), against the 1.5 asked: its build, 2.5-4 s whatever the runs, exceeds
-#: the condensed problem's whole solve on 10 runs (docs/solvers.md, measured by
-#: ``scripts/compare_solvers.py``). And with a node every 200 samples instead of 150
-#: IPOPT stopped in a second minimum on the 50-run batch (F 886 against 181). So the
-#: condensed problem stays the default (README, Commands).
-IPOPT_FORMULATION = "condensed"
+#: The formulation ``--method ipopt`` solves: the Newmark-constrained NLP. Both reach the
+#: same optimum (θ within 1e-9 relative, F to 1e-12); its CPU time against the condensed
+#: problem's is measured in docs/solvers.md (``scripts/compare_solvers.py``).
+IPOPT_FORMULATION = "newmark-constrained"
 
 #: What each method solves: the same optimum (the objective of :mod:`.problem`), posed
 #: with the Newmark recursion as constraints, or with the states eliminated (condensed).

@@ -1,10 +1,11 @@
-"""The Newmark-constrained NLP's global derivatives, assembled from its per-run template.
+"""The Newmark-constrained NLP's global functions, assembled from its per-run template.
 
-Every run of :class:`~railopt.calibration.constrained.ConstrainedNLP` is one SX template
-mapped over the runs (``Function.map``); the functions here generate the template's exact
-sparse Jacobian and Lagrangian Hessian once, map them, and assemble the global sparse
-Jacobian and (upper) Hessian from the mapped nonzeros by one fixed permutation /
-summation matrix, as IPOPT's ``jac_g`` and ``hess_lag``.
+Every run of :class:`~railopt.calibration.constrained.ConstrainedNLP` is one template
+mapped over the runs (``Function.map``); the runs meet only in the mean over runs of
+their projected APs. Here: the objective and constraints on all runs' unknowns, the
+constraint Jacobian from the runs' SX Jacobians (block diagonal), and the Lagrangian
+Hessian for IPOPT (``hess_lag``): Gauss-Newton in the residuals, exact in the
+constraints (:mod:`.constrained`, Derivatives).
 """
 
 from __future__ import annotations
@@ -16,148 +17,85 @@ import numpy as np
 if TYPE_CHECKING:
     from .constrained import ConstrainedNLP
 
-#: Declare the mean profile's Hessian block dense (:func:`_hessian_map`): slower here
-#: (module doc, where the time goes), needed when many per-run unknowns touched it.
-DENSE_RBAR = False
 
-
-def _derivatives(nlp: ConstrainedNLP, funcs, exact: bool = True):
-    """The template's derivatives: constraint Jacobian, gradient, Lagrangian Hessian.
-
-    Given z, the residuals are linear in every other variable (the node states through
-    the Newmark steps, R̄) and so are the constraints: outside the rows and columns of z
-    the Hessian of L = λ_f f + λᵀg is λ_f JᵀJ of the residuals (their Jacobian in R̄ is
-    −s_R/σ P⊥, and P⊥ J = J: the R̄ block itself is global, :func:`_hessian_map`), and
-    the rows of z are ∂/∂z of the gradient of L (forward over reverse). ``exact=False``:
-    the Gauss-Newton λ_f JᵀJ (with the priors) everywhere instead.
-    """
+def _block_diagonal(blocks, n: int, rows: int, cols: int):
+    """An MX block-diagonal matrix from the horizontally stacked dense blocks
+    ``blocks`` (rows, cols·n)."""
     import casadi as ca
 
-    x, rbar, d, g, r, f = funcs
-    pb, nf, nR = nlp.pb, nlp.nf, nlp.nR
-    w = ca.vertcat(x, rbar)
-    lam_f, lam = ca.SX.sym("lam_f"), ca.SX.sym("lam", g.shape[0])
-    grad = ca.gradient(f, w)
-    Jo = ca.jacobian(r, x[nf:] if exact else x)
-    Jr = -nlp.s_R / pb.sigma * Jo
-    Hoo = ca.blockcat([[ca.mtimes(Jo.T, Jo), Jr.T], [Jr, ca.SX(nR, nR)]])
-    if not exact:
-        prior = ca.diag(ca.vertcat(nlp.dl.view(d, "prior_w") ** 2, ca.SX.zeros(x.shape[0] - nf)))
-        Hoo[: x.shape[0], : x.shape[0]] += prior
-        return ca.jacobian(g, x), grad, lam_f * Hoo, lam_f, lam
-    Hz = ca.jacobian(lam_f * grad + ca.gradient(ca.dot(lam, g), w), x[:nf]).T
-    H = ca.blockcat([[Hz[:, :nf], Hz[:, nf:]], [Hz[:, nf:].T, lam_f * Hoo]])
-    return ca.jacobian(g, x), grad, H, lam_f, lam
+    r = np.tile(np.arange(rows), cols * n)
+    c = np.repeat(np.arange(cols * n), rows)
+    r = r + rows * (c // cols)
+    sp = ca.Sparsity.triplet(rows * n, cols * n, r.tolist(), c.tolist())
+    return ca.MX(sp, ca.vec(blocks))  # column-major nonzeros: the blocks' own order
 
 
-def _jacobian_map(nlp: ConstrainedNLP, jac, ng: int):
-    """Global constraint-Jacobian sparsity, the order of its mapped nonzeros, the constant
-    nonzeros of the anchoring rows."""
+def nlp_functions(nlp: ConstrainedNLP):
+    """The global NLP in MX: x, f, g and IPOPT's ``grad_f``, ``jac_g`` and
+    ``hess_lag`` Functions."""
     import casadi as ca
 
-    r, c = (np.asarray(a, int) for a in jac.sparsity().get_triplet())
-    n, nrun, pb = nlp.n, nlp.xl.size, nlp.pb
-    rows = (r[:, None] + ng * np.arange(n)[None, :]).ravel(order="F")
-    cols = nlp.col_map()[c].ravel(order="F")
-    consts = []
-    zsl = nlp.xl.slices["z"][0]
-    for j in range(pb.n_anchor):  # batch mean of each scaled mass = 1 (linear)
-        rows = np.append(rows, np.full(n, n * ng + j))
-        cols = np.append(cols, nlp.nR + np.arange(n) * nrun + zsl.start + j)
-        consts.append(np.full(n, 1.0 / n))
-    order = np.lexsort((rows, cols))
-    sp = ca.Sparsity.triplet(
-        n * ng + pb.n_anchor, nlp.nR + n * nrun, rows[order].tolist(), cols[order].tolist()
-    )
-    return sp, order, np.concatenate(consts) if consts else np.zeros(0)
+    from .constrained import GRAM_BLAS
 
+    pb, n, nx, nf = nlp.pb, nlp.n, nlp.xl.size, nlp.nf
+    body = body_jac = g_run = h_run = None
+    if nlp.J:
+        body, body_jac, g_run, h_run = nlp.body_functions()
+    e_run, jac_run = nlp.run_functions(body, body_jac)
+    X = ca.MX.sym("x", nx * n)
+    Xr, D = ca.reshape(X, nx, n), ca.DM(nlp.D)
+    Z = Xr[:nf, :]
+    centre, weight = nlp.prior()
 
-def _hessian_map(nlp: ConstrainedNLP, H, dense_rbar: bool):
-    """Global upper-Hessian sparsity and the summation matrix of the mapped nonzeros and
-    λ_f (the last input: the mean profile's block, the same in every iteration)."""
-    import casadi as ca
-    from scipy import sparse
+    # residuals: the projected APs less their mean over runs (module doc of .constrained)
+    def objective(E):
+        E = E - ca.repmat(ca.sum2(E) / n, 1, n)
+        return E, 0.5 * (ca.sumsqr(E) + ca.sumsqr((Z - ca.DM(centre)) * ca.DM(weight)))
 
-    pb, n, nR = nlp.pb, nlp.n, nlp.nR
-    nx = nR + n * nlp.xl.size
-    r, c = (np.asarray(a, int) for a in H.sparsity().get_triplet())
-    cm = nlp.col_map()
-    R, C = cm[r].ravel(order="F"), cm[c].ravel(order="F")
-    src = np.flatnonzero(R <= C)  # the full local block, its upper half globally
-    R, C = R[src], C[src]
-    # ½ Σ_i |P⊥_i (R_i − s_R R̄)|²/σ² in R̄: (s_R/σ)² (n I − (n − 1) P), P the projection
-    # onto each axle's polynomials (run 0 is not projected: its nuisances are the gauge)
-    P = np.kron(np.eye(nlp.A), pb.Q @ pb.Q.T)
-    block = (nlp.s_R / pb.sigma) ** 2 * (n * np.eye(nR) - (n - 1) * P)
-    if not dense_rbar:  # the per-axle blocks only
-        block = block * np.kron(np.eye(nlp.A), np.ones((nlp.K, nlp.K)))
-    rb_r, rb_c = np.nonzero(np.triu(np.ones((nR, nR)) if dense_rbar else block))
-    # dense_rbar: R̄ as one dense block (zeros between the axles) so that the KKT
-    # ordering eliminates it last instead of joining the runs early through it
-    n_in = len(r) * n + 1
-    R, C = np.concatenate([R, rb_r]), np.concatenate([C, rb_c])
-    src = np.concatenate([src, np.full(len(rb_r), n_in - 1)])
-    vals = np.concatenate([np.ones(len(src) - len(rb_r)), block[rb_r, rb_c]])
-    key, inv = np.unique(C * nx + R, return_inverse=True)  # column-major order
-    Cu, Ru = np.divmod(key, nx)
-    sp = ca.Sparsity.triplet(nx, nx, Ru.tolist(), Cu.tolist())
-    M = sparse.csc_matrix((vals, (inv, src)), shape=(len(key), n_in))
-    return sp, M
-
-
-def _dm_sparse(M):
-    """A scipy sparse matrix as a CasADi DM."""
-    import casadi as ca
-
-    M = M.tocsc()
-    sp = ca.Sparsity(M.shape[0], M.shape[1], M.indptr.tolist(), M.indices.tolist())
-    return ca.DM(sp, M.data)
-
-
-def _nlp_functions(nlp: ConstrainedNLP, dense_rbar: bool = DENSE_RBAR, exact: bool = True):
-    """The global NLP in MX: x, f, g and IPOPT's grad_f, jac_g, hess_lag Functions."""
-    import casadi as ca
-
-    pb, n, nrun, nR = nlp.pb, nlp.n, nlp.xl.size, nlp.nR
-    funcs = nlp.template()
-    xs, rbar, d, g, r, f = funcs
-    ng = g.shape[0]
-    jac, grad, H, lam_f, lam = _derivatives(nlp, funcs, exact)
-    sp_j, order_j, const_j = _jacobian_map(nlp, jac, ng)
-    sp_h, M_h = _hessian_map(nlp, H, dense_rbar)
-    args = [xs, rbar, d]
-    # g apart from f: the constraints need the Newmark steps only, not the taps
-    Fg = ca.Function("g_run", args, [g]).map(n)
-    Ff = ca.Function("f_run", args, [f]).map(n)
-    Fj = ca.Function("jac_run", args, [jac.nz[:]]).map(n)
-    Fd = ca.Function("grad_run", args, [f, grad]).map(n)
-    Fh = ca.Function("hess_run", [*args, lam_f, lam], [H.nz[:]]).map(n)
-
-    X, Pm = ca.MX.sym("x", nR + n * nrun), ca.MX.sym("p", 0)
-    Xr, Rb, D = ca.reshape(X[nR:], nrun, n), X[:nR], ca.DM(nlp.D)
-    z_all = Xr[nlp.xl.slices["z"][0], :]
-    anchor = [ca.sum2(z_all[j, :]) / n - 1 for j in range(pb.n_anchor)]
-    gg = ca.vertcat(ca.vec(Fg(Xr, Rb, D)), *anchor)
-    f_val, G = Fd(Xr, Rb, D)
+    _, f = objective(e_run.map(n)(Xr, D))
+    # its gradient: G_iᵀ e_i per run (the mean's own derivative sums to zero) + priors
+    E, G = jac_run.map(n)(Xr, D)  # (A·K, n), (A·K, nx·n)
+    E, f_g = objective(E)
+    spread = ca.DM(ca.sparsify(ca.DM(np.kron(np.eye(n), np.ones((1, nx))))))
+    grad = ca.sum1(G * ca.mtimes(E, spread)).T
+    prior = np.zeros((nx, n))
+    prior[:nf] = weight**2
+    grad += ca.vec(ca.vertcat((Z - ca.DM(centre)) * ca.DM(prior[:nf]), ca.MX(nx - nf, n)))
     grad_f = ca.Function(
-        "grad_f",
-        [X, Pm],
-        [ca.sum2(f_val), ca.vertcat(ca.sum2(G[nrun:, :]), ca.vec(G[:nrun, :]))],
-        ["x", "p"],
-        ["f", "grad_f_x"],
+        "grad_f", [X, ca.MX.sym("p", 0)], [f_g, grad], ["x", "p"], ["f", "grad_f_x"]
     )
-    nz_j = ca.vertcat(ca.vec(Fj(Xr, Rb, D)), ca.DM(const_j))
+    g, jac = [], []
+    ng = g_run.size1_out(0) if g_run is not None else 0
+    if ng:
+        Gv, Jg = g_run.map(n)(Xr, D)
+        g.append(ca.vec(Gv))
+        jac.append(_block_diagonal(Jg, n, ng, nx))
+    if pb.n_anchor:  # batch mean of each scaled mass = 1 (linear)
+        C = np.zeros((pb.n_anchor, nx * n))
+        for j in range(pb.n_anchor):
+            C[j, j::nx] = 1.0 / n
+        g.append(ca.mtimes(ca.DM(C), X) - 1)
+        jac.append(ca.DM(ca.sparsify(ca.DM(C))))
+    gg = ca.vertcat(*g) if g else ca.MX(0, 1)
     jac_g = ca.Function(
-        "jac_g", [X, Pm], [gg, ca.MX(sp_j, nz_j[order_j.tolist()])], ["x", "p"], ["g", "jac_g_x"]
+        "jac_g",
+        [X, ca.MX.sym("p", 0)],
+        [gg, ca.vertcat(*jac) if jac else ca.MX(0, nx * n)],
+        ["x", "p"],
+        ["g", "jac_g_x"],
     )
+    # Hessian: (δ_ij − 1/n) G_iᵀ G_j + the priors + Σ λ ∇²g per run
     lf, lg = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", gg.shape[0])
-    h_runs = ca.vec(Fh(Xr, Rb, D, lf, ca.reshape(lg[: n * ng], ng, n)))
-    nz_h = ca.mtimes(_dm_sparse(M_h), ca.vertcat(h_runs, lf))
+    mask = np.kron(np.eye(n), np.ones((nx, nx))) - 1.0 / n
+    H = ca.mtimes(G.T, G, GRAM_BLAS) * ca.DM(mask) + ca.diag(ca.DM(prior.ravel(order="F")))
+    H = lf * H
+    if ng:
+        H += _block_diagonal(h_run.map(n)(Xr, D, ca.reshape(lg[: n * ng], ng, n)), n, nx, nx)
     hess_lag = ca.Function(
         "hess_lag",
-        [X, Pm, lf, lg],
-        [ca.MX(sp_h, nz_h)],
+        [X, ca.MX.sym("p", 0), lf, lg],
+        [ca.triu(H)],
         ["x", "p", "lam_f", "lam_g"],
         ["triu_hess_gamma_x_x"],
     )
-    return X, ca.sum2(Ff(Xr, Rb, D)), gg, {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
+    return X, f, gg, {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_lag}
