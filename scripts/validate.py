@@ -621,18 +621,42 @@ SOLVER_BATCHES = (
 
 SOLVERS_INTRO = """\
 Every method minimises the objective of `railopt/calibration/problem.py` (Eq 11 with
-the priors). `ipopt-constrained` poses it as the Newmark-constrained CasADi NLP
-(`constrained.py`, multiple shooting: body states at nodes, the Newmark steps between
-them composed and their continuity the constraints, the mean profile as variables, the
-residuals in the objective with the nuisances projected out; one SX template per run,
-its exact sparse Jacobian and Lagrangian Hessian generated once and mapped over the
-runs); `ipopt-condensed` eliminates the states
-(`condensed.py`: IPOPT on the runs' properties, exact gradient, Gauss-Newton Hessian);
-`lsq` is scipy's `least_squares` on the condensed residuals; `ce` the paper's
-Cross-Entropy. CPU seconds (`time.process_time`, the problem's build included; one
-BLAS thread, railopt's default); errors: medians over the runs against `truth.json`.
+the priors). `ipopt-constrained`, which `--method ipopt` (the default) runs, poses it as
+the Newmark-constrained CasADi NLP (`constrained.py`: multiple shooting, the body
+states at nodes as variables, the Newmark steps between them composed in SX and their
+continuity the constraints; the four B-spline taps of each grid point picked by index
+in MX; the mean profile and the nuisance polynomials projected out; a Gauss-Newton
+Hessian of the residuals plus the constraints' exact one); `ipopt-condensed` eliminates
+the states (`condensed.py`: IPOPT on the runs' properties through numpy callbacks,
+exact gradient, Gauss-Newton Hessian); `lsq` is scipy's `least_squares` on the
+condensed residuals; `ce` the paper's Cross-Entropy. CPU seconds (`time.process_time`
+of the whole `calibrate` call, the problem's build included; one BLAS thread,
+railopt's default); errors: medians over the runs against `truth.json`.
 
 """
+
+#: Segment lengths (body samples) and Gram BLAS plugins the solver page times.
+SEGMENT_CHOICES = ((50, "classic"), (100, "classic"), (150, "classic"), (300, "classic"),
+                   (10_000, "classic"), (150, "reference"))  # fmt: skip
+
+
+def _choices(paths) -> str:
+    """The constrained NLP's CPU seconds over the segment length and the Gram's BLAS."""
+    from railopt.batch import read_batch
+    from railopt.calibration import build_problem
+    from railopt.calibration.constrained import ConstrainedNLP, ipopt_constrained
+
+    rows = []
+    for name, runs, path in paths:
+        pb = build_problem(read_batch(path), "carriage")
+        for segment, blas in SEGMENT_CHOICES:
+            _, rep = ipopt_constrained(pb, segment=segment, gram_blas=blas)
+            nodes = len(ConstrainedNLP(pb, segment=segment).nodes)
+            rows.append([name, runs, segment, nodes, blas, f"{rep['cpu_seconds']:.2f}",
+                         rep["iterations"], f"{rep['objective']:.7g}"])  # fmt: skip
+    return markdown_table(
+        ["batch", "runs", "segment", "nodes a run", "Gram BLAS", "CPU s (solve)", "iterations",
+         "F"], rows)  # fmt: skip
 
 
 def _where_time_goes(rows) -> str:
@@ -658,9 +682,11 @@ def page_solvers(out: Path) -> None:
 
     t0 = time.perf_counter()
     cache = Path("/tmp/railopt-compare-solvers")
-    results, split, ratios = [], [], []
+    results, split, ratios, paths = [], [], [], []
     for name, runs, methods in SOLVER_BATCHES:
         path = cs.scenario_batch(ROOT / "problems" / f"{name}.toml", cache, runs)
+        if name == "blind-test":
+            paths.append((name, runs, path))
         rec = cs.compare_batch(path, methods, ap=False)
         rec["scenario"] = name
         results.append(rec)
@@ -685,6 +711,13 @@ def page_solvers(out: Path) -> None:
     )
     text += SOLVERS_INTRO + cs.table(results) + "\n" + "\n".join(ratios) + "\n\n"
     text += "## Where the constrained NLP's time goes\n\n" + _where_time_goes(split)
+    text += (
+        "\n## Its two constants\n\n`SEGMENT_SAMPLES` (body samples between shooting "
+        "nodes; 10000: one segment, no node) and `GRAM_BLAS` (CasADi's BLAS plugin for the "
+        "Gram matrix of the Hessian; `reference` is CasADi's own triple loop), "
+        "`railopt/calibration/constrained.py`. CPU seconds of the solve alone (build "
+        "included, the problem's not):\n\n" + _choices(paths)
+    )
     (out / "solvers.md").write_text(text)
     (out / "solvers.json").write_text(json.dumps(results, indent=1, default=float))
 

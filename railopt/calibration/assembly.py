@@ -30,12 +30,11 @@ def _block_diagonal(blocks, n: int, rows: int, cols: int):
     return ca.MX(sp, ca.vec(blocks))  # column-major nonzeros: the blocks' own order
 
 
-def nlp_functions(nlp: ConstrainedNLP):
+def nlp_functions(nlp: ConstrainedNLP, gram_blas: str = "classic"):
     """The global NLP in MX: x, f, g and IPOPT's ``grad_f``, ``jac_g`` and
-    ``hess_lag`` Functions."""
+    ``hess_lag`` Functions; ``gram_blas`` is CasADi's BLAS plugin for the Hessian's
+    Gram matrix (``"reference"``: its own triple loop)."""
     import casadi as ca
-
-    from .constrained import GRAM_BLAS
 
     pb, n, nx, nf = nlp.pb, nlp.n, nlp.xl.size, nlp.nf
     body = body_jac = g_run = h_run = None
@@ -87,7 +86,7 @@ def nlp_functions(nlp: ConstrainedNLP):
     # Hessian: (δ_ij − 1/n) G_iᵀ G_j + the priors + Σ λ ∇²g per run
     lf, lg = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", gg.shape[0])
     mask = np.kron(np.eye(n), np.ones((nx, nx))) - 1.0 / n
-    H = ca.mtimes(G.T, G, GRAM_BLAS) * ca.DM(mask) + ca.diag(ca.DM(prior.ravel(order="F")))
+    H = ca.mtimes(G.T, G, gram_blas) * ca.DM(mask) + ca.diag(ca.DM(prior.ravel(order="F")))
     H = lf * H
     if ng:
         H += _block_diagonal(h_run.map(n)(Xr, D, ca.reshape(lg[: n * ng], ng, n)), n, nx, nx)

@@ -378,6 +378,7 @@ def ipopt_constrained(
     print_level: int = 0,
     linear_solver: str = LINEAR_SOLVER,
     segment: int = SEGMENT_SAMPLES,
+    gram_blas: str = GRAM_BLAS,
     extra_ipopt: dict | None = None,
 ):
     """IPOPT on the Newmark-constrained NLP (module doc).
@@ -393,6 +394,8 @@ def ipopt_constrained(
         Gauss-Newton Hessian).
     segment : int
         Body samples per shooting segment (:data:`SEGMENT_SAMPLES`).
+    gram_blas : str
+        CasADi's BLAS plugin for the Hessian's Gram matrix (:data:`GRAM_BLAS`).
 
     Returns
     -------
@@ -408,7 +411,7 @@ def ipopt_constrained(
 
     t0, c0 = time.perf_counter(), time.process_time()
     nlp = ConstrainedNLP(problem, start, segment)
-    X, f, gg, derivs = nlp_functions(nlp)
+    X, f, gg, derivs = nlp_functions(nlp, gram_blas)
     history = []
     opts = {
         **derivs,
