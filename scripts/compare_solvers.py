@@ -1,7 +1,8 @@
 """Compare the calibration solvers per scenario (problems/*.toml) or on batch folders.
 
 For CE and every gradient solver: CPU seconds (``time.process_time`` of the whole
-``calibrate`` call, build included: the machine is shared, wall time is not a measure),
+``calibrate`` call, build included, after one untimed build that every method then
+shares: the machine is shared, wall time is not a measure),
 IPOPT / generation iterations, the objective, the median errors of speed, m_v and I_v
 against ``truth.json``, the formulation; optionally (``--ap``) the calibrated APs
 against the true ones (``truth_ap/``) in the 1-25 m band. With ``--problems``, each
@@ -26,8 +27,8 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-from railopt.batch import read_batch, read_truth, read_truth_ap
-from railopt.calibration import calibrate
+from railopt.batch import CARRIAGE, read_batch, read_truth, read_truth_ap
+from railopt.calibration import build_problem, calibrate
 from railopt.profiles import profile_batch
 from railopt.properties import Properties, RunProperties, default_properties
 
@@ -120,6 +121,9 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
         out["ap_band_err_true_locals"] = ap_band_error(
             batch, Properties(base.model, base.global_, true_local)
         )
+    # The signal processing a problem's build shares (filters, delays) is remembered by
+    # content within the process: built once untimed, every method then pays the same.
+    build_problem(batch, "carriage" if batch.vehicle.model == CARRIAGE else "halfcar")
     for m in methods:
         opts = dict(ce_options or {}) if m == "ce" else {}
         c0 = time.process_time()

@@ -286,15 +286,16 @@ def test_cross_entropy_recovers_known_properties(synth):
 
 
 def test_constrained_and_condensed_reach_the_same_optimum(synth):
-    """The Newmark-constrained CasADi NLP (node states and mean profile as variables,
-    the Newmark steps as constraints) and the condensed problem (states eliminated) are
-    one objective: same optimum, to far inside the posterior sd, each reporting its
-    formulation."""
+    """The Newmark-constrained CasADi NLP (node states as variables, the Newmark steps as
+    constraints, the mean profile projected out) and the condensed problem (states
+    eliminated) are one objective: same optimum, to far inside the posterior sd, each
+    reporting its formulation; ``ipopt``, the default, is the constrained one."""
     batch, truth = synth
     con = calibrate(batch, method="ipopt-constrained", mass_level="data")
     den = calibrate(batch, method="ipopt-condensed", mass_level="data")
     assert con.converged and den.converged
     assert con.formulation == "newmark-constrained" and den.formulation == "condensed"
+    assert calibrate(batch).formulation == "newmark-constrained"  # the default, ipopt
     assert con.to_json()["formulation"] == "newmark-constrained"
     assert con.objective == pytest.approx(den.objective, rel=1e-6)
     assert np.max(np.abs(con.theta - den.theta) / den.posterior_sd) < 1e-3

@@ -89,13 +89,11 @@ def _spline(values, offset, s, size: int, ds=None, jac=None):
     if ds is None:
         return y
     dy = ds * ca.repmat(sum(dw[j] * taps[j] for j in range(4)), 1, ds.shape[1])
-    if jac is not None:  # the taps' own derivatives: their rows of ∂values/∂x
-        flat = ca.vec(jac)
-        cols = [
-            sum(w[j] * flat[idx[j] + c * jac.shape[0]] for j in range(4))
-            for c in range(jac.shape[1])
-        ]
-        dy += ca.horzcat(*cols)
+    if jac is not None:  # the taps' own derivatives: their rows of ∂values/∂x, all
+        # columns in one gather per tap (flat index = row + column · rows)
+        flat, nx = ca.vec(jac), jac.shape[1]
+        col = ca.DM(np.arange(nx)[None, :] * jac.shape[0] * np.ones((s.shape[0], 1)))
+        dy += sum(ca.repmat(w[j], 1, nx) * flat[ca.repmat(idx[j], 1, nx) + col] for j in range(4))
     return y, dy
 
 
