@@ -635,13 +635,16 @@ railopt's default); errors: medians over the runs against `truth.json`.
 
 """
 
-#: Segment lengths (body samples) and Gram BLAS plugins the solver page times.
-SEGMENT_CHOICES = ((50, "classic"), (100, "classic"), (150, "classic"), (300, "classic"),
-                   (10_000, "classic"), (150, "reference"))  # fmt: skip
+#: The constrained NLP's choices the solver page times: (segment, Gram BLAS, speed's
+#: curvature in the Hessian).
+SEGMENT_CHOICES = ((50, "classic", True), (100, "classic", True), (150, "classic", True),
+                   (300, "classic", True), (10_000, "classic", True),
+                   (150, "reference", True), (150, "classic", False))  # fmt: skip
 
 
 def _choices(paths) -> str:
-    """The constrained NLP's CPU seconds over the segment length and the Gram's BLAS."""
+    """The constrained NLP's CPU seconds over its segment length, the Gram's BLAS and
+    the speed's curvature."""
     from railopt.batch import read_batch
     from railopt.calibration import build_problem
     from railopt.calibration.constrained import ConstrainedNLP, ipopt_constrained
@@ -649,14 +652,15 @@ def _choices(paths) -> str:
     rows = []
     for name, runs, path in paths:
         pb = build_problem(read_batch(path), "carriage")
-        for segment, blas in SEGMENT_CHOICES:
-            _, rep = ipopt_constrained(pb, segment=segment, gram_blas=blas)
+        for segment, blas, curvature in SEGMENT_CHOICES:
+            _, rep = ipopt_constrained(pb, segment=segment, gram_blas=blas, curvature=curvature)
             nodes = len(ConstrainedNLP(pb, segment=segment).nodes)
-            rows.append([name, runs, segment, nodes, blas, f"{rep['cpu_seconds']:.2f}",
-                         rep["iterations"], f"{rep['objective']:.7g}"])  # fmt: skip
+            rows.append([name, runs, segment, nodes, blas, "yes" if curvature else "no",
+                         f"{rep['cpu_seconds']:.2f}", rep["iterations"],
+                         f"{rep['objective']:.7g}"])  # fmt: skip
     return markdown_table(
-        ["batch", "runs", "segment", "nodes a run", "Gram BLAS", "CPU s (solve)", "iterations",
-         "F"], rows)  # fmt: skip
+        ["batch", "runs", "segment", "nodes a run", "Gram BLAS", "speed's curvature",
+         "CPU s (solve)", "iterations", "F"], rows)  # fmt: skip
 
 
 def _where_time_goes(rows) -> str:
@@ -685,7 +689,7 @@ def page_solvers(out: Path) -> None:
     results, split, ratios, paths = [], [], [], []
     for name, runs, methods in SOLVER_BATCHES:
         path = cs.scenario_batch(ROOT / "problems" / f"{name}.toml", cache, runs)
-        if name == "blind-test":
+        if (name, runs) in (("blind-test", 10), ("blind-test", 50), ("blind-test-coach", 10)):
             paths.append((name, runs, path))
         rec = cs.compare_batch(path, methods, ap=False)
         rec["scenario"] = name
@@ -712,11 +716,13 @@ def page_solvers(out: Path) -> None:
     text += SOLVERS_INTRO + cs.table(results) + "\n" + "\n".join(ratios) + "\n\n"
     text += "## Where the constrained NLP's time goes\n\n" + _where_time_goes(split)
     text += (
-        "\n## Its two constants\n\n`SEGMENT_SAMPLES` (body samples between shooting "
-        "nodes; 10000: one segment, no node) and `GRAM_BLAS` (CasADi's BLAS plugin for the "
-        "Gram matrix of the Hessian; `reference` is CasADi's own triple loop), "
-        "`railopt/calibration/constrained.py`. CPU seconds of the solve alone (build "
-        "included, the problem's not):\n\n" + _choices(paths)
+        "\n## Its choices\n\n`SEGMENT_SAMPLES` (body samples between shooting "
+        "nodes; 10000: one segment, no node), `GRAM_BLAS` (CasADi's BLAS plugin for the "
+        "Gram matrix of the Hessian; `reference` is CasADi's own triple loop), both in "
+        "`railopt/calibration/constrained.py`, and the speed's curvature in the Hessian "
+        "(without it, Gauss-Newton alone converges linearly on a large-residual batch). "
+        "CPU seconds of the solve alone (build included, the problem's not):\n\n"
+        + _choices(paths)
     )
     (out / "solvers.md").write_text(text)
     (out / "solvers.json").write_text(json.dumps(results, indent=1, default=float))

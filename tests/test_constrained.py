@@ -8,25 +8,20 @@ composes the Newmark steps in SX; its optimum against the condensed problem's is
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from railopt.calibration.constrained import _spline, newmark_states
+from railopt.calibration.constrained import _spline, _spline_derivatives, newmark_states
 
 # inside the taps, away from the clip that only guards the line search
 positions = st.lists(st.floats(2.5, 35.0), min_size=1, max_size=8)
 
 
-def _eval_spline(values, s, jac=None, ds=None):
+def _eval_spline(values, s):
     import casadi as ca
 
-    nx = 1 if jac is None else jac.shape[1]
-    x = ca.MX.sym("x", nx)
-    v = ca.MX(ca.DM(values)) if jac is None else ca.mtimes(ca.DM(jac), x)
-    out = _spline(v, ca.DM.zeros(len(s)), ca.DM(s) + (0 if ds is None else ca.mtimes(ca.DM(ds), x)),
-                  len(values), None if ds is None else ca.MX(ca.DM(ds)),
-                  None if jac is None else ca.MX(ca.DM(jac)))  # fmt: skip
-    return ca.Function("s", [x], list(out) if ds is not None else [out])
+    return np.asarray(_spline(ca.DM(values), ca.DM.zeros(len(s)), ca.DM(s), len(values))).ravel()
 
 
 @settings(max_examples=30, deadline=None)
@@ -35,29 +30,43 @@ def test_the_cubic_b_spline_reproduces_lines_and_shifts_parabolas(s, a, b):
     """Σ_t B(s − t) (a + b t) = a + b s and Σ_t B(s − t) t² = s² + 1/3 (the cardinal
     cubic B-spline's moments), wherever s falls between the taps."""
     t = np.arange(40.0)
-    f = _eval_spline(a + b * t, s)
-    np.testing.assert_allclose(np.asarray(f(0)).ravel(), a + b * np.asarray(s), atol=1e-9)
-    f2 = _eval_spline(t**2, s)
-    np.testing.assert_allclose(np.asarray(f2(0)).ravel(), np.asarray(s) ** 2 + 1 / 3, rtol=1e-12)
+    np.testing.assert_allclose(_eval_spline(a + b * t, s), a + b * np.asarray(s), atol=1e-9)
+    np.testing.assert_allclose(_eval_spline(t**2, s), np.asarray(s) ** 2 + 1 / 3, rtol=1e-12)
 
 
 @settings(max_examples=20, deadline=None)
 @given(s=positions, seed=st.integers(0, 2**16))
-def test_the_spline_jacobian_is_its_derivative(s, seed):
-    """Values linear in x (values = M x) at positions moving with x (s = s0 + C x): the
-    returned Jacobian matches central differences of the value."""
+def test_the_spline_derivatives_are_its_derivatives(s, seed):
+    """Values linear in the other unknowns (values = M x) at positions bending with x_v
+    alone (s = s0 + a x_v + b x_v²/2): the Jacobian and the speed's curvature column match
+    central differences of the value and of the weighted gradient."""
+    import casadi as ca
+
     rng = np.random.default_rng(seed)
-    M = rng.normal(size=(40, 3))
-    C = rng.normal(scale=0.3, size=(len(s), 3))
-    f = _eval_spline(np.zeros(40), s, jac=M, ds=C)
-    x0 = rng.normal(scale=0.2, size=3)
-    y0, J = (np.asarray(v) for v in f(x0))
-    h = 1e-6
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = h
-        fd = (np.asarray(f(x0 + e)[0]) - np.asarray(f(x0 - e)[0])).ravel() / (2 * h)
+    nx, v = 3, 2
+    M = rng.normal(size=(40, nx))
+    M[:, v] = 0.0  # the values (body samples, base coefficients) do not move with speed
+    a, b = rng.normal(scale=0.3, size=(2, len(s)))
+    w = rng.normal(size=len(s))
+    x = ca.MX.sym("x", nx)
+    xv = x[v]
+    out = _spline_derivatives(ca.mtimes(ca.DM(M), x), ca.DM.zeros(len(s)),
+                              ca.DM(s) + ca.DM(a) * xv + ca.DM(b) * xv * xv / 2, 40,
+                              ca.DM(a) + ca.DM(b) * xv, v, nx, ca.MX(ca.DM(M)), ca.DM(w),
+                              ca.DM(b))  # fmt: skip
+    f = ca.Function("f", [x], list(out))
+    x0 = rng.normal(scale=0.2, size=nx)
+    y0, J, h = (np.asarray(o) for o in f(x0))
+    step = 1e-6
+    for k in range(nx):
+        e = np.zeros(nx)
+        e[k] = step
+        up, down = f(x0 + e), f(x0 - e)
+        fd = (np.asarray(up[0]) - np.asarray(down[0])).ravel() / (2 * step)
         np.testing.assert_allclose(J[:, k], fd, rtol=1e-5, atol=1e-6 * np.abs(y0).max())
+        # ∂/∂x_k of wᵀ ∂y/∂x_v: the curvature's column of the speed, by symmetry its row
+        gv = (w @ np.asarray(up[1])[:, v] - w @ np.asarray(down[1])[:, v]) / (2 * step)
+        assert h.ravel()[k] == pytest.approx(gv, rel=1e-5, abs=1e-6 * np.abs(h).max())
 
 
 def test_newmark_from_rest_under_a_constant_force_tends_to_the_static_deflection():

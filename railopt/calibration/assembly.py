@@ -30,17 +30,18 @@ def _block_diagonal(blocks, n: int, rows: int, cols: int):
     return ca.MX(sp, ca.vec(blocks))  # column-major nonzeros: the blocks' own order
 
 
-def nlp_functions(nlp: ConstrainedNLP, gram_blas: str = "classic"):
+def nlp_functions(nlp: ConstrainedNLP, gram_blas: str = "classic", curvature: bool = True):
     """The global NLP in MX: x, f, g and IPOPT's ``grad_f``, ``jac_g`` and
     ``hess_lag`` Functions; ``gram_blas`` is CasADi's BLAS plugin for the Hessian's
-    Gram matrix (``"reference"``: its own triple loop)."""
+    Gram matrix (``"reference"``: its own triple loop); ``curvature=False`` leaves the
+    speed's curvature out of the Hessian (Gauss-Newton alone)."""
     import casadi as ca
 
     pb, n, nx, nf = nlp.pb, nlp.n, nlp.xl.size, nlp.nf
     body = body_jac = g_run = h_run = None
     if nlp.J:
         body, body_jac, g_run, h_run = nlp.body_functions()
-    e_run, jac_run = nlp.run_functions(body, body_jac)
+    e_run, jac_run, curv_run = nlp.run_functions(body, body_jac)
     X = ca.MX.sym("x", nx * n)
     Xr, D = ca.reshape(X, nx, n), ca.DM(nlp.D)
     Z = Xr[:nf, :]
@@ -87,6 +88,8 @@ def nlp_functions(nlp: ConstrainedNLP, gram_blas: str = "classic"):
     lf, lg = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", gg.shape[0])
     mask = np.kron(np.eye(n), np.ones((nx, nx))) - 1.0 / n
     H = ca.mtimes(G.T, G, gram_blas) * ca.DM(mask) + ca.diag(ca.DM(prior.ravel(order="F")))
+    if curvature:
+        H += _block_diagonal(curv_run.map(n)(Xr, D, E), n, nx, nx)
     H = lf * H
     if ng:
         H += _block_diagonal(h_run.map(n)(Xr, D, ca.reshape(lg[: n * ng], ng, n)), n, nx, nx)

@@ -21,12 +21,15 @@ mean, so the residuals are ``e_i = P⊥(R_i − mean_j R_j)/σ``, the objective 
 other solver. The unknowns are each run's z and node states, coupled only through the
 mean.
 
-*Derivatives.* The gradient is CasADi's reverse mode through the runs' map. The
-Hessian of the Lagrangian is Gauss-Newton in the residuals plus the exact curvature of
-the constraints: with G_i = P⊥ J_i/σ (J_i = ∂R_i/∂x_i, forward mode, 3 + nodes
-directions per run) its data part is ``(δ_ij − 1/n) G_iᵀ G_j`` (the centring over
-runs), dense over all runs' unknowns, their Gram matrix by BLAS (:data:`GRAM_BLAS`);
-the constraints' is their SX Hessian per run (block diagonal).
+*Derivatives*, all exact but for the one approximation of the Hessian. The gradient
+is ``G_iᵀ e_i`` per run, with G_i = ∂e_i/∂x_i from the spline's own derivatives and the
+body function's SX Jacobian (the mean's own derivative sums to zero over the runs). The
+Hessian of the Lagrangian: the Gauss-Newton ``(δ_ij − 1/n) G_iᵀ G_j`` (the centring over
+runs; dense over all runs' unknowns, their Gram matrix by BLAS, :data:`GRAM_BLAS`);
+plus the residuals' own curvature in the speed's row and column of each run (the
+spline's second derivative in its position, analytic), which is where the problem bends
+most, the masses' curvature left out (e is linear in the node states given z); plus the
+constraints' exact SX Hessian per run.
 
 *Where the time goes* and the choice of the segment: docs/solvers.md (measured by
 ``scripts/compare_solvers.py``).
@@ -53,9 +56,22 @@ SEGMENT_SAMPLES = 150
 GRAM_BLAS = "classic"
 
 
-def _spline(values, offset, s, size: int, ds=None, jac=None):
+def _taps(offset, s, size: int):
+    """The fraction u of each position and the indices of its four taps (MX).
+
+    Each point's taps are clipped into its own ``size`` samples: the speed box keeps
+    them inside, the clip only guards the line search.
+    """
+    import casadi as ca
+
+    s = ca.fmin(ca.fmax(s, 1), size - 3)
+    fl = ca.floor(s)
+    return s - fl, [offset + fl + (j - 1) for j in range(4)]
+
+
+def _spline(values, offset, s, size: int):
     """The uniform cubic B-spline with ``values`` as coefficients at positions ``s``
-    (MX): Σ_j w_j(s − ⌊s⌋) values[offset + ⌊s⌋ − 1 + j], j = 0 … 3, and its Jacobian.
+    (MX): Σ_j w_j(s − ⌊s⌋) values[offset + ⌊s⌋ − 1 + j], j = 0 … 3.
 
     Parameters
     ----------
@@ -65,36 +81,54 @@ def _spline(values, offset, s, size: int, ds=None, jac=None):
     s : MX (P,)
         Positions in samples.
     size : int
-        Samples per point (each point's taps are clipped into its own samples: the
-        speed box keeps them inside, the clip only guards the line search).
-    ds : MX (P, nx), optional
-        ∂s/∂x: with it the Jacobian ∂/∂x is returned too.
-    jac : MX (A·size, nx), optional
-        ∂values/∂x (None: the values do not depend on x).
+        Samples per point.
+    """
+    u, idx = _taps(offset, s, size)
+    w, _ = _cubic_weights(u)
+    return sum(w[j] * values[idx[j]] for j in range(4))
+
+
+def _spline_derivatives(values, offset, s, size: int, s_z, v: int, nx: int, jac=None, weights=None,
+                        s_zz=None):  # fmt: skip
+    """The spline of :func:`_spline`, its Jacobian in x, and its curvature in x_v.
+
+    The positions depend on x only through x_v (the scaled speed): ∂s/∂x_v = ``s_z``,
+    ∂²s/∂x_v² = ``s_zz``; the values through ``jac`` = ∂values/∂x (None: not at all),
+    never through x_v (body samples and base coefficients do not move with the speed).
 
     Returns
     -------
     y : MX (P,)
-    dy : MX (P, nx) (with ``ds``)
+    dy : MX (P, nx)
+    h : MX (nx,) (with ``weights`` w, P): Σ_p w_p ∂²y_p/∂x ∂x_v, the speed's column of
+        the curvature of wᵀy (y'' s_z² + y' s_zz in x_v, s_z Σ_j w_j' ∂tap_j/∂x across)
     """
     import casadi as ca
 
-    s = ca.fmin(ca.fmax(s, 1), size - 3)
-    fl = ca.floor(s)
-    w, dw = _cubic_weights(s - fl)
-    i0 = offset + fl
-    idx = [i0 + (j - 1) for j in range(4)]
+    u, idx = _taps(offset, s, size)
+    w, dw = _cubic_weights(u)
     taps = [values[i] for i in idx]
     y = sum(w[j] * taps[j] for j in range(4))
-    if ds is None:
-        return y
-    dy = ds * ca.repmat(sum(dw[j] * taps[j] for j in range(4)), 1, ds.shape[1])
-    if jac is not None:  # the taps' own derivatives: their rows of ∂values/∂x, all
-        # columns in one gather per tap (flat index = row + column · rows)
-        flat, nx = ca.vec(jac), jac.shape[1]
+    dy_ds = sum(dw[j] * taps[j] for j in range(4))
+    unit = np.zeros((1, nx))
+    unit[0, v] = 1.0
+    dy = ca.mtimes(dy_ds * s_z, ca.DM(unit))
+    gathered = None
+    if jac is not None:  # the taps' rows of ∂values/∂x, all columns in one gather per
+        # tap (flat index = row + column · rows)
+        flat = ca.vec(jac)
         col = ca.DM(np.arange(nx)[None, :] * jac.shape[0] * np.ones((s.shape[0], 1)))
-        dy += sum(ca.repmat(w[j], 1, nx) * flat[ca.repmat(idx[j], 1, nx) + col] for j in range(4))
-    return y, dy
+        gathered = [flat[ca.repmat(i, 1, nx) + col] for i in idx]
+        dy += sum(ca.repmat(w[j], 1, nx) * gathered[j] for j in range(4))
+    if weights is None:
+        return y, dy
+    ddw = (1 - u, 3 * u - 2, 1 - 3 * u, u)  # the weights' second derivatives
+    d2y_ds2 = sum(ddw[j] * taps[j] for j in range(4))
+    h = ca.mtimes(ca.DM(unit).T, ca.dot(weights, d2y_ds2 * s_z * s_z + dy_ds * s_zz))
+    if gathered is not None:
+        cross = sum(ca.repmat(dw[j], 1, nx) * gathered[j] for j in range(4))
+        h += ca.mtimes(cross.T, weights * s_z)
+    return y, dy, h
 
 
 class _Layout:
@@ -290,59 +324,51 @@ class ConstrainedNLP:
         )
 
     def run_functions(self, body=None, body_jac=None):
-        """One run's projected AP and its Jacobian (MX; the derivatives are the spline's
-        own and the body function's SX Jacobian, no MX differentiation).
+        """One run's projected AP, its Jacobian and the speed's curvature (MX; the
+        derivatives are the spline's own and the body function's SX Jacobian).
 
         Returns
         -------
-        e_run : Function (x_run, data) → P⊥ R_i / σ (A·K, axle-major)
-        jac_run : Function (x_run, data) → e, G_i = ∂(P⊥ R_i/σ)/∂x_run (A·K, nx)
+        e_run : Function (x_run, data) → e = P⊥ R_i / σ (A·K, axle-major)
+        jac_run : Function (x_run, data) → e, G_i = ∂e/∂x_run (A·K, nx)
+        curv_run : Function (x_run, data, w) → the curvature ∇²(wᵀe) in the speed's
+            row and column, the rest zero (nx, nx): e is linear in the node states
+            given z, and the speed is what bends it most (docs/solvers.md)
         """
         import casadi as ca
 
-        pb, A, K, nx = self.pb, self.A, self.K, self.xl.size
-        x, d = ca.MX.sym("x", nx), ca.MX.sym("d", self.dl.size)
+        pb, A, K, nx, v = self.pb, self.A, self.K, self.xl.size, self.nf - 1
+        x, d, w = ca.MX.sym("x", nx), ca.MX.sym("d", self.dl.size), ca.MX.sym("w", A * K)
         P = {k: self.dl.view(d, k) for k in self.dl.slices}
-        zv = x[self.nf - 1]
-        rho = 1 / zv  # v_ref / v
-        unit = np.zeros((1, nx))
-        unit[0, self.nf - 1] = 1.0
-        parts, R, dR, e0 = [], 0, 0, 0
-        parts.append((ca.vec(P["base"]), self.N, P["entry"][1], P["beta_b"], None))
-        if self.J:
-            b, db = body_jac(x, d)
-            parts.append((b, self.Nb, P["entry"][0], P["beta"], db))
-            # the AP alone (for the objective): the body samples without their Jacobian
-            e0 = _spline(
-                body(x, d),
-                ca.DM(np.repeat(np.arange(A) * self.Nb, K)),
-                P["entry"][0] + ca.vec(P["beta"]) * rho,
-                self.Nb,
-            )
-        for values, length, entry, beta, jac in parts:
-            # ∂s/∂x: only through the speed, ∂s/∂z_v = −β / z_v²
-            ds = ca.mtimes(-ca.vec(beta) / (zv * zv), ca.DM(unit))
-            y, dy = _spline(
-                values,
-                ca.DM(np.repeat(np.arange(A) * length, K)),
-                entry + ca.vec(beta) * rho,
-                length,
-                ds,
-                jac,
-            )
-            R, dR = R + y, dR + dy
-            if jac is None:
-                e0 += y
         Q = ca.DM(pb.Q)
 
         def project(M):  # P⊥ of every axle's part of every column, / σ
             Y = ca.reshape(M, K, A * M.shape[1])
             return ca.reshape(Y - ca.mtimes(Q, ca.mtimes(Q.T, Y)), A * K, M.shape[1]) / pb.sigma
 
-        e = project(R)
+        zv = x[v]
+        # s = entry + β ρ, ρ = v_ref / v = 1 / z_v
+        parts = [(ca.vec(P["base"]), self.N, P["entry"][1], ca.vec(P["beta_b"]), None, None)]
+        if self.J:
+            b, db = body_jac(x, d)
+            parts.append((b, self.Nb, P["entry"][0], ca.vec(P["beta"]), db, body(x, d)))
+        wp = project(w)  # (P⊥ w)ᵀ R / σ = wᵀ e: P⊥ is symmetric
+        R0, R, dR, h = 0, 0, 0, 0
+        for values, length, entry, beta, jac, alone in parts:
+            offset = ca.DM(np.repeat(np.arange(A) * length, K))
+            s = entry + beta / zv
+            y, dy, hp = _spline_derivatives(values, offset, s, length, -beta / (zv * zv), v, nx,
+                                            jac, wp, 2 * beta / (zv * zv * zv))  # fmt: skip
+            # the AP alone (the objective): the body samples without their Jacobian
+            R0 += y if alone is None else _spline(alone, offset, s, length)
+            R, dR, h = R + y, dR + dy, h + hp
+        curv = ca.MX(nx, nx)
+        curv[:, v] = h
+        curv[v, :] = h.T
         return (
-            ca.Function("e_run", [x, d], [project(e0)]),
-            ca.Function("jac_run", [x, d], [e, project(dR)]),
+            ca.Function("e_run", [x, d], [project(R0)]),
+            ca.Function("jac_run", [x, d], [project(R), project(dR)]),
+            ca.Function("curv_run", [x, d, w], [ca.densify(curv)]),
         )
 
     def x0(self):
@@ -377,6 +403,7 @@ def ipopt_constrained(
     linear_solver: str = LINEAR_SOLVER,
     segment: int = SEGMENT_SAMPLES,
     gram_blas: str = GRAM_BLAS,
+    curvature: bool = True,
     extra_ipopt: dict | None = None,
 ):
     """IPOPT on the Newmark-constrained NLP (module doc).
@@ -394,6 +421,8 @@ def ipopt_constrained(
         Body samples per shooting segment (:data:`SEGMENT_SAMPLES`).
     gram_blas : str
         CasADi's BLAS plugin for the Hessian's Gram matrix (:data:`GRAM_BLAS`).
+    curvature : bool
+        The speed's curvature in the Hessian (False: Gauss-Newton alone; module doc).
 
     Returns
     -------
@@ -409,7 +438,7 @@ def ipopt_constrained(
 
     t0, c0 = time.perf_counter(), time.process_time()
     nlp = ConstrainedNLP(problem, start, segment)
-    X, f, gg, derivs = nlp_functions(nlp, gram_blas)
+    X, f, gg, derivs = nlp_functions(nlp, gram_blas, curvature)
     history = []
     opts = {
         **derivs,
