@@ -721,8 +721,7 @@ def page_solvers(out: Path) -> None:
         "Gram matrix of the Hessian; `reference` is CasADi's own triple loop), both in "
         "`railopt/calibration/constrained.py`, and the speed's curvature in the Hessian "
         "(without it, Gauss-Newton alone converges linearly on a large-residual batch). "
-        "CPU seconds of the solve alone (build included, the problem's not):\n\n"
-        + _choices(paths)
+        "CPU seconds of the solve alone (build included, the problem's not):\n\n" + _choices(paths)
     )
     (out / "solvers.md").write_text(text)
     (out / "solvers.json").write_text(json.dumps(results, indent=1, default=float))
