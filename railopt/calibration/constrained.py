@@ -51,6 +51,10 @@ LINEAR_SOLVER = "mumps"
 #: Body samples per shooting segment: the choice is measured in docs/solvers.md.
 SEGMENT_SAMPLES = 150
 
+#: Most shooting nodes a run gets by default: the Hessian is dense over all runs'
+#: unknowns (3 + 2J per node each), so a long record lengthens its segments instead.
+MAX_NODES = 4
+
 #: CasADi's BLAS plugin for the Hessian's Gram matrix (OpenBLAS, in CasADi's wheel):
 #: 7 times faster than its reference triple loop on the 50-run batch (docs/solvers.md).
 GRAM_BLAS = "classic"
@@ -182,20 +186,23 @@ class ConstrainedNLP:
     start : ndarray (n, 3), optional
         Initial properties (default the prior centre: site means, delay-based speeds);
         the node states start at their values for it.
-    segment : int
+    segment : int, optional
         Body samples per shooting segment (1: every sample a node; the record's length
-        or more: one segment, no node, single shooting).
+        or more: one segment, no node, single shooting). Default :data:`SEGMENT_SAMPLES`,
+        longer where a run would get more than :data:`MAX_NODES` nodes.
     """
 
-    def __init__(self, problem: CalibrationProblem, start=None, segment: int = SEGMENT_SAMPLES):
+    def __init__(self, problem: CalibrationProblem, start=None, segment: int | None = None):
         pb = self.pb = problem
         self.nf = int(pb.free.sum())
         self.n, self.A, self.K = pb.n_runs, pb.n_axles, len(pb.grid)
         self.J = len(pb.body_c)
+        self.Nb = pb.body_force.shape[-1] if self.J else 0
+        if segment is None:
+            segment = max(SEGMENT_SAMPLES, -(-(self.Nb - 1) // (MAX_NODES + 1)))
         self.segment = max(int(segment), 1)
         th = np.asarray(start if start is not None else pb.start(), float)
         self.theta0 = pb.anchored_if_asked(th)
-        self.Nb = pb.body_force.shape[-1] if self.J else 0
         self.N = pb.base_coef.shape[-1]
         self.nodes = np.arange(self.segment, self.Nb - 1, self.segment) if self.J else []
         self._layouts()
@@ -401,7 +408,7 @@ def ipopt_constrained(
     acceptable_tol: float = 1e-4,
     print_level: int = 0,
     linear_solver: str = LINEAR_SOLVER,
-    segment: int = SEGMENT_SAMPLES,
+    segment: int | None = None,
     gram_blas: str = GRAM_BLAS,
     curvature: bool = True,
     extra_ipopt: dict | None = None,
@@ -417,8 +424,8 @@ def ipopt_constrained(
         IPOPT options (``acceptable_tol`` as the condensed problem's, whose reason
         :func:`.condensed.ipopt_condensed` gives: a large-residual problem with a
         Gauss-Newton Hessian).
-    segment : int
-        Body samples per shooting segment (:data:`SEGMENT_SAMPLES`).
+    segment : int, optional
+        Body samples per shooting segment (default: :class:`ConstrainedNLP`'s).
     gram_blas : str
         CasADi's BLAS plugin for the Hessian's Gram matrix (:data:`GRAM_BLAS`).
     curvature : bool
@@ -443,6 +450,7 @@ def ipopt_constrained(
     opts = {
         **derivs,
         "print_time": 0,
+        "calc_lam_p": False,  # no parameters: spares nlpsol a derivative of the oracle
         "ipopt.print_level": print_level,
         "ipopt.max_iter": max_iter,
         "ipopt.tol": tol,
