@@ -326,7 +326,7 @@ def test_shooting_reaches_the_condensed_optimum_whatever_the_segment(synth_optim
     """The multiple-shooting NLP, node states every ``segment`` body samples and the
     Newmark steps between them composed, is the condensed problem's objective: the same
     optimum for any segment length. (``segment=1``, every sample a node, is the same NLP
-    too, but its build takes minutes.)"""
+    too, but its Hessian is dense over every run's node states.)"""
     from railopt.calibration.constrained import ipopt_constrained
 
     pb, theta, sd = synth_optimum
