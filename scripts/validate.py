@@ -721,6 +721,10 @@ def page_solvers(out: Path) -> None:
         "Gram matrix of the Hessian; `reference` is CasADi's own triple loop), both in "
         "`railopt/calibration/constrained.py`, and the speed's curvature in the Hessian "
         "(without it, Gauss-Newton alone converges linearly on a large-residual batch). "
+        "Fewer nodes cost less (the Hessian is dense in every run's node states), and with "
+        "none no constraint is left: single shooting, the condensed problem posed in "
+        "CasADi; 150 samples keep one or two nodes on these records, and a run gets at "
+        "most `MAX_NODES` (4) by default. "
         "CPU seconds of the solve alone (build included, the problem's not):\n\n" + _choices(paths)
     )
     (out / "solvers.md").write_text(text)

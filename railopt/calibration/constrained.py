@@ -48,15 +48,16 @@ from .solution import ipopt_report, iteration_callback
 #: HSL solvers are not in the registries). The KKT is dense over the runs' unknowns.
 LINEAR_SOLVER = "mumps"
 
-#: Body samples per shooting segment: the choice is measured in docs/solvers.md.
+#: Body samples per shooting segment: one or two nodes on the blind test's records; fewer
+#: nodes cost less, none leaves no constraint at all (docs/solvers.md, Its choices).
 SEGMENT_SAMPLES = 150
 
 #: Most shooting nodes a run gets by default: the Hessian is dense over all runs'
 #: unknowns (3 + 2J per node each), so a long record lengthens its segments instead.
 MAX_NODES = 4
 
-#: CasADi's BLAS plugin for the Hessian's Gram matrix (OpenBLAS, in CasADi's wheel):
-#: 7 times faster than its reference triple loop on the 50-run batch (docs/solvers.md).
+#: CasADi's BLAS plugin for the Hessian's Gram matrix (OpenBLAS, in CasADi's wheel): the
+#: 50-run solve 1.7 times faster than with its reference triple loop (docs/solvers.md).
 GRAM_BLAS = "classic"
 
 
