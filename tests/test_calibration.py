@@ -336,6 +336,20 @@ def test_shooting_reaches_the_condensed_optimum_whatever_the_segment(synth_optim
     assert np.max(np.abs(th - theta) / sd) < 1e-6
 
 
+def test_a_long_record_gets_longer_segments_not_more_nodes(synth_optimum):
+    """By default a run gets at most MAX_NODES shooting nodes (the Hessian is dense in
+    them); a segment asked for is kept."""
+    from railopt.calibration.constrained import MAX_NODES, SEGMENT_SAMPLES, ConstrainedNLP
+
+    pb = synth_optimum[0]
+    Nb = pb.body_force.shape[-1]
+    auto = ConstrainedNLP(pb)
+    assert len(auto.nodes) <= MAX_NODES and auto.segment >= SEGMENT_SAMPLES
+    assert len(auto.nodes) == len(range(auto.segment, Nb - 1, auto.segment))
+    asked = ConstrainedNLP(pb, segment=20)
+    assert asked.segment == 20 and len(asked.nodes) == len(range(20, Nb - 1, 20)) > MAX_NODES
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
