@@ -93,13 +93,27 @@ def _spline(values, offset, s, size: int):
     return sum(w[j] * values[idx[j]] for j in range(4))
 
 
-def _spline_derivatives(values, offset, s, size: int, s_z, v: int, nx: int, jac=None, weights=None,
-                        s_zz=None):  # fmt: skip
+def _spline_derivatives(values, offset, s, size: int, s_z, v: int, nx: int, jac=None,
+                        weights=None, s_zz=None):  # fmt: skip
     """The spline of :func:`_spline`, its Jacobian in x, and its curvature in x_v.
 
-    The positions depend on x only through x_v (the scaled speed): ∂s/∂x_v = ``s_z``,
-    ∂²s/∂x_v² = ``s_zz``; the values through ``jac`` = ∂values/∂x (None: not at all),
-    never through x_v (body samples and base coefficients do not move with the speed).
+    The positions depend on x only through x_v (the scaled speed), the values only
+    through the others (body samples and base coefficients do not move with the speed).
+
+    Parameters
+    ----------
+    values, offset, s, size
+        As :func:`_spline`.
+    s_z : MX (P,)
+        ∂s/∂x_v.
+    v, nx : int
+        Index of x_v; length of x.
+    jac : MX (A·size, nx), optional
+        ∂values/∂x (None: the values do not depend on x).
+    weights : MX (P,), optional
+        w: with it the curvature h is returned too.
+    s_zz : MX (P,)
+        ∂²s/∂x_v² (with ``weights``).
 
     Returns
     -------
