@@ -2,7 +2,8 @@
 
 For CE and every gradient solver: CPU seconds (``time.process_time`` of the whole
 ``calibrate`` call, build included, after one untimed build that every method then
-shares: the machine is shared, wall time is not a measure),
+shares; the least of three calls, CE's one: the machine is shared, wall time is not a
+measure),
 IPOPT / generation iterations, the objective, the median errors of speed, m_v and I_v
 against ``truth.json``, the formulation; optionally (``--ap``) the calibrated APs
 against the true ones (``truth_ap/``) in the 1-25 m band. With ``--problems``, each
@@ -93,7 +94,7 @@ def ap_band_error(batch, props, band_m=(1.0, 25.0), t_skip=0.5, analysis="carria
     return float(np.median(errs)) if errs else float("nan")
 
 
-def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
+def compare_batch(path: Path, methods, ce_options=None, ap=True, repeat: int = 3) -> dict:
     batch = read_batch(path)
     truth = read_truth(path)
     tr = truth_matrix(truth)
@@ -126,9 +127,12 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True) -> dict:
     build_problem(batch, "carriage" if batch.vehicle.model == CARRIAGE else "halfcar")
     for m in methods:
         opts = dict(ce_options or {}) if m == "ce" else {}
-        c0 = time.process_time()
-        res = calibrate(batch, method=m, **opts)
-        cpu = time.process_time() - c0
+        cpus = []
+        for _ in range(1 if m == "ce" else repeat):  # the least of a few: a shared machine
+            c0 = time.process_time()
+            res = calibrate(batch, method=m, **opts)
+            cpus.append(time.process_time() - c0)
+        cpu = min(cpus)
         e = res.theta / tr - 1
         site_level = res.extra["theta_site_level"] / tr - 1
         rec = {

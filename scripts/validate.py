@@ -630,8 +630,8 @@ Hessian of the residuals plus the constraints' exact one); `ipopt-condensed` eli
 the states (`condensed.py`: IPOPT on the runs' properties through numpy callbacks,
 exact gradient, Gauss-Newton Hessian); `lsq` is scipy's `least_squares` on the
 condensed residuals; `ce` the paper's Cross-Entropy. CPU seconds (`time.process_time`
-of the whole `calibrate` call, the problem's build included; one BLAS thread,
-railopt's default); errors: medians over the runs against `truth.json`.
+of the whole `calibrate` call, the problem's build included, the least of three calls
+(CE: one); one BLAS thread, railopt's default); errors: medians over the runs against `truth.json`.
 
 """
 
@@ -653,7 +653,9 @@ def _choices(paths) -> str:
     for name, runs, path in paths:
         pb = build_problem(read_batch(path), "carriage")
         for segment, blas, curvature in SEGMENT_CHOICES:
-            _, rep = ipopt_constrained(pb, segment=segment, gram_blas=blas, curvature=curvature)
+            reps = [ipopt_constrained(pb, segment=segment, gram_blas=blas, curvature=curvature)[1]
+                    for _ in range(3)]  # fmt: skip
+            rep = min(reps, key=lambda r: r["cpu_seconds"])  # the least of three
             nodes = len(ConstrainedNLP(pb, segment=segment).nodes)
             rows.append([name, runs, segment, nodes, blas, "yes" if curvature else "no",
                          f"{rep['cpu_seconds']:.2f}", rep["iterations"],
@@ -725,7 +727,8 @@ def page_solvers(out: Path) -> None:
         "none no constraint is left: single shooting, the condensed problem posed in "
         "CasADi; 150 samples keep one or two nodes on these records, and a run gets at "
         "most `MAX_NODES` (4) by default. "
-        "CPU seconds of the solve alone (build included, the problem's not):\n\n" + _choices(paths)
+        "CPU seconds of the solve alone (build included, the problem's not; the least of "
+        "three):\n\n" + _choices(paths)
     )
     (out / "solvers.md").write_text(text)
     (out / "solvers.json").write_text(json.dumps(results, indent=1, default=float))
