@@ -52,14 +52,16 @@ def scenario_batch(problem: Path, cache: Path, runs: int, seed: int = 7) -> Path
     toml = out / "scenario.toml"
     toml.write_text(
         f'extends = "{problem.resolve().as_posix()}"\n'
-        f"[scenario]\nruns = {runs}\n[bridge]\ndamage_percent = [0.0]\n[profile]\ncount = 1\n"
+        f"[scenario]\nruns = {runs}\n[bridge]\ndamage_percent = [0.0]\n"
+        'state_names = ["healthy"]\n[profile]\ncount = 1\n'
     )
     (path, *_) = simulate_scenario(toml, out / "batches", runs=runs, seed=seed, progress=False)
     return Path(path)
 
 
 def truth_matrix(truth) -> np.ndarray:
-    return np.array([[r["m_v"], r["I_v"], r["speed_mps"]] for r in truth["runs"]])
+    nan = float("nan")  # a 2-axle vehicle has no body mass unknowns
+    return np.array([[r.get("m_v", nan), r.get("I_v", nan), r["speed_mps"]] for r in truth["runs"]])
 
 
 def ap_band_error(batch, props, band_m=(1.0, 25.0), t_skip=0.5, analysis="carriage"):
@@ -98,7 +100,9 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True, repeat: int = 3
     batch = read_batch(path)
     truth = read_truth(path)
     tr = truth_matrix(truth)
-    site = np.array([batch.vehicle.local_mean["m_v"], batch.vehicle.local_mean["I_v"]])
+    lm = batch.vehicle.local_mean
+    site = np.array([lm.get("m_v", np.nan), lm.get("I_v", np.nan)])
+    analysis = "carriage" if batch.vehicle.model == CARRIAGE else "halfcar"
     gps = np.array([r.speed_gps_mps for r in batch.runs])
     out = {
         "batch": str(path),
@@ -124,13 +128,13 @@ def compare_batch(path: Path, methods, ce_options=None, ap=True, repeat: int = 3
         )
     # The signal processing a problem's build shares (filters, delays) is remembered by
     # content within the process: built once untimed, every method then pays the same.
-    build_problem(batch, "carriage" if batch.vehicle.model == CARRIAGE else "halfcar")
+    build_problem(batch, analysis)
     for m in methods:
         opts = dict(ce_options or {}) if m == "ce" else {}
         cpus = []
         for _ in range(1 if m == "ce" else repeat):  # the least of a few: a shared machine
             c0 = time.process_time()
-            res = calibrate(batch, method=m, **opts)
+            res = calibrate(batch, method=m, analysis=analysis, **opts)
             cpus.append(time.process_time() - c0)
         cpu = min(cpus)
         e = res.theta / tr - 1

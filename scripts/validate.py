@@ -15,6 +15,8 @@ Pages:
 - ``solvers``: the calibration's solvers on scenario batches (``docs/solvers.md``): CPU
   time, iterations, objective and errors per method, and where the Newmark-constrained
   NLP spends its time (``scripts/compare_solvers.py``).
+- ``solvers-all``: the Newmark-constrained NLP against the condensed problem on every
+  scenario of ``problems/`` (``docs/solvers-all.md``): the same optimum, iterations, time.
 - ``coverage``: the intervals' coverage over every scenario page present
   (``docs/coverage.md``; read from the pages' JSON beside them).
 
@@ -734,9 +736,53 @@ def page_solvers(out: Path) -> None:
     (out / "solvers.json").write_text(json.dumps(results, indent=1, default=float))
 
 
+def page_solvers_all(out: Path) -> None:
+    """The constrained NLP against the condensed problem on every scenario of problems/."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import compare_solvers as cs
+
+    t0 = time.perf_counter()
+    cache = Path("/tmp/railopt-compare-solvers")
+    files = sorted(p for p in (ROOT / "problems").glob("*.toml") if p.name not in cs.NOT_SCENARIOS)
+    rows, worst = [], 0.0
+    for f in files:
+        rec = cs.compare_batch(cs.scenario_batch(f, cache, 10), SOLVER_PAIR, ap=False)
+        con, den = (rec["methods"][m] for m in SOLVER_PAIR)
+        d_theta = float(np.nanmax(np.abs(np.array(con["estimate"]) / den["estimate"] - 1)))
+        worst = max(worst, d_theta)
+        rows.append([f.stem, rec["runs"], f"{con['objective']:.7g}",
+                     f"{con['objective'] / den['objective'] - 1:+.1e}", f"{d_theta:.1e}",
+                     "yes" if con["converged"] and den["converged"] else "NO",
+                     f"{con['iterations']} / {den['iterations']}",
+                     f"{con['cpu_seconds']:.2f} / {den['cpu_seconds']:.2f}"])  # fmt: skip
+    text = header(
+        "The constrained NLP on every scenario",
+        "python scripts/validate.py --pages solvers-all",
+        time.perf_counter() - t0,
+    )
+    text += (
+        "Each scenario of `problems/` (its first profile, healthy, 10 runs) calibrated by "
+        "IPOPT on the Newmark-constrained NLP (`--method ipopt`) and on the condensed "
+        "problem; F of the constrained NLP, the objectives' relative difference, the "
+        "largest relative difference of any run's m_v, I_v or speed, and the CPU seconds "
+        "of the `calibrate` call (least of three; both in one process):\n\n"
+        + markdown_table(
+            ["scenario", "runs", "F", "ΔF", "max Δθ", "both converged", "iterations", "CPU s"], rows
+        )  # fmt: skip
+        + f"\n- largest relative difference of any property over all scenarios: {worst:.1e}\n"
+    )
+    (out / "solvers-all.md").write_text(text)
+
+
+#: The two formulations the every-scenario page compares.
+SOLVER_PAIR = ("ipopt-constrained", "ipopt-condensed")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pages", default=",".join(["fleet", *SCENARIOS, "solvers", "coverage"]))
+    ap.add_argument(
+        "--pages", default=",".join(["fleet", *SCENARIOS, "solvers", "solvers-all", "coverage"])
+    )
     args = ap.parse_args(argv)
     DOCS.mkdir(exist_ok=True)
     for page in args.pages.split(","):
@@ -747,6 +793,8 @@ def main(argv=None) -> int:
             page_coverage(DOCS)
         elif page == "solvers":
             page_solvers(DOCS)
+        elif page == "solvers-all":
+            page_solvers_all(DOCS)
         elif page in SCENARIOS:
             page_scenario(DOCS, page)
         else:
