@@ -30,6 +30,7 @@ from scipy.signal import butter, sosfiltfilt
 
 from railopt.batch import CARRIAGE, read_batch, read_truth, read_truth_ap
 from railopt.calibration import build_problem, calibrate
+from railopt.errors import RailoptError
 from railopt.profiles import profile_batch
 from railopt.properties import Properties, RunProperties, default_properties
 
@@ -271,15 +272,21 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not args.problems and args.root is None:
         p.error("give a batch directory or --problems")
+    if args.root is not None and not args.root.is_dir():
+        p.error(f"{args.root}: no such batch directory")
     methods = [m for m in args.methods.split(",") if m]
     ce_opts = {"population": args.population} if args.population else {}
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
-    for scenario, path in _batches(args):
-        rec = compare_batch(path, methods, ce_opts, ap=args.ap)
-        rec["scenario"] = scenario
-        results.append(rec)
-        (args.out / "compare.json").write_text(json.dumps(results, indent=1))
+    try:
+        for scenario, path in _batches(args):
+            rec = compare_batch(path, methods, ce_opts, ap=args.ap)
+            rec["scenario"] = scenario
+            results.append(rec)
+            (args.out / "compare.json").write_text(json.dumps(results, indent=1))
+    except RailoptError as e:  # a bad batch or scenario: one line, what was done is kept
+        print(f"compare_solvers: error: {e}", file=sys.stderr)
+        return 2
     md = table(results)
     (args.out / "compare.md").write_text(md)
     print(md)

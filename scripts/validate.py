@@ -649,7 +649,7 @@ def _choices(paths) -> str:
     the speed's curvature."""
     from railopt.batch import read_batch
     from railopt.calibration import build_problem
-    from railopt.calibration.constrained import ConstrainedNLP, ipopt_constrained
+    from railopt.calibration.constrained import ipopt_constrained
 
     rows = []
     for name, runs, path in paths:
@@ -658,8 +658,7 @@ def _choices(paths) -> str:
             reps = [ipopt_constrained(pb, segment=segment, gram_blas=blas, curvature=curvature)[1]
                     for _ in range(3)]  # fmt: skip
             rep = min(reps, key=lambda r: r["cpu_seconds"])  # the least of three
-            nodes = len(ConstrainedNLP(pb, segment=segment).nodes)
-            rows.append([name, runs, segment, nodes, blas, "yes" if curvature else "no",
+            rows.append([name, runs, segment, rep["nodes"], blas, "yes" if curvature else "no",
                          f"{rep['cpu_seconds']:.2f}", rep["iterations"],
                          f"{rep['objective']:.7g}"])  # fmt: skip
     return markdown_table(

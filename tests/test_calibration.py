@@ -336,6 +336,26 @@ def test_shooting_reaches_the_condensed_optimum_whatever_the_segment(synth_optim
     assert np.max(np.abs(th - theta) / sd) < 1e-6
 
 
+@pytest.mark.parametrize("segment", [None, 20])
+def test_the_templates_newmark_steps_are_the_problems_filters(synth_optimum, segment):
+    """The SX template's Newmark steps, restarted from the node states at every node, give
+    the body samples of the problem's own Newmark filters (``body_states``), and with the
+    node states taken from those filters every continuity constraint holds."""
+    from railopt.calibration.constrained import ConstrainedNLP
+
+    pb = synth_optimum[0]
+    nlp = ConstrainedNLP(pb, segment=segment)
+    body, _, g_run, _ = nlp.body_functions()
+    J = len(pb.body_c)
+    u, v = (s[0] for s in pb.body_states(nlp.theta0[None, :, :J]))
+    for i in range(pb.n_runs):
+        b, g = (np.asarray(o).ravel() for o in (body(nlp.X0[:, i], nlp.D[:, i]),
+                                                g_run(nlp.X0[:, i], nlp.D[:, i])[0]))  # fmt: skip
+        ref = pb.Pc @ v[i] + pb.Pk @ u[i]  # (A, Nb)
+        np.testing.assert_allclose(b, ref.ravel(), rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+        assert np.max(np.abs(g), initial=0.0) < 1e-9
+
+
 def test_a_long_record_gets_longer_segments_not_more_nodes(synth_optimum):
     """By default a run gets at most MAX_NODES shooting nodes (the Hessian is dense in
     them); a segment asked for is kept."""

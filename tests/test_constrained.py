@@ -1,8 +1,8 @@
 """The Newmark-constrained NLP's own parts, against closed forms.
 
 The NLP picks each grid point's four B-spline taps by index in MX (``_spline``) and
-composes the Newmark steps in SX; its optimum against the condensed problem's is in
-``tests/test_calibration.py``.
+composes the Newmark steps in SX; those steps against the problem's own Newmark filters
+and its optimum against the condensed problem's are in ``tests/test_calibration.py``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from railopt.calibration.constrained import _spline, _spline_derivatives, newmark_states
+from railopt.calibration.constrained import _spline, _spline_derivatives
 
 # inside the taps, away from the clip that only guards the line search
 positions = st.lists(st.floats(2.5, 35.0), min_size=1, max_size=8)
@@ -67,15 +67,3 @@ def test_the_spline_derivatives_are_its_derivatives(s, seed):
         # ∂/∂x_k of wᵀ ∂y/∂x_v: the curvature's column of the speed, by symmetry its row
         gv = (w @ np.asarray(up[1])[:, v] - w @ np.asarray(down[1])[:, v]) / (2 * step)
         assert h.ravel()[k] == pytest.approx(gv, rel=1e-5, abs=1e-6 * np.abs(h).max())
-
-
-def test_newmark_from_rest_under_a_constant_force_tends_to_the_static_deflection():
-    """m ü + c u̇ + k u = q from rest: the average-acceleration recursion settles at the
-    static deflection q/k, and its first step is the scheme's closed form."""
-    m, c, k, q, dt = 2.0, 40.0, 800.0, 3.0, 1e-3
-    u, v = newmark_states(m, c, k, np.full(4000, q), dt)
-    assert abs(u[-1] - q / k) < 1e-9 and abs(v[-1]) < 1e-8
-    # the first step: a0 = q/m, a1 = (q − c dt/2 a0 − k dt²/4 a0)/m_eff, u1 = dt²/4 (a0 + a1)
-    a0 = q / m
-    a1 = (q - c * dt / 2 * a0 - k * dt * dt / 4 * a0) / (m + c * dt / 2 + k * dt * dt / 4)
-    assert u[1] == np.float64(dt * dt / 4 * (a0 + a1))

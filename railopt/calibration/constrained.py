@@ -174,24 +174,6 @@ class _Layout:
         buf[sl] = np.asarray(value, float).reshape(shape, order="F").ravel(order="F")
 
 
-def newmark_states(m, c, k, f, dt):
-    """Newmark (average acceleration) response from rest, numpy: u, v of f (..., Nt).
-
-    ``m``, ``c``, ``k`` broadcast against ``f[..., 0]``; the template's recursion.
-    """
-    u = np.zeros(f.shape)
-    v = np.zeros(f.shape)
-    a = f[..., 0] / m
-    meff = m + c * dt / 2 + k * dt * dt / 4
-    for t in range(1, f.shape[-1]):
-        u0, v0 = u[..., t - 1], v[..., t - 1]
-        a1 = (f[..., t] - c * (v0 + dt / 2 * a) - k * (u0 + dt * v0 + dt * dt / 4 * a)) / meff
-        u[..., t] = u0 + dt * v0 + dt * dt / 4 * (a + a1)
-        v[..., t] = v0 + dt / 2 * (a + a1)
-        a = a1
-    return u, v
-
-
 class ConstrainedNLP:
     """The NLP of one problem: layout, start point and the per-run template functions.
 
@@ -270,7 +252,7 @@ class ConstrainedNLP:
         """Start values and scales of the node states; the body forcing."""
         pb, J = self.pb, self.J
         f = pb.body_force
-        u0, v0 = newmark_states(self.theta0[:, :J], pb.body_c, pb.body_k, f, pb.dt_body)
+        u0, v0 = (s[0] for s in pb.body_states(self.theta0[None, :, :J]))  # (n, J, Nb)
         su = np.maximum(np.sqrt(np.mean(u0**2, axis=-1)), 1e-12)  # (n, J)
         sv = np.maximum(np.sqrt(np.mean(v0**2, axis=-1)), 1e-12)
         for i in range(self.n):
@@ -371,7 +353,7 @@ class ConstrainedNLP:
         zv = x[v]
         # s = entry + β ρ, ρ = v_ref / v = 1 / z_v
         parts = [(ca.vec(P["base"]), self.N, P["entry"][1], ca.vec(P["beta_b"]), None, None)]
-        if self.J:
+        if self.J:  # the objective's AP reads the body samples without their Jacobian
             b, db = body_jac(x, d)
             parts.append((b, self.Nb, P["entry"][0], ca.vec(P["beta"]), db, body(x, d)))
         wp = project(w)  # (P⊥ w)ᵀ R / σ = wᵀ e: P⊥ is symmetric
@@ -381,8 +363,7 @@ class ConstrainedNLP:
             s = entry + beta / zv
             y, dy, hp = _spline_derivatives(values, offset, s, length, -beta / (zv * zv), v, nx,
                                             jac, wp, 2 * beta / (zv * zv * zv))  # fmt: skip
-            # the AP alone (the objective): the body samples without their Jacobian
-            R0 += y if alone is None else _spline(alone, offset, s, length)
+            R0 += _spline(values if alone is None else alone, offset, s, length)
             R, dR, h = R + y, dR + dy, h + hp
         curv = ca.MX(nx, nx)
         curv[:, v] = h
@@ -452,7 +433,7 @@ def ipopt_constrained(
     report : dict
         objective, converged, history, evaluations, iterations, status, seconds and
         cpu_seconds (build + solve), build_cpu_seconds, n_variables, n_constraints,
-        segment_samples, ``timings`` (IPOPT's CPU seconds per evaluation).
+        segment_samples, nodes (a run's), ``timings`` (IPOPT's CPU seconds per evaluation).
     """
     import casadi as ca
 
@@ -485,5 +466,6 @@ def ipopt_constrained(
         "n_variables": int(X.shape[0]),
         "n_constraints": int(gg.shape[0]),
         "segment_samples": nlp.segment,
+        "nodes": len(nlp.nodes),
         "timings": {k: round(v, 3) for k, v in stats.items() if k.startswith("t_proc")},
     }
