@@ -88,10 +88,13 @@ def batch_properties(
     calibrate_globals: bool = False,
     halfcar_masses: str = "site-mean",
     refine: bool = True,
+    prior_cov=None,
 ):
     """The properties a batch is analysed with: calibrated, then refined.
 
-    Parameters are those of :func:`analyse_batch`.
+    Parameters are those of :func:`analyse_batch`; ``prior_cov``, the covariance of ln φ
+    of the batch's globals where they come from outside it (its unit's fit), is the
+    refinement's prior (its own fit's covariance otherwise; none with the globals off).
 
     Returns
     -------
@@ -123,6 +126,7 @@ def batch_properties(
             own = calibrate(batch, method=method).properties
             glob = _globals.calibrate_globals(batch, own)[0].global_
             props = replace(props, global_=dict(glob))
+    prior_cov = phi_cov if phi_cov is not None else prior_cov
     refined = None
     # Carriage model only: refined on the carriage's two bogies, the half-car with the
     # carriage's masses came out worse on the blind test (largest error 1.20 against 0.93
@@ -130,7 +134,7 @@ def batch_properties(
     if refine and model == "carriage" and batch.vehicle.model == CARRIAGE:
         from .refine import refine_bogie
 
-        refined = refine_bogie(batch, props, "carriage")
+        refined = refine_bogie(batch, props, "carriage", prior_cov=prior_cov)
         props = refined.properties
     return calib, props, refined, phi_cov
 
@@ -172,9 +176,19 @@ def analyse_batch(
     from .influence import mr_il
 
     t0 = time.perf_counter()
+    from .calibration.globals import phi_block
+
+    unit_prior = None if unit_cov is None else phi_block(unit_cov[1], *[unit_cov[2] or 0] * 2)
     calib, props, refined, phi_cov = batch_properties(
-        batch, model, method, progress is not None, calibrate_globals, halfcar_masses, refine
-    )
+        batch, model, method, progress is not None, calibrate_globals, halfcar_masses, refine,
+        unit_prior,
+    )  # fmt: skip
+    # Refined on the calibration's prior where the data did not show the within-bogie
+    # physics: the posterior is what is left of the vehicle (the line's own sensitivities
+    # below carry it); a unit's joint fit is kept for the covariances between its batches.
+    pinned = refined is not None and refined.applied and refined.shown
+    if refined is not None and refined.applied and not pinned and unit_cov is None:
+        phi_cov = refined.cov
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
@@ -186,7 +200,7 @@ def analyse_batch(
         # with its baselines (railopt.unit_match).
         own_model = {"carriage": CARRIAGE, "halfcar": HALFCAR}.get(model) == batch.vehicle.model
         vehicle = for_batch(joint, unit, member, props, matchable=own_model)
-        if own_model and model == "carriage" and not (refined is not None and refined.applied):
+        if own_model and model == "carriage" and not pinned:
             vehicle = _line_sensitivities(batch, props, il, vehicle)
         il = replace(il, vehicle=vehicle)
     # The track condition is a by-product: a stretch too short for its band loses it

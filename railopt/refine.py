@@ -35,11 +35,12 @@ import numpy as np
 
 from .apparent_profile import DriftFit
 from .batch import Batch
-from .calibration.globals import FIT_TOL
+from .calibration.globals import FIT_TOL, PHI_KEYS, vehicle_band_hz
 from .calibration.lsq import forward_difference, least_squares
 from .influence import (
     CROSS_MARGIN_M,
     MIN_COMPLIANCE_R2,
+    band_limited,
     compliance_fit,
     offbridge_differences,
     offbridge_references,
@@ -77,6 +78,17 @@ class RefineResult:
     nfev : int
         Residual evaluations.
     message : str
+    shown : bool
+        The data show the physics the refinement relies on: the track compliance explains
+        at least :data:`~railopt.influence.MIN_COMPLIANCE_R2` of the difference after it.
+        Where they do not (sensor noise), a refinement with a prior is still applied, as
+        the prior's update, and ``cov`` says how much it pinned.
+    cov : ndarray (9, 9) or None
+        Posterior covariance of ln φ (:data:`~railopt.calibration.globals.PHI_KEYS`) after
+        the refinement, where it had a prior (None otherwise).
+    effective_rows : float
+        Independent rows of the differences (their count over the residual's correlation
+        length), which weigh the data against the prior; NaN without a prior.
     """
 
     properties: Properties
@@ -86,6 +98,9 @@ class RefineResult:
     scales: dict
     nfev: int
     message: str
+    shown: bool = True
+    cov: np.ndarray | None = None
+    effective_rows: float = float("nan")
 
     def to_json(self) -> dict:
         def num(v):
@@ -93,12 +108,69 @@ class RefineResult:
 
         return {
             "applied": self.applied,
+            "shown": self.shown,
+            "with_prior": self.cov is not None,
+            "effective_rows": num(self.effective_rows),
             "r2_before": num(self.r2_before),
             "r2_after": num(self.r2_after),
             "scales": self.scales,
             "nfev": self.nfev,
             "message": self.message,
         }
+
+
+def correlation_length(r: np.ndarray) -> float:
+    """Integrated autocorrelation time of ``r`` in samples, ``1 + 2 Σ ρ_k`` summed up to
+    the first lag where ρ_k ≤ 0 (at least 1): ``len(r)`` over it is the number of
+    independent samples ``r`` holds."""
+    r = np.asarray(r, float) - np.mean(r)
+    n = len(r)
+    if n < 3 or not np.any(r):
+        return 1.0
+    f = np.fft.rfft(r, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    rho = acf[1:] / acf[0]
+    stop = int(np.argmax(rho <= 0)) if np.any(rho <= 0) else len(rho)
+    return max(1.0, 1.0 + 2.0 * float(rho[:stop].sum()))
+
+
+def effective_rows(residual: np.ndarray, lengths) -> float:
+    """Independent rows of the stacked residual: each (run, bogie) block's length over
+    its correlation length (:func:`correlation_length`), summed."""
+    blocks = np.split(np.asarray(residual, float), np.cumsum(lengths)[:-1])
+    return float(sum(len(b) / correlation_length(b) for b in blocks if len(b)))
+
+
+def prior_update(z0, residual, jac, n_eff: float, prior_cov, names):
+    """The refinement's log-scales and ln φ's posterior with the calibration's posterior
+    as the prior, linearised at the data-only optimum ``z0``.
+
+    The data term is ``‖r(z)‖² n_eff / ‖r(z0)‖²``: its noise taken as the residual at
+    ``z0`` spread over ``n_eff`` independent rows. The prior of the refined log-scales is
+    the calibration's, given the held properties (m_b, m_w): its precision's block.
+
+    Parameters
+    ----------
+    z0 : ndarray  data-only optimum of the log-scales of ``names``
+    residual, jac : ndarray  the residual at ``z0`` and its Jacobian in the log-scales
+    n_eff : float  independent rows of the residual (:func:`effective_rows`)
+    prior_cov : ndarray (9, 9)  covariance of ln φ (PHI_KEYS order) of the calibration
+    names : sequence of str  the refined properties, each one of PHI_KEYS
+
+    Returns
+    -------
+    z : ndarray  the posterior mode of the log-scales
+    cov : ndarray (9, 9)  posterior covariance of ln φ
+    """
+    idx = [PHI_KEYS.index(k) for k in names]
+    precision = np.linalg.pinv(np.asarray(prior_cov, float))
+    p_zz = precision[np.ix_(idx, idx)]
+    w = n_eff / max(float(residual @ residual), 1e-300)
+    info = w * jac.T @ jac
+    z = z0 - np.linalg.solve(info + p_zz, p_zz @ z0)
+    full = precision.copy()
+    full[np.ix_(idx, idx)] += info
+    return z, np.linalg.pinv(full)
 
 
 def _scaled(props: Properties, z: np.ndarray, keys: tuple[str, ...], local_keys) -> Properties:
@@ -121,7 +193,7 @@ def _differences(batch: Batch, props: Properties, analysis: str):
     L = float(batch.site.bridge_length_m)
     profiles = profile_batch(batch, props, analysis)
     refs = offbridge_references(profiles, L)
-    y, q = offbridge_differences(refs, L, ABUTMENT_MARGIN_M)
+    y, q = offbridge_differences(refs, L, ABUTMENT_MARGIN_M, band_hz=vehicle_band_hz(batch))
     return y, q, len(y) * refs[0].h / max(len(refs), 1), profiles
 
 
@@ -150,12 +222,16 @@ class _OffbridgeMap:
         self.states = [None] * len(profiles.runs)  # each run's measured states, once
         refs = offbridge_references(profiles, L)
         n = len(profiles.runs)
-        self.rows = []  # (run, axle A, axle B, scan positions, nuisance basis), as refs
+        band = vehicle_band_hz(batch)
+        # (run, axle A, axle B, scan positions, low-pass wavelength, nuisance basis)
+        self.rows = []
         for j, ref in enumerate(refs):
             rows = offbridge_rows(ref, L, ABUTMENT_MARGIN_M)
             if rows is not None:
                 a = 2 * (j // n)  # offbridge_references: bogie by bogie, runs in order
-                self.rows.append((j % n, a, a + 1, ref.x[rows[0]], rows[1]))
+                self.rows.append((j % n, a, a + 1, ref.x[rows[0]], ref.speed_mps / band, rows[1]))
+        #: Rows of each (run, bogie) in the stacked differences, in order.
+        self.lengths = [len(xs) for _, _, _, xs, _, _ in self.rows]
 
     def __call__(self, props: Properties) -> tuple[np.ndarray, np.ndarray]:
         """``y, q`` of :func:`offbridge_differences` at ``props``."""
@@ -166,10 +242,11 @@ class _OffbridgeMap:
             )
             runs.append((ap - fit(ap), dq))
         ys, qs = [], []
-        for i, a, b, xs, Qn in self.rows:
+        for i, a, b, xs, wavelength, Qn in self.rows:
             (ap, dq), x = runs[i], self.x[i]
             y = np.interp(xs, x[a], ap[a]) - np.interp(xs, x[b], ap[b])
             q = np.interp(xs, x[a], dq[a]) - np.interp(xs, x[b], dq[b])
+            y, q = band_limited(y, xs, wavelength), band_limited(q, xs, wavelength)
             ys.append(y - Qn @ (Qn.T @ y))
             qs.append(q - Qn @ (Qn.T @ q))
         if not ys:
@@ -183,6 +260,7 @@ def refine_bogie(
     analysis: str = "carriage",
     keys: tuple[str, ...] = REFINE_GLOBALS,
     max_nfev: int = 60,
+    prior_cov: np.ndarray | None = None,
 ) -> RefineResult:
     """Refine a batch's calibrated properties on the within-bogie agreement (module doc).
 
@@ -197,6 +275,10 @@ def refine_bogie(
         Global properties to rescale.
     max_nfev : int
         Budget of residual evaluations of the least-squares solver.
+    prior_cov : ndarray (9, 9), optional
+        Covariance of ln φ (PHI_KEYS order) of the calibration: the refinement is then its
+        update (:func:`prior_update`), applied also where the data do not show the
+        within-bogie physics (``shown`` False), and ``cov`` of the result is the posterior.
 
     Returns
     -------
@@ -248,9 +330,18 @@ def refine_bogie(
         )
     except (ValueError, np.linalg.LinAlgError) as exc:  # a trial the data cannot take
         return RefineResult(props, False, r2_0, r2_0, ones, 0, f"solver stopped: {exc}: kept")
-    refined = _scaled(props, sol.x, keys, local_keys)
-    r2_1 = compliance_fit(*differences_at(sol.x))[1]
-    scales = dict(zip((*keys, *local_keys), map(float, np.exp(sol.x)), strict=True))
+    z, cov, n_eff = sol.x, None, float("nan")
+    if prior_cov is not None and np.all(np.isfinite(prior_cov)):
+        n_eff = effective_rows(sol.fun, at.lengths)
+        z, cov = prior_update(sol.x, sol.fun, sol.jac, n_eff, prior_cov, (*keys, *local_keys))
+        z = np.clip(z, -MAX_LOG_SCALE, MAX_LOG_SCALE)
+    refined = _scaled(props, z, keys, local_keys)
+    r2_1 = compliance_fit(*differences_at(z))[1]
+    scales = dict(zip((*keys, *local_keys), map(float, np.exp(z)), strict=True))
+    if cov is not None:
+        shown = bool(r2_1 >= MIN_COMPLIANCE_R2)
+        msg = sol.message if shown else f"R² {r2_1:.2f} < {MIN_COMPLIANCE_R2}: prior's update"
+        return RefineResult(refined, True, r2_0, r2_1, scales, sol.nfev, msg, shown, cov, n_eff)
     if not r2_1 > r2_0:
         return RefineResult(props, False, r2_0, r2_0, ones, sol.nfev, "no improvement: kept")
     if r2_1 < MIN_COMPLIANCE_R2:

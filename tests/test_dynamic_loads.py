@@ -109,6 +109,33 @@ def test_refinement_kept_off_where_noise_swamps_the_physics():
     assert res.r2_after < 0.5
 
 
+def test_refinement_with_a_prior_is_its_update_where_noise_swamps_the_physics():
+    """The same noisy batch with the calibration's covariance as the prior: the refinement
+    is applied as the prior's update (``shown`` False), within its bounds, m_b held, and
+    its posterior is no wider than the prior on any axis and narrower on some."""
+    from dataclasses import replace
+
+    from railopt.calibration.globals import PHI_KEYS, UNIT_SD
+
+    batch = read_batch(SAMPLES / "healthy")
+    rng = np.random.default_rng(0)
+    runs = []
+    for r in batch.runs:
+        sig = {k: v + 0.2 * np.std(v) * rng.standard_normal(len(v)) for k, v in r.signals.items()}
+        runs.append(replace(r, signals=sig))
+    noisy = replace(batch, runs=tuple(runs))
+    props = default_properties(noisy)
+    prior = np.diag(np.full(len(PHI_KEYS), UNIT_SD**2))
+    res = refine_bogie(noisy, props, prior_cov=prior)
+    assert res.applied and not res.shown and res.cov is not None
+    assert res.properties.global_["m_b"] == props.global_["m_b"]
+    assert all(abs(np.log(f)) <= refine_mod.MAX_LOG_SCALE + 1e-9 for f in res.scales.values())
+    var = np.diag(res.cov)
+    assert np.all(var <= np.diag(prior) * (1 + 1e-9)) and np.min(var) < 0.5 * UNIT_SD**2
+    assert 0 < res.effective_rows < len(refine_mod._differences(noisy, props, "carriage")[0])
+    assert res.to_json()["with_prior"] and not res.to_json()["shown"]
+
+
 @settings(max_examples=3, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_refinement_differences_at_trial_properties_equal_the_batch_path(seed):

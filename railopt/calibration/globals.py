@@ -60,6 +60,13 @@ PHI_KEYS = ("k_p", "c_p", "k_s", "c_s", "m_b", "I_b", "m_w", "m_v", "I_v")
 _FD_STEP = 1e-4
 
 
+def vehicle_band_hz(batch: Batch, factor: float = GLOBAL_BAND_FACTOR) -> float:
+    """The band that carries the vehicle's dynamics: ``factor`` × its highest natural
+    frequency at the reference properties (below Nyquist), Hz."""
+    f_max = float(default_properties(batch).vehicle(0).system().natural_frequencies_hz()[-1])
+    return min(factor * f_max, 0.4 * float(batch.sample_rate_hz))
+
+
 def global_band_options(batches, factor: float = GLOBAL_BAND_FACTOR) -> ProblemOptions:
     """Problem options whose band reaches ``factor`` × the vehicle's highest natural
     frequency at the slowest GPS speed of ``batches`` (never narrower than the default).
@@ -72,9 +79,8 @@ def global_band_options(batches, factor: float = GLOBAL_BAND_FACTOR) -> ProblemO
     """
     default = ProblemOptions()
     batch = batches[0]
-    f_max = float(default_properties(batch).vehicle(0).system().natural_frequencies_hz()[-1])
     v_min = min(float(r.speed_gps_mps) for b in batches for r in b.runs)
-    f_cut = min(factor * f_max, 0.4 * float(batch.sample_rate_hz))  # below Nyquist
+    f_cut = vehicle_band_hz(batch, factor)
     wavelength = v_min / f_cut  # m
     return replace(default, min_wavelength_m=min(default.min_wavelength_m, wavelength))
 

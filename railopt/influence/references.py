@@ -253,16 +253,45 @@ def _other_bogies(profiles, L, bogie, margin_m, which) -> list:
     return out
 
 
+def band_limited(values: np.ndarray, x: np.ndarray, wavelength_m: float | None) -> np.ndarray:
+    """``values`` at positions ``x`` (a uniform grid with gaps) low-passed at
+    ``wavelength_m``, each stretch without a gap on its own (zero-phase Butterworth,
+    odd extension); unchanged where ``wavelength_m`` is None or a stretch is too short.
+
+    Why: the vehicle's errors, which the off-bridge differences exist to show, live in its
+    own band (its natural frequencies at the run's speed); sensor noise that the inverse
+    passes straight into the AP (the bogie's inertia) fills the band above it, where on the
+    noisy fleet scenarios it is 10-100 times the vehicle's share (docs/fleet.md).
+    """
+    from ..zerophase import sosfiltfilt
+    from .filters import _butter_lowpass
+
+    values = np.array(values, dtype=float)
+    if wavelength_m is None or len(x) < 2:
+        return values
+    h = float(np.min(np.diff(x)))
+    if wavelength_m <= 2 * h:
+        return values
+    sos = _butter_lowpass(4, 2 * h / wavelength_m).copy()
+    cuts = np.flatnonzero(np.diff(x) > 1.5 * h) + 1
+    for piece in np.split(np.arange(len(x)), cuts):
+        if len(piece) > 3 * 5:  # sosfiltfilt's odd extension: 3 × the filter's 5 taps
+            values[piece] = sosfiltfilt(sos, values[piece])
+    return values
+
+
 def offbridge_differences(
     refs: tuple[MovingReference, ...],
     bridge_length_m: float,
     margin_m: float = CROSS_MARGIN_M,
     degree: int = NUISANCE_DEGREE,
+    band_hz: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The two axles' AP and dynamic-load differences off the bridge, drift removed.
 
-    Rows more than ``margin_m`` beyond either abutment, each reference's polynomial
-    nuisance projected out, stacked over the references.
+    Rows more than ``margin_m`` beyond either abutment, each side low-passed at the
+    wavelength ``speed / band_hz`` (:func:`band_limited`; none when ``band_hz`` is None),
+    each reference's polynomial nuisance projected out, stacked over the references.
 
     Returns
     -------
@@ -279,7 +308,9 @@ def offbridge_differences(
         if rows is None:
             continue
         m, Qn = rows
-        y, q = (r.r_a - r.r_b)[m], (r.dq_a - r.dq_b)[m]
+        wavelength = None if band_hz is None else r.speed_mps / band_hz
+        y = band_limited((r.r_a - r.r_b)[m], r.x[m], wavelength)
+        q = band_limited((r.dq_a - r.dq_b)[m], r.x[m], wavelength)
         ys.append(y - Qn @ (Qn.T @ y))
         qs.append(q - Qn @ (Qn.T @ q))
     if not ys:
