@@ -216,14 +216,14 @@ def analyse_batch(
 def _line_sensitivities(batch: Batch, props, il, vehicle):
     """The vehicle's uncertainty with the line's own sensitivities (sigma points of its
     posterior, :func:`railopt.vehicle_uncertainty.line_gradient`) in place of the static
-    loads' model, for a batch analysed with its fit's own properties (the within-bogie
-    refinement not applied).
+    loads' model, for a batch whose vehicle ratios the within-bogie refinement did not pin
+    (not applied, or only its prior's update: ``RefineResult.shown`` False).
 
     Why: the loads' model holds where the refinement has pinned the within-bogie physics;
     where it could not (sensor noise swamping the axles' off-bridge difference), what the
-    fit leaves of the ratios (k_s / m_v, k_p / m_b, ...) moves the line as well, on a
-    short stiff span by several times the loads' share (docs/coverage.md, "Unrefined
-    batches"). The cross line of the batch (its λ, no bootstrap) is evaluated at the
+    posterior leaves of the ratios (k_s / m_v, k_p / m_b, ...) moves the line as well, on
+    a short stiff span by several times the loads' share (docs/coverage.md, "Ratios not
+    pinned"). The cross line of the batch (its λ, no bootstrap) is evaluated at the
     sigma points; without a cross line, a finite posterior or a line at every sigma
     point, the loads' model stays.
     """

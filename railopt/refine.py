@@ -14,7 +14,11 @@ compliance times the difference of their dynamic loads (:func:`~railopt.apparent
 dynamic_wheel_loads`), plus each run's drift polynomial. The refinement minimises the
 rest, over every run and bogie of the batch::
 
-    min over z   Σ_runs Σ_bogies ‖P⊥ (r_A − r_B − c (ΔQ_A − ΔQ_B))‖²   (c by least squares)
+    min over z   Σ_runs Σ_bogies ‖P⊥ B (r_A − r_B − c (ΔQ_A − ΔQ_B))‖²   (c by least squares)
+
+with ``B`` the low-pass at the vehicle's band, twice its highest natural frequency at the
+run's speed (:func:`~railopt.influence.band_limited`): the vehicle's errors are there,
+while sensor noise passed straight into the AP fills the band above it.
 
 with z the log-scales of the global properties :data:`REFINE_GLOBALS` and one level
 factor per body property (``m_v``, ``I_v``: the ratios between runs stay the
@@ -25,6 +29,15 @@ only enters the loads) and the geometry. Solved by ``scipy.optimize.least_square
 :mod:`railopt.calibration.lsq`; bounded to ±:data:`MAX_LOG_SCALE`);
 kept only where it lowers the residual and the refined properties let the compliance
 explain at least :data:`~railopt.influence.MIN_COMPLIANCE_R2` of the difference.
+
+With the calibration's posterior as a prior (``prior_cov``, what ``assess`` passes), the
+refinement is that prior's update instead (:func:`prior_update`): the data-only optimum,
+weighed by the independent rows of its residual against the prior, linearised there.
+It is applied even where the compliance does not explain the difference (sensor noise:
+``shown`` False); its posterior then goes into the batch's interval with the line's own
+sensitivities (:func:`railopt.assess.analyse_batch`). On the noisy fleet scenarios this
+took the largest error from 2.7-10.4 to 1.4-5.7 points, the intervals holding and
+narrower (``docs/coverage.md``).
 """
 
 from __future__ import annotations

@@ -284,7 +284,7 @@ def page_fleet(out: Path) -> None:
         "give the same (tests/test_fleet.py); the blind-test pages show D's errors following "
         "the batches' load levels. It holds for batches whose within-bogie refinement was "
         "applied (these samples'); the others take the line's own sensitivities "
-        "(`docs/coverage.md`, 'Unrefined batches').\n\n"
+        "(`docs/coverage.md`, 'Ratios not pinned').\n\n"
         + markdown_table(
             ["batch", "property", "∂ mid", "∂ area", "sd %", "|∂ mid| sd"], _sensitivity_rows(sens)
         )  # fmt: skip
@@ -584,7 +584,7 @@ def _indicators() -> list:
 
 def _line_sensitive_section(indicators) -> str:
     """Per scenario: the damaged batches whose vehicle uncertainty took the line's own
-    sensitivities (the refinement not applied), their coverage and widths, against the
+    sensitivities (the within-bogie physics not shown), their coverage and widths, against the
     rest."""
     rows = []
     for name in SCENARIOS:
@@ -598,11 +598,12 @@ def _line_sensitive_section(indicators) -> str:
     if not rows:
         return ""
     return (
-        "\n## Unrefined batches: the line's own sensitivities\n\n"
-        "Where the within-bogie refinement could not be applied (sensor noise swamps the "
-        "axles' off-bridge difference), a batch keeps its fit's own properties, and what "
-        "the fit leaves of the vehicle's ratios moves the line as well as the loads do: "
-        "its interval then takes the line's sensitivities at the posterior's sigma points "
+        "\n## Ratios not pinned: the line's own sensitivities\n\n"
+        "Where the data do not show the within-bogie physics (sensor noise swamps the "
+        "axles' off-bridge difference), the refinement is only its prior's update "
+        "(`railopt/refine.py`, `prior_update`), and what the posterior leaves of the "
+        "vehicle's ratios moves the line as well as the loads do: its interval then "
+        "takes the line's sensitivities at the posterior's sigma points "
         "(`railopt/vehicle_uncertainty.py`, `line_gradient`; 'line' below) instead of the "
         "static loads' shares ('load'). Damaged indicators of each kind, their coverage, "
         "median width and largest error (points):\n\n"
