@@ -128,10 +128,12 @@ def batch_properties(
             props = replace(props, global_=dict(glob))
     prior_cov = phi_cov if phi_cov is not None else prior_cov
     refined = None
-    # Carriage model only: refined on the carriage's two bogies, the half-car with the
-    # carriage's masses came out worse on the blind test (largest error 1.20 against 0.93
-    # points); the site-mean half-car is left as Section 6.2 has it.
-    if refine and model == "carriage" and batch.vehicle.model == CARRIAGE:
+    # Refined on the carriage's two bogies: the carriage, and the half-car with the
+    # carriage's masses, which stands for its bogie and so takes its refined ratios (blind
+    # test: largest error 9.26 -> 3.14 points, 21 -> 24 of 24 intervals; short-culvert
+    # 3.6 -> 0.8, README "What to expect"). The site-mean half-car is left as Section 6.2.
+    carriage_masses = model == "carriage" or halfcar_masses == "calibrated"
+    if refine and carriage_masses and batch.vehicle.model == CARRIAGE:
         from .refine import refine_bogie
 
         refined = refine_bogie(batch, props, "carriage", prior_cov=prior_cov)
@@ -167,8 +169,9 @@ def analyse_batch(
         Half-car of a carriage batch: the runs' body masses (see
         :func:`railopt.calibration.calibrate`).
     refine : bool
-        Carriage model of a carriage batch: refine the calibrated properties on the
-        within-bogie agreement off the bridge (:func:`railopt.refine.refine_bogie`).
+        Carriage batch, carriage model or half-car with the carriage's masses: refine the
+        calibrated properties on the within-bogie agreement off the bridge
+        (:func:`railopt.refine.refine_bogie`).
     unit_cov : (str, ndarray, int or None), optional
         The batch's globals are its unit's (:func:`fleet_globals`): the unit, the joint
         covariance of its fit and the batch's place in it.
@@ -179,6 +182,10 @@ def analyse_batch(
     from .calibration.globals import phi_block
 
     unit_prior = None if unit_cov is None else phi_block(unit_cov[1], *[unit_cov[2] or 0] * 2)
+    # A half-car's own model error follows the vehicle's ratios: where its batches share a
+    # unit's joint fit it cancels between them, as it would not once each is refined on
+    # its own (sample-bridge, one unit: 8.30 / 8.53 against 7.43 / 7.71, truth 9.27 / 9.05).
+    refine = refine and not (model == "halfcar" and unit_cov is not None)
     calib, props, refined, phi_cov = batch_properties(
         batch, model, method, progress is not None, calibrate_globals, halfcar_masses, refine,
         unit_prior,
@@ -455,8 +462,8 @@ def assess(
         Half-car of a carriage batch: the runs' body masses (see
         :func:`railopt.calibration.calibrate`).
     refine : bool
-        Carriage model: the within-bogie refinement of every batch's properties
-        (:func:`railopt.refine.refine_bogie`).
+        Carriage model and half-car with the carriage's masses: the within-bogie refinement
+        of every batch's properties (:func:`railopt.refine.refine_bogie`).
     executor : object with ``submit``, optional
         Runs the batches instead of the worker processes (``workers`` then unused), e.g.
         a Dask cluster's (:func:`railopt.cluster.dask_pool`).

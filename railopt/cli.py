@@ -137,8 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--refine",
         choices=("on", "off"),
         default="on",
-        help="carriage model: refine each batch's calibrated properties on the agreement of "
-        "each bogie's two axles off the bridge (default on)",
+        help="carriage model and half-car with the carriage's masses: refine each batch's "
+        "calibrated properties on the agreement of each bogie's two axles off the bridge "
+        "(default on)",
     )
     _dask_option(q)
     q.set_defaults(func=cmd_assess)

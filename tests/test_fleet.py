@@ -386,3 +386,21 @@ def test_one_units_batches_at_any_levels_are_grouped_two_units_apart(levels, eps
     assert tuple(f"a{i}" for i in range(len(levels))) in groups
     assert ("b0", "b1") in groups
     assert all("c" not in g for g in groups)
+
+
+def test_halfcar_with_the_carriages_masses_across_two_units():
+    """short-culvert (its later batch from another unit): the half-car standing for the
+    carriage's bogie, with the carriage's masses and its refined ratios, reads within 2
+    points (issue 16's target; measured 12.08 / 11.67 against 11.31 / 11.11; with the
+    fit's unrefined ratios 14.43 / 14.72), its interval holding the truth, and the
+    refinement is reported for it."""
+    from railopt.assess import assess, assessment_json
+
+    pairs = [(str(CULVERT / b), read_batch(CULVERT / b)) for b in ("healthy", "later")]
+    result = assess(pairs, model="halfcar", halfcar_masses="calibrated", workers=2)
+    later = assessment_json(result)["batches"][1]
+    d1, d2 = _truth(CULVERT / "later")
+    assert abs(later["D1_percent"] - d1) < 2.0 and abs(later["D2_percent"] - d2) < 2.0
+    assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
+    assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
+    assert later["refinement"]["applied"] and later["refinement"]["shown"]
