@@ -111,7 +111,7 @@ class RefineResult:
     scales: dict
     nfev: int
     message: str
-    shown: bool = True
+    shown: bool = False
     cov: np.ndarray | None = None
     effective_rows: float = float("nan")
 
@@ -364,4 +364,4 @@ def refine_bogie(
         return RefineResult(
             props, False, r2_0, r2_1, ones, sol.nfev, f"R² {r2_1:.2f} < {MIN_COMPLIANCE_R2}: kept"
         )
-    return RefineResult(refined, True, r2_0, r2_1, scales, sol.nfev, sol.message)
+    return RefineResult(refined, True, r2_0, r2_1, scales, sol.nfev, sol.message, shown=True)

@@ -92,6 +92,16 @@ levels. `railopt/vehicle_uncertainty.py` propagates each batch's posterior covar
 into the interval; batches that name one unit (`vehicle.unit_id`) share its fit, and the
 shared part cancels.
 
+The within-bogie refinement (`railopt/refine.py`) then pins the ratios the fit leaves: off
+the bridge a bogie's two axles pass one point at two times, so their APs may differ only
+by the track's compliance times their dynamic loads. It compares them in the vehicle's
+band (twice its highest natural frequency at each run's speed), and it is the update of
+the fit's posterior, the data weighed by the independent rows of their residual; where
+sensor noise hides the compliance the update is weak, and the interval takes the line's
+own sensitivities to what it leaves (`docs/coverage.md`). The half-car with the
+carriage's masses stands for the carriage's bogie and takes the carriage's refined ratios
+too, unless its batches share a unit's joint fit.
+
 Batches that name no unit may still be one unit's: then the level errors of their fits
 are the whole difference of their fitted globals, one factor for every property, while
 two units differ property by property. `railopt/unit_match.py` takes a batch and its

@@ -105,8 +105,8 @@ def test_refinement_kept_off_where_noise_swamps_the_physics():
     noisy = replace(batch, runs=tuple(runs))
     props = default_properties(noisy)
     res = refine_bogie(noisy, props)
-    assert not res.applied and res.properties == props
-    assert res.r2_after < 0.5
+    assert not res.applied and res.properties == props and not res.shown
+    assert res.r2_after < 0.5 and res.cov is None
 
 
 def test_refinement_with_a_prior_is_its_update_where_noise_swamps_the_physics():
