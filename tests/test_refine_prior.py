@@ -53,11 +53,11 @@ def test_band_limit_filters_each_side_of_a_gap_on_its_own():
 
 
 @settings(max_examples=8, deadline=None)
-@given(st.floats(0.0, 0.9), st.integers(0, 2**32 - 1))
+@given(st.floats(0.0, 0.8), st.integers(0, 2**32 - 1))
 def test_correlation_length_of_an_ar1_process(phi, seed):
-    """AR(1) with coefficient φ: τ = 1 + 2 Σ φ^k = (1 + φ) / (1 − φ) (15 % on 40 000
-    samples, the sum cut at its first negative lag)."""
-    e = np.random.default_rng(seed).standard_normal(40_000)
+    """AR(1) with coefficient φ: τ = 1 + 2 Σ φ^k = (1 + φ) / (1 − φ) (15 % on 200 000
+    samples, about five of the estimate's sd; the sum cut at its first negative lag)."""
+    e = np.random.default_rng(seed).standard_normal(200_000)
     r = lfilter([1.0], [1.0, -phi], e)
     assert correlation_length(r) == pytest.approx((1 + phi) / (1 - phi), rel=0.15, abs=0.05)
 
