@@ -259,7 +259,7 @@ class _OffbridgeMap:
             (ap, dq), x = runs[i], self.x[i]
             y = np.interp(xs, x[a], ap[a]) - np.interp(xs, x[b], ap[b])
             q = np.interp(xs, x[a], dq[a]) - np.interp(xs, x[b], dq[b])
-            y, q = band_limited(y, xs, wavelength), band_limited(q, xs, wavelength)
+            y, q = band_limited(np.vstack([y, q]), xs, wavelength)  # one filter for both
             ys.append(y - Qn @ (Qn.T @ y))
             qs.append(q - Qn @ (Qn.T @ q))
         if not ys:

@@ -254,9 +254,10 @@ def _other_bogies(profiles, L, bogie, margin_m, which) -> list:
 
 
 def band_limited(values: np.ndarray, x: np.ndarray, wavelength_m: float | None) -> np.ndarray:
-    """``values`` at positions ``x`` (a uniform grid with gaps) low-passed at
-    ``wavelength_m``, each stretch without a gap on its own (zero-phase Butterworth,
-    odd extension); unchanged where ``wavelength_m`` is None or a stretch is too short.
+    """``values`` (..., n) at positions ``x`` (n, a uniform grid with gaps) low-passed at
+    ``wavelength_m`` along the last axis, each stretch without a gap on its own
+    (zero-phase Butterworth, odd extension); unchanged where ``wavelength_m`` is None or a
+    stretch is too short.
 
     Why: the vehicle's errors, which the off-bridge differences exist to show, live in its
     own band (its natural frequencies at the run's speed); sensor noise that the inverse
@@ -276,7 +277,7 @@ def band_limited(values: np.ndarray, x: np.ndarray, wavelength_m: float | None) 
     cuts = np.flatnonzero(np.diff(x) > 1.5 * h) + 1
     for piece in np.split(np.arange(len(x)), cuts):
         if len(piece) > 3 * 5:  # sosfiltfilt's odd extension: 3 × the filter's 5 taps
-            values[piece] = sosfiltfilt(sos, values[piece])
+            values[..., piece] = sosfiltfilt(sos, values[..., piece])
     return values
 
 
@@ -309,8 +310,7 @@ def offbridge_differences(
             continue
         m, Qn = rows
         wavelength = None if band_hz is None else r.speed_mps / band_hz
-        y = band_limited((r.r_a - r.r_b)[m], r.x[m], wavelength)
-        q = band_limited((r.dq_a - r.dq_b)[m], r.x[m], wavelength)
+        y, q = band_limited(np.vstack([r.r_a - r.r_b, r.dq_a - r.dq_b])[:, m], r.x[m], wavelength)
         ys.append(y - Qn @ (Qn.T @ y))
         qs.append(q - Qn @ (Qn.T @ q))
     if not ys:
