@@ -53,7 +53,7 @@ from .calibration.lsq import forward_difference, least_squares
 from .influence import (
     CROSS_MARGIN_M,
     MIN_COMPLIANCE_R2,
-    band_limited,
+    band_limited_rows,
     compliance_fit,
     offbridge_differences,
     offbridge_references,
@@ -254,12 +254,14 @@ class _OffbridgeMap:
                 self.batch, props, i, self.analysis, states=self.states[i]
             )
             runs.append((ap - fit(ap), dq))
-        ys, qs = [], []
-        for i, a, b, xs, wavelength, Qn in self.rows:
+        rows = []
+        for i, a, b, xs, wavelength, _ in self.rows:
             (ap, dq), x = runs[i], self.x[i]
             y = np.interp(xs, x[a], ap[a]) - np.interp(xs, x[b], ap[b])
             q = np.interp(xs, x[a], dq[a]) - np.interp(xs, x[b], dq[b])
-            y, q = band_limited(np.vstack([y, q]), xs, wavelength)  # one filter for both
+            rows.append((np.vstack([y, q]), xs, wavelength))
+        ys, qs = [], []
+        for (y, q), (*_, Qn) in zip(band_limited_rows(rows), self.rows, strict=True):
             ys.append(y - Qn @ (Qn.T @ y))
             qs.append(q - Qn @ (Qn.T @ q))
         if not ys:

@@ -37,6 +37,23 @@ def test_band_limit_keeps_long_waves_and_removes_short_ones(cutoff, phase):
     assert np.max(abs(out_short)[inner]) < 0.01
 
 
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.3, 3.0), st.integers(0, 2**32 - 1))
+def test_band_limit_is_the_forward_backward_butterworth(cutoff, seed):
+    """Away from the ends it is scipy's ``sosfiltfilt`` of an order-4 Butterworth at the
+    cut-off (the same |H|², 1 / (1 + (tan(π k h) / tan(π k_c h))⁸)), to 1e-6 of the
+    signal."""
+    from scipy.signal import butter, sosfiltfilt
+
+    h = 0.05
+    x = np.arange(0.0, 200.0, h)
+    v = np.random.default_rng(seed).standard_normal(len(x))
+    want = sosfiltfilt(butter(4, 2 * h / cutoff, output="sos"), v)
+    inner = (x > 50) & (x < 150)
+    got = band_limited(v, x, cutoff)
+    assert np.max(abs(got - want)[inner]) < 1e-6 * np.max(abs(v))
+
+
 def test_band_limit_filters_each_side_of_a_gap_on_its_own():
     """The off-bridge rows lie on both sides of the deck: each side is filtered alone, so
     nothing of one reaches the other; no cut-off leaves the values as they are."""

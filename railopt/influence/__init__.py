@@ -95,7 +95,7 @@ from .design import (
     _smoothness,
     _split_unknowns,
 )
-from .filters import _butter_lowpass, lowpass
+from .filters import _butter_lowpass, band_limited, band_limited_rows, lowpass
 from .gls import _gls_cross, _rotate, _whiten, offbridge_spectrum
 from .line import InfluenceLine, Line
 from .paper import eq18_normal_equations, matrix_method
@@ -105,7 +105,6 @@ from .references import (
     _dynamic_loads,
     _other_bogies,
     axle_spacing,
-    band_limited,
     compliance_fit,
     cross_error_ratio,
     moving_reference,
@@ -176,6 +175,7 @@ __all__ = [
     "axle_spacing",
     "common_mode",
     "band_limited",
+    "band_limited_rows",
     "compliance_fit",
     "cross_error_ratio",
     "eq18_normal_equations",

@@ -1,5 +1,5 @@
 """Zero-phase low-pass in space (Table 3's filter) for the MR-IL lines and the track
-signature."""
+signature, and the vehicle's band for the off-bridge differences."""
 
 from __future__ import annotations
 
@@ -37,3 +37,82 @@ def lowpass(values, dx, cutoff_wavelength_m, order=4):
     pad = values.shape[-1]
     z = np.pad(values, [(0, 0)] * (values.ndim - 1) + [(pad, pad)])
     return sosfiltfilt(sos, z)[..., pad:-pad]
+
+
+#: Odd extension of each stretch in :func:`band_limited_rows`, in decay lengths of the
+#: filter's slowest pole: its edge then reaches the stretch at e^-20 of its size.
+_EXTENSION_DECAYS = 20.0
+
+
+def band_limited_rows(rows) -> list:
+    """Each row's ``values`` (..., n) at positions ``x`` (n, a uniform grid with gaps)
+    low-passed at its ``wavelength`` along the last axis, every stretch without a gap on
+    its own: the response of a zero-phase (forward-backward) digital Butterworth of order
+    4, ``1 / (1 + (tan(π k h) / tan(π k_c h))⁸)`` at wavenumber k, applied in one FFT to
+    all stretches, each oddly extended; a row is unchanged where its wavelength is None or
+    its stretch too short.
+
+    Why one FFT: the refinement filters some eighty stretches at each of its trials, and
+    a filter call per stretch was a fifth of a batch's assessment (docs/network.md,
+    "Cost of a batch"). Why the band: the vehicle's errors, which the off-bridge
+    differences exist to show, live in its own band (its natural frequencies at the run's
+    speed); sensor noise that the inverse passes straight into the AP (the bogie's
+    inertia) fills the band above it (docs/coverage.md).
+
+    Parameters
+    ----------
+    rows : sequence of (values, x, wavelength)
+        ``values`` array (..., n); ``x`` positions (n,), m; ``wavelength`` m or None.
+
+    Returns
+    -------
+    list of ndarray  the filtered values, one per row
+    """
+    from scipy.fft import irfft, next_fast_len, rfft
+
+    out = [np.array(v, dtype=float) for v, _, _ in rows]
+    jobs = []  # (row, stretch, cut-off in cycles per sample, extension)
+    for i, (_, x, wavelength) in enumerate(rows):
+        x = np.asarray(x, float)
+        if wavelength is None or len(x) < 2:
+            continue
+        h = float(np.min(np.diff(x)))
+        if wavelength <= 2 * h:
+            continue
+        fc = h / wavelength
+        decay = 2 * np.pi * fc * np.sin(np.pi / 8)  # per sample, the slowest pole's
+        cuts = np.flatnonzero(np.diff(x) > 1.5 * h) + 1
+        for piece in np.split(np.arange(len(x)), cuts):
+            if len(piece) > 15:
+                jobs.append((i, piece, fc, min(len(piece) - 1, int(_EXTENSION_DECAYS / decay))))
+    if not jobs:
+        return out
+    n_fft = next_fast_len(max(len(p) + 2 * e for _, p, _, e in jobs))
+    blocks, cutoffs = [], []
+    for i, piece, fc, e in jobs:
+        v = out[i][..., piece].reshape(-1, len(piece))
+        left = 2 * v[:, :1] - v[:, e:0:-1]
+        right = 2 * v[:, -1:] - v[:, -2 : -e - 2 : -1]
+        z = np.zeros((v.shape[0], n_fft))
+        z[:, : len(piece) + 2 * e] = np.hstack([left, v, right])
+        blocks.append(z)
+        cutoffs += [fc] * v.shape[0]
+    z = np.vstack(blocks)
+    fcs, which = np.unique(cutoffs, return_inverse=True)  # a few speeds, many stretches
+    # the digital Butterworth's (bilinear) frequency axis: tan(π f) / tan(π f_c)
+    warped = np.tan(np.pi * np.minimum(np.fft.rfftfreq(n_fft), 0.4999999))
+    k2 = (warped[None, :] / np.tan(np.pi * fcs)[:, None]) ** 2
+    z = irfft(rfft(z, axis=1) / (1.0 + (k2 * k2) ** 2)[which], n_fft, axis=1)
+    row = 0
+    for i, piece, _, e in jobs:
+        shape = out[i][..., piece].shape
+        n_rows = int(np.prod(shape[:-1], dtype=int))
+        out[i][..., piece] = z[row : row + n_rows, e : e + len(piece)].reshape(shape)
+        row += n_rows
+    return out
+
+
+def band_limited(values, x, wavelength_m) -> np.ndarray:
+    """One row of :func:`band_limited_rows`: ``values`` (..., n) at positions ``x``
+    low-passed at ``wavelength_m`` (m; None: unchanged)."""
+    return band_limited_rows([(values, x, wavelength_m)])[0]

@@ -27,7 +27,7 @@ from .constants import (
     TRACK_SIGNATURE_M,
 )
 from .design import _nuisance
-from .filters import lowpass
+from .filters import band_limited_rows, lowpass
 
 
 @dataclass(frozen=True, eq=False)
@@ -253,34 +253,6 @@ def _other_bogies(profiles, L, bogie, margin_m, which) -> list:
     return out
 
 
-def band_limited(values: np.ndarray, x: np.ndarray, wavelength_m: float | None) -> np.ndarray:
-    """``values`` (..., n) at positions ``x`` (n, a uniform grid with gaps) low-passed at
-    ``wavelength_m`` along the last axis, each stretch without a gap on its own
-    (zero-phase Butterworth, odd extension); unchanged where ``wavelength_m`` is None or a
-    stretch is too short.
-
-    Why: the vehicle's errors, which the off-bridge differences exist to show, live in its
-    own band (its natural frequencies at the run's speed); sensor noise that the inverse
-    passes straight into the AP (the bogie's inertia) fills the band above it, where on the
-    noisy fleet scenarios it is 10-100 times the vehicle's share (docs/fleet.md).
-    """
-    from ..zerophase import sosfiltfilt
-    from .filters import _butter_lowpass
-
-    values = np.array(values, dtype=float)
-    if wavelength_m is None or len(x) < 2:
-        return values
-    h = float(np.min(np.diff(x)))
-    if wavelength_m <= 2 * h:
-        return values
-    sos = _butter_lowpass(4, 2 * h / wavelength_m).copy()
-    cuts = np.flatnonzero(np.diff(x) > 1.5 * h) + 1
-    for piece in np.split(np.arange(len(x)), cuts):
-        if len(piece) > 3 * 5:  # sosfiltfilt's odd extension: 3 × the filter's 5 taps
-            values[..., piece] = sosfiltfilt(sos, values[..., piece])
-    return values
-
-
 def offbridge_differences(
     refs: tuple[MovingReference, ...],
     bridge_length_m: float,
@@ -301,7 +273,7 @@ def offbridge_differences(
     q : ndarray
         ``P⊥(ΔQ_A − ΔQ_B)``, N (empty when a reference carries no dynamic loads).
     """
-    ys, qs = [], []
+    kept = []  # (y and q stacked, positions, wavelength, nuisance basis)
     for r in refs:
         if not r.has_dynamic_loads:
             return np.zeros(0), np.zeros(0)
@@ -310,11 +282,13 @@ def offbridge_differences(
             continue
         m, Qn = rows
         wavelength = None if band_hz is None else r.speed_mps / band_hz
-        y, q = band_limited(np.vstack([r.r_a - r.r_b, r.dq_a - r.dq_b])[:, m], r.x[m], wavelength)
+        kept.append((np.vstack([r.r_a - r.r_b, r.dq_a - r.dq_b])[:, m], r.x[m], wavelength, Qn))
+    if not kept:
+        return np.zeros(0), np.zeros(0)
+    ys, qs = [], []
+    for (y, q), (_, _, _, Qn) in zip(band_limited_rows([k[:3] for k in kept]), kept, strict=True):
         ys.append(y - Qn @ (Qn.T @ y))
         qs.append(q - Qn @ (Qn.T @ q))
-    if not ys:
-        return np.zeros(0), np.zeros(0)
     return np.concatenate(ys), np.concatenate(qs)
 
 
