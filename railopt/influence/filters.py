@@ -68,7 +68,7 @@ def band_limited_rows(rows) -> list:
     -------
     list of ndarray  the filtered values, one per row
     """
-    from scipy.fft import irfft, next_fast_len, rfft
+    from scipy.fft import next_fast_len
 
     out = [np.array(v, dtype=float) for v, _, _ in rows]
     jobs = []  # (row, stretch, cut-off in cycles per sample, extension)
@@ -85,31 +85,43 @@ def band_limited_rows(rows) -> list:
         for piece in np.split(np.arange(len(x)), cuts):
             if len(piece) > 15:
                 jobs.append((i, piece, fc, min(len(piece) - 1, int(_EXTENSION_DECAYS / decay))))
-    if not jobs:
-        return out
-    n_fft = next_fast_len(max(len(p) + 2 * e for _, p, _, e in jobs))
-    blocks, cutoffs = [], []
-    for i, piece, fc, e in jobs:
-        v = out[i][..., piece].reshape(-1, len(piece))
-        left = 2 * v[:, :1] - v[:, e:0:-1]
-        right = 2 * v[:, -1:] - v[:, -2 : -e - 2 : -1]
-        z = np.zeros((v.shape[0], n_fft))
-        z[:, : len(piece) + 2 * e] = np.hstack([left, v, right])
-        blocks.append(z)
-        cutoffs += [fc] * v.shape[0]
-    z = np.vstack(blocks)
+    # one FFT per transform length: the stretches before a bridge are long, those after
+    # it often short
+    groups: dict = {}
+    for job in jobs:
+        groups.setdefault(next_fast_len(len(job[1]) + 2 * job[3]), []).append(job)
+    for n_fft, group in groups.items():
+        _filter_group(out, group, n_fft)
+    return out
+
+
+def _filter_group(out: list, jobs: list, n_fft: int) -> None:
+    """:func:`band_limited_rows` on stretches of one transform length, in place."""
+    from scipy.fft import irfft, rfft
+
+    sizes = [int(np.prod(out[i].shape[:-1], dtype=int)) for i, *_ in jobs]
+    z = np.zeros((sum(sizes), n_fft))
+    cutoffs, row = [], 0
+    for (i, piece, fc, e), k in zip(jobs, sizes, strict=True):
+        n = len(piece)
+        v = out[i][..., piece[0] : piece[-1] + 1].reshape(k, n)
+        z[row : row + k, e : e + n] = v
+        z[row : row + k, :e] = 2 * v[:, :1] - v[:, e:0:-1]  # odd extension, both ends
+        z[row : row + k, e + n : n + 2 * e] = 2 * v[:, -1:] - v[:, -2 : -e - 2 : -1]
+        cutoffs += [fc] * k
+        row += k
     fcs, which = np.unique(cutoffs, return_inverse=True)  # a few speeds, many stretches
     # the digital Butterworth's (bilinear) frequency axis: tan(π f) / tan(π f_c)
     warped = np.tan(np.pi * np.minimum(np.fft.rfftfreq(n_fft), 0.4999999))
     k2 = (warped[None, :] / np.tan(np.pi * fcs)[:, None]) ** 2
     z = irfft(rfft(z, axis=1) / (1.0 + (k2 * k2) ** 2)[which], n_fft, axis=1)
     row = 0
-    for i, piece, _, e in jobs:
-        shape = out[i][..., piece].shape
-        n_rows = int(np.prod(shape[:-1], dtype=int))
-        out[i][..., piece] = z[row : row + n_rows, e : e + len(piece)].reshape(shape)
-        row += n_rows
-    return out
+    for (i, piece, _, e), k in zip(jobs, sizes, strict=True):
+        stretch = slice(piece[0], piece[-1] + 1)
+        out[i][..., stretch] = z[row : row + k, e : e + len(piece)].reshape(
+            out[i][..., stretch].shape
+        )
+        row += k
 
 
 def band_limited(values, x, wavelength_m) -> np.ndarray:
