@@ -91,9 +91,8 @@ def test_refinement_needs_off_bridge_track(monkeypatch):
     assert res.properties == default_properties(batch)
 
 
-def test_refinement_kept_off_where_noise_swamps_the_physics():
-    """With sensor noise far above the within-bogie signal the compliance cannot explain
-    the axles' difference, so the calibrated properties are kept as they are."""
+def _noisy_sample():
+    """The sample's healthy batch with white noise of 20 % of each channel's sd."""
     from dataclasses import replace
 
     batch = read_batch(SAMPLES / "healthy")
@@ -103,6 +102,13 @@ def test_refinement_kept_off_where_noise_swamps_the_physics():
         sig = {k: v + 0.2 * np.std(v) * rng.standard_normal(len(v)) for k, v in r.signals.items()}
         runs.append(replace(r, signals=sig))
     noisy = replace(batch, runs=tuple(runs))
+    return noisy
+
+
+def test_refinement_kept_off_where_noise_swamps_the_physics():
+    """With sensor noise far above the within-bogie signal the compliance cannot explain
+    the axles' difference, so the calibrated properties are kept as they are."""
+    noisy = _noisy_sample()
     props = default_properties(noisy)
     res = refine_bogie(noisy, props)
     assert not res.applied and res.properties == props and not res.shown
@@ -113,17 +119,9 @@ def test_refinement_with_a_prior_is_its_update_where_noise_swamps_the_physics():
     """The same noisy batch with the calibration's covariance as the prior: the refinement
     is applied as the prior's update (``shown`` False), within its bounds, m_b held, and
     its posterior is no wider than the prior on any axis and narrower on some."""
-    from dataclasses import replace
-
     from railopt.calibration.globals import PHI_KEYS, UNIT_SD
 
-    batch = read_batch(SAMPLES / "healthy")
-    rng = np.random.default_rng(0)
-    runs = []
-    for r in batch.runs:
-        sig = {k: v + 0.2 * np.std(v) * rng.standard_normal(len(v)) for k, v in r.signals.items()}
-        runs.append(replace(r, signals=sig))
-    noisy = replace(batch, runs=tuple(runs))
+    noisy = _noisy_sample()
     props = default_properties(noisy)
     prior = np.diag(np.full(len(PHI_KEYS), UNIT_SD**2))
     res = refine_bogie(noisy, props, prior_cov=prior)

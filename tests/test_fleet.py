@@ -344,6 +344,22 @@ def test_no_line_sensitivities_without_a_posterior_or_a_cross_line():
     assert _line_sensitivities(None, None, without, finite) is finite
 
 
+def _halfcar_with_the_carriages_masses_within(folder, points):
+    """Assess a sample's two batches with the half-car and the carriage's masses; check
+    its later batch's D1, D2 within ``points`` of the truth and its intervals holding it;
+    the result and the later batch's row of assessment.json."""
+    from railopt.assess import assess, assessment_json
+
+    pairs = [(str(folder / b), read_batch(folder / b)) for b in ("healthy", "later")]
+    result = assess(pairs, model="halfcar", halfcar_masses="calibrated", workers=2)
+    later = assessment_json(result)["batches"][1]
+    d1, d2 = _truth(folder / "later")
+    assert abs(later["D1_percent"] - d1) < points and abs(later["D2_percent"] - d2) < points
+    assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
+    assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
+    return result, later
+
+
 @pytest.mark.slow
 def test_halfcar_with_the_carriages_masses_on_one_unnamed_unit():
     """sample-bridge as given (one unit, not named): its batches are taken as one unit by
@@ -351,15 +367,9 @@ def test_halfcar_with_the_carriages_masses_on_one_unnamed_unit():
     with the carriage's masses reads within 2 points (issue 16's target; measured 8.30 /
     8.53 against 9.27 / 9.05; each batch its own fit: 6.35 / 5.53), its interval holding
     the truth."""
-    from railopt.assess import INFERRED_UNIT, assess, assessment_json
+    from railopt.assess import INFERRED_UNIT
 
-    pairs = [(str(SAMPLES / b), read_batch(SAMPLES / b)) for b in ("healthy", "later")]
-    result = assess(pairs, model="halfcar", halfcar_masses="calibrated", workers=2)
-    later = assessment_json(result)["batches"][1]
-    d1, d2 = _truth(SAMPLES / "later")
-    assert abs(later["D1_percent"] - d1) < 2.0 and abs(later["D2_percent"] - d2) < 2.0
-    assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
-    assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
+    result, later = _halfcar_with_the_carriages_masses_within(SAMPLES, 2.0)
     assert result.batches[1].analysis.batch.vehicle.unit_id.startswith(INFERRED_UNIT)
     assert "one_unit" in later
 
@@ -394,13 +404,5 @@ def test_halfcar_with_the_carriages_masses_across_two_units():
     points (issue 16's target; measured 12.08 / 11.67 against 11.31 / 11.11; with the
     fit's unrefined ratios 14.43 / 14.72), its interval holding the truth, and the
     refinement is reported for it."""
-    from railopt.assess import assess, assessment_json
-
-    pairs = [(str(CULVERT / b), read_batch(CULVERT / b)) for b in ("healthy", "later")]
-    result = assess(pairs, model="halfcar", halfcar_masses="calibrated", workers=2)
-    later = assessment_json(result)["batches"][1]
-    d1, d2 = _truth(CULVERT / "later")
-    assert abs(later["D1_percent"] - d1) < 2.0 and abs(later["D2_percent"] - d2) < 2.0
-    assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
-    assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
+    later = _halfcar_with_the_carriages_masses_within(CULVERT, 2.0)[1]
     assert later["refinement"]["applied"] and later["refinement"]["shown"]
