@@ -15,8 +15,6 @@ from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from .batch import CARRIAGE, HALFCAR, Batch
 from .errors import RailoptError
 from .parallel import default_workers, process_pool
@@ -200,7 +198,7 @@ def analyse_batch(
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
     if joint is not None and (model == "carriage" or halfcar_masses == "calibrated"):
-        from .vehicle_uncertainty import for_batch
+        from .vehicle_uncertainty import for_batch, line_sensitivities
 
         # A half-car standing for a carriage's bogie has its own model error, several
         # points, which the load levels' uncertainty covers: it is not put at one level
@@ -208,7 +206,7 @@ def analyse_batch(
         own_model = {"carriage": CARRIAGE, "halfcar": HALFCAR}.get(model) == batch.vehicle.model
         vehicle = for_batch(joint, unit, member, props, matchable=own_model)
         if own_model and model == "carriage" and not pinned:
-            vehicle = _line_sensitivities(batch, props, il, vehicle)
+            vehicle = line_sensitivities(batch, props, il, vehicle)
         il = replace(il, vehicle=vehicle)
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
@@ -218,54 +216,6 @@ def analyse_batch(
         tc, note = None, str(exc)
     seconds = time.perf_counter() - t0
     return BatchAnalysis(path, batch, props, calib, profiles, il, tc, seconds, refined, note)
-
-
-def _line_sensitivities(batch: Batch, props, il, vehicle):
-    """The vehicle's uncertainty with the line's own sensitivities (sigma points of its
-    posterior, :func:`railopt.vehicle_uncertainty.line_gradient`) in place of the static
-    loads' model, for a batch whose vehicle ratios the within-bogie refinement did not pin
-    (not applied, or only its prior's update: ``RefineResult.shown`` False).
-
-    Why: the loads' model holds where the refinement has pinned the within-bogie physics;
-    where it could not (sensor noise swamping the axles' off-bridge difference), what the
-    posterior leaves of the ratios (k_s / m_v, k_p / m_b, ...) moves the line as well, on
-    a short stiff span by several times the loads' share (docs/coverage.md, "Ratios not
-    pinned"). The cross line of the batch (its λ, no bootstrap) is evaluated at the
-    sigma points; without a cross line, a finite posterior or a line at every sigma
-    point, the loads' model stays.
-    """
-    from .vehicle_uncertainty import line_gradient
-
-    if "cross" not in il.lines or not np.all(np.isfinite(vehicle.cov)):
-        return vehicle
-    try:
-        grad = line_gradient(cross_stats_at(batch, props, il), vehicle.cov)
-    except (RailoptError, ValueError, np.linalg.LinAlgError):  # a sigma point the data refuse
-        return vehicle
-    if not all(np.all(np.isfinite(g)) for g in grad.values()):
-        return vehicle
-    return replace(vehicle, grad=grad, sensitivity="line")
-
-
-def cross_stats_at(batch: Batch, props, il):
-    """``stats_at(step)`` → ``{"mid", "area"}`` of the batch's cross line (m/N, m²/N) with
-    ln φ of ``props`` moved by ``step`` (:data:`railopt.vehicle_uncertainty.PHI_KEYS`):
-    the carriage's inverse again, the line at ``il``'s λ and dynamic loads, no bootstrap."""
-    from .influence import mr_il
-    from .vehicle_uncertainty import perturbed
-
-    lam = {k: v for k, v in il.lam.items() if k in ("raw", "cross") and np.isscalar(v)}
-    dynamic = bool(il.lam.get("dynamic_loads", 0.0))
-    L = batch.site.bridge_length_m
-
-    def stats_at(step):
-        ap = profile_batch(batch, perturbed(props, step), "carriage")
-        line = mr_il(
-            ap, L, routes=("cross",), lam=lam, n_boot=0, solver="numpy", dynamic_loads=dynamic
-        ).lines["cross"]
-        return {"mid": line.mid, "area": line.area}
-
-    return stats_at
 
 
 #: Batches of one unit whose off-bridge data calibrate its global properties jointly

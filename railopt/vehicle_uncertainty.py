@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .calibration.globals import PHI_KEYS, phi_block
+from .errors import RailoptError
 from .properties import Properties, RunProperties
 
 #: Statistics of a line whose sensitivities are kept (D1: mid-span, D2: area).
@@ -239,3 +240,49 @@ __all__ = [
     "pooled_variance",
     "ratio_variance",
 ]
+
+
+def line_sensitivities(batch, props, il, vehicle: VehicleUncertainty) -> VehicleUncertainty:
+    """The vehicle's uncertainty with the line's own sensitivities (sigma points of its
+    posterior, :func:`line_gradient`) in place of the static
+    loads' model, for a batch whose vehicle ratios the within-bogie refinement did not pin
+    (not applied, or only its prior's update: ``RefineResult.shown`` False).
+
+    Why: the loads' model holds where the refinement has pinned the within-bogie physics;
+    where it could not (sensor noise swamping the axles' off-bridge difference), what the
+    posterior leaves of the ratios (k_s / m_v, k_p / m_b, ...) moves the line as well, on
+    a short stiff span by several times the loads' share (docs/coverage.md, "Ratios not
+    pinned"). The cross line of the batch (its λ, no bootstrap) is evaluated at the
+    sigma points; without a cross line, a finite posterior or a line at every sigma
+    point, the loads' model stays.
+    """
+    if "cross" not in il.lines or not np.all(np.isfinite(vehicle.cov)):
+        return vehicle
+    try:
+        grad = line_gradient(cross_stats_at(batch, props, il), vehicle.cov)
+    except (RailoptError, ValueError, np.linalg.LinAlgError):  # a sigma point the data refuse
+        return vehicle
+    if not all(np.all(np.isfinite(g)) for g in grad.values()):
+        return vehicle
+    return replace(vehicle, grad=grad, sensitivity="line")
+
+
+def cross_stats_at(batch, props, il):
+    """``stats_at(step)`` → ``{"mid", "area"}`` of the batch's cross line (m/N, m²/N) with
+    ln φ of ``props`` moved by ``step`` (:data:`PHI_KEYS`):
+    the carriage's inverse again, the line at ``il``'s λ and dynamic loads, no bootstrap."""
+    from .influence import mr_il
+    from .profiles import profile_batch
+
+    lam = {k: v for k, v in il.lam.items() if k in ("raw", "cross") and np.isscalar(v)}
+    dynamic = bool(il.lam.get("dynamic_loads", 0.0))
+    L = batch.site.bridge_length_m
+
+    def stats_at(step):
+        ap = profile_batch(batch, perturbed(props, step), "carriage")
+        line = mr_il(
+            ap, L, routes=("cross",), lam=lam, n_boot=0, solver="numpy", dynamic_loads=dynamic
+        ).lines["cross"]
+        return {"mid": line.mid, "area": line.area}
+
+    return stats_at

@@ -20,10 +20,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from railopt.assess import analyse_batch, cross_stats_at  # noqa: E402
+from railopt.assess import analyse_batch  # noqa: E402
 from railopt.batch import read_batch  # noqa: E402
 from railopt.errors import RailoptError  # noqa: E402
-from railopt.vehicle_uncertainty import PHI_KEYS  # noqa: E402
+from railopt.vehicle_uncertainty import PHI_KEYS, cross_stats_at  # noqa: E402
 
 FRACTIONS = (-1.0, -0.5, 0.5, 1.0)
 

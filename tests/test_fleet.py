@@ -333,15 +333,15 @@ def test_no_line_sensitivities_without_a_posterior_or_a_cross_line():
     model: nothing is evaluated, the uncertainty is returned as it was."""
     from types import SimpleNamespace
 
-    from railopt.assess import _line_sensitivities
+    from railopt.vehicle_uncertainty import line_sensitivities
 
     g = np.full(9, -0.1)
     nan = _vu(np.full((9, 9), np.nan), g)
     finite = _vu(np.eye(9) * 1e-4, g)
     with_cross = SimpleNamespace(lines={"cross": None}, lam={})
     without = SimpleNamespace(lines={"bridge": None}, lam={})
-    assert _line_sensitivities(None, None, with_cross, nan) is nan
-    assert _line_sensitivities(None, None, without, finite) is finite
+    assert line_sensitivities(None, None, with_cross, nan) is nan
+    assert line_sensitivities(None, None, without, finite) is finite
 
 
 def _halfcar_with_the_carriages_masses_within(folder, points):
