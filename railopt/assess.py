@@ -589,9 +589,9 @@ def assessment_json(result: Assessment) -> dict:
                 )
                 if _line_sensitive(b):
                     row["vehicle_note"] += (
-                        "; the within-bogie refinement could not be applied, so what the fit "
-                        "leaves of the vehicle's ratios moves the line too (its own "
-                        "sensitivities, docs/coverage.md)"
+                        "; the within-bogie refinement could not pin the vehicle's ratios "
+                        "(sensor noise; at most its prior's update), so what is left of them "
+                        "moves the line too (its own sensitivities, docs/coverage.md)"
                     )
         if b.analysis is not None:
             tc = b.analysis.track
