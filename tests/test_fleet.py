@@ -401,7 +401,7 @@ def test_one_units_batches_at_any_levels_are_grouped_two_units_apart(levels, eps
 def test_halfcar_with_the_carriages_masses_across_two_units():
     """short-culvert (its later batch from another unit): the half-car standing for the
     carriage's bogie, with the carriage's masses and its refined ratios, reads within 2
-    points (issue 16's target; measured 12.08 / 11.67 against 11.31 / 11.11; with the
+    points (issue 16's target; measured 12.09 / 11.68 against 11.31 / 11.11; with the
     fit's unrefined ratios 14.43 / 14.72), its interval holding the truth, and the
     refinement is reported for it."""
     later = _halfcar_with_the_carriages_masses_within(CULVERT, 2.0)[1]
