@@ -127,9 +127,8 @@ def batch_properties(
     prior_cov = phi_cov if phi_cov is not None else prior_cov
     refined = None
     # Refined on the carriage's two bogies: the carriage, and the half-car with the
-    # carriage's masses, which stands for its bogie and so takes its refined ratios (blind
-    # test: largest error 9.26 -> 3.14 points, 21 -> 24 of 24 intervals; short-culvert
-    # 3.6 -> 0.8, README "What to expect"). The site-mean half-car is left as Section 6.2.
+    # carriage's masses, which stands for its bogie and so takes its refined ratios (the
+    # figures: README, "Limits"). The site-mean half-car is left as Section 6.2 has it.
     carriage_masses = model == "carriage" or halfcar_masses == "calibrated"
     if refine and carriage_masses and batch.vehicle.model == CARRIAGE:
         from .refine import refine_bogie
