@@ -173,11 +173,10 @@ def analyse_batch(
         The batch's globals are its unit's (:func:`fleet_globals`): the unit, the joint
         covariance of its fit and the batch's place in it.
     """
+    from .calibration.globals import phi_block
     from .influence import mr_il
 
     t0 = time.perf_counter()
-    from .calibration.globals import phi_block
-
     unit_prior = None if unit_cov is None else phi_block(unit_cov[1], *[unit_cov[2] or 0] * 2)
     # A half-car's own model error follows the vehicle's ratios: where its batches share a
     # unit's joint fit it cancels between them, as it would not once each is refined on
@@ -191,7 +190,7 @@ def analyse_batch(
     # physics: the posterior is what is left of the vehicle (the line's own sensitivities
     # below carry it); a unit's joint fit is kept for the covariances between its batches.
     pinned = refined is not None and refined.applied and refined.shown
-    if refined is not None and refined.applied and not pinned and unit_cov is None:
+    if not pinned and refined is not None and refined.cov is not None and unit_cov is None:
         phi_cov = refined.cov
     profiles = profile_batch(batch, props, model)
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)

@@ -53,12 +53,11 @@ from .calibration.lsq import forward_difference, least_squares
 from .influence import (
     CROSS_MARGIN_M,
     MIN_COMPLIANCE_R2,
-    band_limited_rows,
     compliance_fit,
     offbridge_differences,
     offbridge_references,
 )
-from .influence.references import offbridge_rows
+from .influence.references import offbridge_rows, projected_differences
 from .profiles import BatchProfiles, profile_batch, run_inverse
 from .properties import Properties, RunProperties
 
@@ -254,19 +253,13 @@ class _OffbridgeMap:
                 self.batch, props, i, self.analysis, states=self.states[i]
             )
             runs.append((ap - fit(ap), dq))
-        rows = []
-        for i, a, b, xs, wavelength, _ in self.rows:
+        kept = []
+        for i, a, b, xs, wavelength, Qn in self.rows:
             (ap, dq), x = runs[i], self.x[i]
             y = np.interp(xs, x[a], ap[a]) - np.interp(xs, x[b], ap[b])
             q = np.interp(xs, x[a], dq[a]) - np.interp(xs, x[b], dq[b])
-            rows.append((np.vstack([y, q]), xs, wavelength))
-        ys, qs = [], []
-        for (y, q), (*_, Qn) in zip(band_limited_rows(rows), self.rows, strict=True):
-            ys.append(y - Qn @ (Qn.T @ y))
-            qs.append(q - Qn @ (Qn.T @ q))
-        if not ys:
-            return np.zeros(0), np.zeros(0)
-        return np.concatenate(ys), np.concatenate(qs)
+            kept.append((np.vstack([y, q]), xs, wavelength, Qn))
+        return projected_differences(kept)
 
 
 def refine_bogie(

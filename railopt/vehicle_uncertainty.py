@@ -230,23 +230,11 @@ def _variance(terms, what: str) -> float:
     return max(var, 0.0)
 
 
-__all__ = [
-    "VehicleUncertainty",
-    "for_batch",
-    "line_gradient",
-    "load_parts",
-    "load_gradient",
-    "perturbed",
-    "pooled_variance",
-    "ratio_variance",
-]
-
-
 def line_sensitivities(batch, props, il, vehicle: VehicleUncertainty) -> VehicleUncertainty:
     """The vehicle's uncertainty with the line's own sensitivities (sigma points of its
-    posterior, :func:`line_gradient`) in place of the static
-    loads' model, for a batch whose vehicle ratios the within-bogie refinement did not pin
-    (not applied, or only its prior's update: ``RefineResult.shown`` False).
+    posterior, :func:`line_gradient`) in place of the static loads' model, for a batch
+    whose vehicle ratios the within-bogie refinement did not pin (not applied, or only its
+    prior's update: ``RefineResult.shown`` False).
 
     Why: the loads' model holds where the refinement has pinned the within-bogie physics;
     where it could not (sensor noise swamping the axles' off-bridge difference), what the
@@ -269,8 +257,8 @@ def line_sensitivities(batch, props, il, vehicle: VehicleUncertainty) -> Vehicle
 
 def cross_stats_at(batch, props, il):
     """``stats_at(step)`` → ``{"mid", "area"}`` of the batch's cross line (m/N, m²/N) with
-    ln φ of ``props`` moved by ``step`` (:data:`PHI_KEYS`):
-    the carriage's inverse again, the line at ``il``'s λ and dynamic loads, no bootstrap."""
+    ln φ of ``props`` moved by ``step`` (:data:`PHI_KEYS`): the carriage's inverse again,
+    the line at ``il``'s λ and dynamic loads, no bootstrap."""
     from .influence import mr_il
     from .profiles import profile_batch
 
@@ -286,3 +274,17 @@ def cross_stats_at(batch, props, il):
         return {"mid": line.mid, "area": line.area}
 
     return stats_at
+
+
+__all__ = [
+    "VehicleUncertainty",
+    "cross_stats_at",
+    "for_batch",
+    "line_gradient",
+    "line_sensitivities",
+    "load_parts",
+    "load_gradient",
+    "perturbed",
+    "pooled_variance",
+    "ratio_variance",
+]

@@ -99,15 +99,15 @@ def _filter_group(out: list, jobs: list, n_fft: int) -> None:
     """:func:`band_limited_rows` on stretches of one transform length, in place."""
     from scipy.fft import irfft, rfft
 
+    from ..zerophase import _odd_ext
+
     sizes = [int(np.prod(out[i].shape[:-1], dtype=int)) for i, *_ in jobs]
     z = np.zeros((sum(sizes), n_fft))
     cutoffs, row = [], 0
     for (i, piece, fc, e), k in zip(jobs, sizes, strict=True):
         n = len(piece)
         v = out[i][..., piece[0] : piece[-1] + 1].reshape(k, n)
-        z[row : row + k, e : e + n] = v
-        z[row : row + k, :e] = 2 * v[:, :1] - v[:, e:0:-1]  # odd extension, both ends
-        z[row : row + k, e + n : n + 2 * e] = 2 * v[:, -1:] - v[:, -2 : -e - 2 : -1]
+        z[row : row + k, : n + 2 * e] = _odd_ext(v, e)
         cutoffs += [fc] * k
         row += k
     fcs, which = np.unique(cutoffs, return_inverse=True)  # a few speeds, many stretches

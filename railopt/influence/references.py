@@ -283,10 +283,17 @@ def offbridge_differences(
         m, Qn = rows
         wavelength = None if band_hz is None else r.speed_mps / band_hz
         kept.append((np.vstack([r.r_a - r.r_b, r.dq_a - r.dq_b])[:, m], r.x[m], wavelength, Qn))
+    return projected_differences(kept)
+
+
+def projected_differences(kept) -> tuple[np.ndarray, np.ndarray]:
+    """``y, q`` of :func:`offbridge_differences` from its rows before the band and the
+    nuisance: ``kept``, a sequence of ``(y and q stacked (2, n), positions (n,),
+    wavelength or None, nuisance basis (n, p))``; empty arrays for no rows."""
     if not kept:
         return np.zeros(0), np.zeros(0)
     ys, qs = [], []
-    for (y, q), (_, _, _, Qn) in zip(band_limited_rows([k[:3] for k in kept]), kept, strict=True):
+    for (y, q), (*_, Qn) in zip(band_limited_rows([k[:3] for k in kept]), kept, strict=True):
         ys.append(y - Qn @ (Qn.T @ y))
         qs.append(q - Qn @ (Qn.T @ q))
     return np.concatenate(ys), np.concatenate(qs)
