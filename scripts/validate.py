@@ -8,10 +8,13 @@ Pages:
 
 - ``fleet``: D on the independent samples in ``tests/data`` (the two batches of
   ``short-culvert`` come from two units; those of ``sample-bridge`` from one, assessed as
-  given and with that unit named), each global's fit against the truth, and the
-  sensitivities of the line to the vehicle (``docs/fleet.md``).
+  given and with that unit named), each global's fit against the truth, the
+  sensitivities of the line to the vehicle, and D with each unit's true m_w or globals
+  written into its batch.json (``docs/fleet.md``).
 - one page per scenario of :data:`SCENARIOS` (``docs/<name>.md``): the blind test on it
-  with the default configuration, the Table 5 analogue and the intervals' coverage.
+  with the default configuration, the Table 5 analogue and the intervals' coverage, and
+  where the bridge's static deflection differs from the deck's flexure (elastic
+  bearings) D against both.
 - ``solvers``: the calibration's solvers on scenario batches (``docs/solvers.md``): CPU
   time, iterations, objective and errors per method, and where the Newmark-constrained
   NLP spends its time (``scripts/compare_solvers.py``).
@@ -129,11 +132,11 @@ def _truth(path: Path) -> dict:
     return json.loads((path / "truth.json").read_text())
 
 
-def _sample_rows(pairs, label, sens, props=None):
+def _sample_rows(pairs, label, sens, props=None, **options):
     """The page's rows of D for the batch pairs (``props``, if given, receives each batch's
-    analysed properties by path)."""
+    analysed properties by path; ``options`` go to :func:`railopt.assess.assess`)."""
     rows = []
-    result = assess(pairs, workers=2)
+    result = assess(pairs, workers=2, **options)
     if props is not None:
         props.update({b.path: b.analysis.properties for b in result.batches if b.analysis})
     for b in assessment_json(result)["batches"]:
@@ -162,18 +165,64 @@ def _ci(ci):
     return "—" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
 
 
-def _named(folder: Path, unit: str, tmp: Path) -> Path:
-    """A copy of a batch folder whose batch.json names its unit."""
+def _edited(folder: Path, tmp: Path, tag: str, edit) -> Path:
+    """A copy of a batch folder under ``tmp/tag`` whose batch.json ``edit(meta, truth)``
+    changed in place (the sample itself untouched)."""
     import shutil
 
-    dst = tmp / folder.parent.name / folder.name
+    dst = tmp / tag / folder.parent.name / folder.name
     if dst.exists():
         shutil.rmtree(dst)
     shutil.copytree(folder, dst)
     meta = json.loads((dst / "batch.json").read_text())
-    meta["vehicle"]["unit_id"] = unit
+    edit(meta, _truth(folder))
     (dst / "batch.json").write_text(json.dumps(meta))
     return dst
+
+
+def _named(folder: Path, unit: str, tmp: Path) -> Path:
+    """A copy of a batch folder whose batch.json names its unit."""
+    return _edited(folder, tmp, "named", lambda meta, _: meta["vehicle"].update(unit_id=unit))
+
+
+#: What the section on one number per unit writes into each batch.json from its truth,
+#: and the options it assesses the copies with.
+KNOWN_CASES = (
+    ("as recorded (the reference globals)", (), {}),
+    ("each unit's true m_w", ("m_w",), {}),
+    ("each unit's true globals, taken as exact", GLOBAL_KEYS, {"globals_mode": "off"}),
+)
+
+KNOWN_TEXT = """
+## What one number per unit would give
+
+No bogie record shows the wheelset mass m_w, and scaling every mass, stiffness and damping
+of the vehicle by one factor leaves its records unchanged (above), so a batch assessed
+against baselines of another unit carries the two units' load-level difference, and its
+interval the prior's. The same sample batches with what their truth knows of each unit
+written into its batch.json (`vehicle.global`), the default configuration otherwise
+(the last row with `--globals off`: the written globals taken as exact, their interval
+the runs' and the method's alone). FORMAT.md has no field for a unit's own measured
+masses or axle loads; these rows show what one would give.
+
+"""
+
+
+def _known_rows(tmp: Path) -> list:
+    """D on the samples with each unit's true m_w, or all its globals, in its batch.json."""
+    rows = []
+    for site in ("short-culvert", "sample-bridge"):
+        for i, (case, keys, options) in enumerate(KNOWN_CASES):
+
+            def edit(meta, truth, keys=keys):
+                meta["vehicle"]["global"].update({k: truth["global_actual"][k] for k in keys})
+
+            tag = f"known-{i}"
+            paths = [_edited(DATA / site / b, tmp, tag, edit) for b in ("healthy", "later")]
+            pairs = [(str(p), read_batch(p)) for p in paths]
+            for r in _sample_rows(pairs, site, [], **options):
+                rows.append([site, case, *r[2:8]])
+    return rows
 
 
 def _globals_rows():
@@ -272,6 +321,10 @@ def page_fleet(out: Path) -> None:
             "vehicle sd %"]  # fmt: skip
     g_rows = _globals_rows()
     spread = np.sqrt(np.mean([(r[2] / 100) ** 2 for r in g_rows if r[1] not in ("L_b", "L_v")]))
+    known, tol = _known_rows(tmp), _tol_rows()
+    sites = ("short-culvert", "sample-bridge")
+    folders = [DATA / s / b for s in sites for b in ("healthy", "later")]
+    offbridge = [_offbridge_fit(f, analysed[str(f)]) for f in folders]
     text = header("A fleet: batches from several units", "python scripts/validate.py --pages fleet",
                   time.perf_counter() - t0)  # fmt: skip
     text += (
@@ -313,14 +366,15 @@ def page_fleet(out: Path) -> None:
         + OFFBRIDGE_TEXT
         + markdown_table(
             ["batch", "m_w true", "m_w prior", "m_w from the difference", "c (m/N)", "R²"],
-            [
-                _offbridge_fit(DATA / s / b, analysed[str(DATA / s / b)])
-                for s in ("short-culvert", "sample-bridge")
-                for b in ("healthy", "later")
-            ],
+            offbridge,
+        )  # fmt: skip
+        + KNOWN_TEXT
+        + markdown_table(
+            ["sample", "batch.json holds", "d1_true", "D1", "D1 95 %", "d2_true", "D2", "D2 95 %"],
+            known,
         )  # fmt: skip
         + TOLERANCE_TEXT
-        + markdown_table(["sample", "tolerance", "CPU s (both batches)", "D1", "D2"], _tol_rows())
+        + markdown_table(["sample", "tolerance", "CPU s (both batches)", "D1", "D2"], tol)
         + "\n"
     )
     (out / "fleet.md").write_text(text)
@@ -403,7 +457,7 @@ def page_scenario(out: Path, name: str) -> None:
                   time.perf_counter() - t0)  # fmt: skip
     body += f"Scenario `problems/{SCENARIOS[name]}`, carriage, default configuration.\n\n"
     levels, left = load_level_section(results["carriage"])
-    text += "\n\n" + levels
+    text += "\n\n" + levels + bridge_truth_section(name, scores)
     figure(scores, out / f"{name}.png", name)
     body += f"![D against the truth](./{name}.png)\n\n"
     (out / f"{name}.md").write_text(body + text + "\n")
@@ -420,6 +474,38 @@ def page_scenario(out: Path, name: str) -> None:
             }
         )  # fmt: skip
     )
+
+
+BRIDGE_TRUTH_TEXT = """
+
+## Against the bridge's static deflection
+
+`d1_true` / `d2_true` are on the deck's flexure: its deflection less the straight line
+between its support displacements. The line of the rail holds the whole deck, and on
+elastic bearings their rigid-body part does not change with EI: it dilutes D by its share
+of the line, which here no fit can take out, since all that tells it from the deck's
+flexure is the deck's part at the supports, where the track on the deck has its own
+(`d1_bridge_true` / `d2_bridge_true`: Eq 24 on the deck with its bearings, the bridge's
+static deflection; points):
+
+"""
+
+
+def bridge_truth_section(name: str, scores) -> str:
+    """D against both truths of the batches whose two differ (elastic bearings), or ""."""
+    rows = []
+    for s in scores:
+        t = _truth(ROOT / "out" / "validate" / name / "batches" / s.batch)
+        if s.D1 is None or "d1_bridge_true" not in t:
+            continue
+        gaps = (t["d1_bridge_true"] - t["d1_true"], t["d2_bridge_true"] - t["d2_true"])
+        if max(map(abs, gaps)) < 0.01:
+            continue
+        b1, b2 = t["d1_bridge_true"], t["d2_bridge_true"]
+        rows.append([s.batch, t["d1_true"], b1, s.D1, s.D1 - b1, t["d2_true"], b2, s.D2, s.D2 - b2])
+    head = ["batch", "d1_true", "d1_bridge_true", "D1", "D1 − bridge", "d2_true",
+            "d2_bridge_true", "D2", "D2 − bridge"]  # fmt: skip
+    return BRIDGE_TRUTH_TEXT + markdown_table(head, rows) if rows else ""
 
 
 def load_level(props, truth: dict) -> float:

@@ -22,7 +22,7 @@ from railopt.simulate.bridge import (
     static_deflection,
     static_mril,
 )
-from railopt.simulate.scenarios import load_scenario, plan_scenario
+from railopt.simulate.scenarios import batch_truth, load_scenario, plan_scenario
 from railopt.simulate.track import TrackParams, track_fields
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
@@ -59,7 +59,8 @@ def test_beam_on_elastic_bearings_mid_span_closed_form(k):
 
 def test_beam_on_elastic_bearings_mril_closed_form():
     """J⁰(x) = x²(L−x)²/(3 EI L) + ((1 − a)² + a²)/k with a = x/L; the deck part is the
-    first term alone, its area L⁴/(90 EI)."""
+    first term alone, its area L⁴/(90 EI); the bridge's (bearings included) both, the
+    rail's own on a bare beam."""
     k = 3e8
     _, s = bare_beam_on_bearings(k)
     m = static_mril(s, 101)
@@ -70,6 +71,8 @@ def test_beam_on_elastic_bearings_mril_closed_form():
     assert np.max(np.abs(m.total - (flexure + rigid))) < 5e-3 * scale
     assert np.max(np.abs(m.deck - flexure)) < 5e-3 * flexure.max()
     assert m.area("deck") == pytest.approx(L20**4 / (90 * EI20), rel=5e-3)
+    np.testing.assert_array_equal(m.bridge, m.total)
+    np.testing.assert_allclose(m.bridge - m.deck, rigid, rtol=1e-9, atol=0)
 
 
 def test_eq24_on_the_flexure_gives_the_damage_on_bearings():
@@ -85,12 +88,38 @@ def test_eq24_on_the_flexure_gives_the_damage_on_bearings():
         assert total < damage - 1
 
 
+@pytest.mark.parametrize("name", ["fleet-bearings.toml", "fleet-deck-track.toml"])
+def test_truth_on_the_bridge_with_its_bearings(name):
+    """truth.json's ``d*_bridge_true`` (Eq 24 on the deck with its support displacements):
+    on rigid supports the flexure's own; on bearings, whose rigid-body part EI leaves as
+    it is, diluted by that part's share of the healthy line, h_r / h:
+    D_bridge = D (1 − h_r / h) / (1 − D h_r / h) for an unchanged h_r. A test that
+    could tell a wrong truth: the share is 6-15 % here, D_bridge 0.4-1.2 points below D."""
+    plan = plan_scenario(PROBLEMS / name)
+    damaged = [b for b in plan.batches if b.damage_percent > 0]
+    for b in damaged:
+        t = batch_truth(plan, b)
+        healthy = static_mril(plan.structures[(b.profile_index, "healthy")].build())
+        for i, which in ((1, "mid"), (2, "area")):
+            d, got = t[f"d{i}_true"] / 100, t[f"d{i}_bridge_true"] / 100
+            if name == "fleet-deck-track.toml":
+                assert got == pytest.approx(d, abs=1e-12)
+                continue
+            h, h_flex = getattr(healthy, which)("bridge"), getattr(healthy, which)("deck")
+            share = 1 - h_flex / h
+            assert 0.03 < share < 0.3
+            # rel: the track on the deck shares a load between the supports a little
+            # differently once EI changes (a deck without track: exact).
+            assert got == pytest.approx(d * (1 - share) / (1 - d * share), rel=2e-3)
+
+
 def test_rigid_supports_are_the_default():
     """Without bearings the deck's end displacements are no DOFs: deck part = total."""
     br = BridgeParams(L20, EI20, M20, element=0.25, soil=None)
     s = build_structure(br, np.full(br.n_elements, EI20))
     m = static_mril(s, 51)
     np.testing.assert_array_equal(m.deck, m.total)
+    np.testing.assert_array_equal(m.bridge, m.total)
     assert br.bearing is None and br.deck_track is None
 
 

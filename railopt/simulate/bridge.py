@@ -288,12 +288,15 @@ class StaticMrIl:
     under the point, m/N: what the wheels feel; ``deck`` the deck's own flexural
     deflection there, m/N: its deflection less the straight line between its two
     support displacements (zero on rigid supports; on elastic bearings their rigid-body
-    part, which does not change with the deck's EI).
+    part, which does not change with the deck's EI); ``bridge`` the deck's deflection
+    there with its support displacements, m/N: the bridge's static deflection, the
+    track on it left out (``deck`` on rigid supports).
     """
 
     x: np.ndarray
     total: np.ndarray
     deck: np.ndarray
+    bridge: np.ndarray
 
     def mid(self, which: str = "total") -> float:
         y = getattr(self, which)
@@ -334,16 +337,18 @@ def static_mril(structure: Structure, n_points: int = 201) -> StaticMrIl:
     Returns
     -------
     StaticMrIl
-        ``total`` at the rail (what the wheels feel) and ``deck`` the deck's flexure
-        (:func:`deck_flexure`), m/N.
+        ``total`` at the rail (what the wheels feel), ``deck`` the deck's flexure
+        (:func:`deck_flexure`) and ``bridge`` the deck with its bearings, m/N.
     """
     x = np.linspace(0.0, structure.span, n_points)
     lu = splu(sp.csc_matrix(structure.K))
     F = _load_vectors(structure.contact, x, structure.n)
     Q = lu.solve(F)
     total = _point_values(structure.contact, x, Q)
-    deck = deck_flexure(structure, x, Q) if structure.deck is not None else total
-    return StaticMrIl(x, total, deck)
+    if structure.deck is None:
+        return StaticMrIl(x, total, total, total)
+    bridge = _point_values(structure.deck, x, Q)
+    return StaticMrIl(x, total, deck_flexure(structure, x, Q), bridge)
 
 
 def static_deflection(structure: Structure, line: BeamLine, x_load, P, x_out) -> np.ndarray:

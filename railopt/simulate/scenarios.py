@@ -113,6 +113,9 @@ def batch_truth(plan: Plan, bp: BatchPlan, mril_cache: dict | None = None) -> di
     support displacements (zero on rigid supports), so that the rigid-body part of
     elastic bearings, which does not change with the deck's EI, is left out
     (:func:`railopt.simulate.bridge.deck_flexure`).
+    ``d1_bridge_true``/``d2_bridge_true``: the same on the deck's deflection with its
+    support displacements (the bridge's static deflection, bearings included; equal to
+    ``d1_true``/``d2_true`` on rigid supports).
     """
     cache = {} if mril_cache is None else mril_cache
 
@@ -133,6 +136,8 @@ def batch_truth(plan: Plan, bp: BatchPlan, mril_cache: dict | None = None) -> di
         "j0_area": cur.area("total"),
         "d1_true": 100 * (1 - ref.mid("deck") / cur.mid("deck")),
         "d2_true": 100 * (1 - ref.area("deck") / cur.area("deck")),
+        "d1_bridge_true": 100 * (1 - ref.mid("bridge") / cur.mid("bridge")),
+        "d2_bridge_true": 100 * (1 - ref.area("bridge") / cur.area("bridge")),
     }
 
 
