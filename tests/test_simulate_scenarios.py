@@ -54,7 +54,9 @@ def test_layout_matches_the_samples(blind_batches):
         assert meta["vehicle"].pop("unit_id").startswith("unit-")
         assert keys_tree(meta) == keys_tree(sample_meta)
         assert list(meta) == list(sample_meta)
-        assert list(truth) == list(sample_truth)
+        # the samples' keys in their order, then what this simulator writes beside them
+        # ("a simulator may write more", FORMAT.md): Eq 24 on the deck with its bearings
+        assert list(truth) == [*sample_truth, "d1_bridge_true", "d2_bridge_true"]
         assert set(truth["runs"][0]) == set(sample_truth["runs"][0])
         assert set(meta["runs"][0]) == set(sample_meta["runs"][0])
         batch = read_batch(path)
@@ -70,6 +72,7 @@ def test_layout_matches_the_samples(blind_batches):
     assert healthy == [True, None]
     t0, t1 = read_truth(blind_batches[0]), read_truth(blind_batches[1])
     assert t0["d1_true"] == 0.0 and t0["d2_true"] == 0.0
+    assert t1["d1_bridge_true"] == t1["d1_true"] and t1["d2_bridge_true"] == t1["d2_true"]
     assert 7.0 < t1["d1_true"] < 12.0 and 7.0 < t1["d2_true"] < 12.0
     assert t1["j0_mid"] > t0["j0_mid"] > 0 and t1["j0_area"] > t0["j0_area"] > 0
 

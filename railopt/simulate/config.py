@@ -53,7 +53,8 @@ optional and defaults as shown in :data:`DEFAULTS`):
 Each batch folder (``profile-1_state-3``, or ``speed-10_damage-5`` with a speed axis)
 holds ``batch.json`` (reference globals), the run files, ``truth.json`` and
 ``truth_ap/`` (``truth.json``'s ``d1_true``/``d2_true`` are on the deck's own flexural
-deflection: see :func:`batch_truth`). Results are deterministic for a seed: every random
+deflection, ``d1_bridge_true``/``d2_bridge_true`` on the deck with its bearings: see
+:func:`batch_truth`). Results are deterministic for a seed: every random
 draw comes from its own stream (``numpy.random.SeedSequence`` with a spawn key per
 purpose, batch and run), so the first runs of a batch do not depend on how many runs are
 asked for. A key left at its default leaves the structure as it was without the key.
