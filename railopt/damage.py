@@ -79,8 +79,8 @@ SAME_TRACK_CORRELATION = 0.8
 MIN_SPEED_SD_MPS = 0.5
 #: Sd of ln(1 − D) that the best estimates keep beyond the runs and the vehicles (the
 #: separation of deck and track, the deck's dynamics): the RMS over the clean scenarios of
-#: what their errors keep after the load levels (docs/coverage.md), in every interval.
-METHOD_SD_LOG = 0.004
+#: their errors with the batches' true globals (docs/coverage.md), in every interval.
+METHOD_SD_LOG = 0.008
 
 
 class NoBaselineError(RailoptError):

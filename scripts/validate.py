@@ -63,6 +63,7 @@ SCENARIOS = {
     "fleet-transition": "fleet-transition.toml",
     "fleet-bearings": "fleet-bearings.toml",
     "fleet-culvert-6m": "fleet-culvert-6m.toml",
+    "fleet-culvert-6m-slow": "fleet-culvert-6m-slow.toml",
     "fleet-culvert-8m-noisy": "fleet-culvert-8m-noisy.toml",
     "fleet-deck-track-noisy": "fleet-deck-track-noisy.toml",
     "fleet-transition-noisy": "fleet-transition-noisy.toml",
@@ -457,7 +458,8 @@ def page_scenario(out: Path, name: str) -> None:
                   time.perf_counter() - t0)  # fmt: skip
     body += f"Scenario `problems/{SCENARIOS[name]}`, carriage, default configuration.\n\n"
     levels, left = load_level_section(results["carriage"])
-    text += "\n\n" + levels + bridge_truth_section(name, scores)
+    known, known_stats = known_globals_section(name)
+    text += "\n\n" + levels + bridge_truth_section(name, scores) + known
     figure(scores, out / f"{name}.png", name)
     body += f"![D against the truth](./{name}.png)\n\n"
     (out / f"{name}.md").write_text(body + text + "\n")
@@ -471,9 +473,64 @@ def page_scenario(out: Path, name: str) -> None:
                 "max_error": max(errs) if errs else None,
                 "left_rms": left,
                 "noise": load_scenario(problem)["noise"]["relative_rms"],
+                **known_stats,
             }
         )  # fmt: skip
     )
+
+
+KNOWN_GLOBALS_TEXT = """
+
+## With each batch's true globals
+
+The same batches with each one's true globals (its truth's `global_actual`) written into
+its batch.json and taken as exact (`--globals off`; the runs' body masses still
+calibrated): what the errors keep once the units' globals are known, and whether the
+intervals then left (the runs' and the method's floor) hold the truth (points):
+
+"""
+
+
+#: Indicators whose interval with the true globals is wider than this (points) already
+#: say that their data cannot pin them; the method's floor is measured on the others.
+FLOOR_MAX_WIDTH = 5.0
+
+
+def _true_globals(meta: dict, truth: dict) -> None:
+    """Write a batch's true globals over its reference (the keys both carry)."""
+    glob = meta["vehicle"]["global"]
+    glob.update({k: v for k, v in truth["global_actual"].items() if k in glob})
+
+
+def known_globals_section(name: str) -> tuple[str, dict]:
+    """D of a scenario's batches with their true globals taken as exact: the page's
+    section and its figures for the scenario's JSON."""
+    src = ROOT / "out" / "validate" / name
+    folders = sorted(p for p in (src / "batches").iterdir() if (p / "batch.json").exists())
+    copies = [_edited(f, src, "known-globals", _true_globals) for f in folders]
+    result = assess([(str(p), read_batch(p)) for p in copies], workers=2, globals_mode="off")
+    rows, errors, held, logs = [], [], [], []
+    for b in assessment_json(result)["batches"]:
+        t = _truth(Path(b["path"]))
+        if not t["damage_percent"] > 0 or b.get("D1_percent") is None:
+            continue
+        row = [Path(b["path"]).name]
+        for i in (1, 2):
+            d, ci, true = b[f"D{i}_percent"], b[f"D{i}_ci95"], t[f"d{i}_true"]
+            errors.append(d - true)
+            held.append(ci is not None and ci[0] <= true <= ci[1])
+            if ci is not None and ci[1] - ci[0] <= FLOOR_MAX_WIDTH:
+                logs.append(np.log((1 - d / 100) / (1 - true / 100)))
+            row += [true, d, _ci(ci), d - true]
+        rows.append(row)
+    head = ["batch", "d1_true", "D1", "D1 95 %", "D1 err", "d2_true", "D2", "D2 95 %", "D2 err"]
+    stats = {
+        "known_max_error": max(map(abs, errors)) if errors else None,
+        "known_held": int(sum(held)),
+        "known_n": len(held),
+        "known_rms_log": float(np.sqrt(np.mean(np.square(logs)))) if logs else None,
+    }
+    return KNOWN_GLOBALS_TEXT + markdown_table(head, rows), stats
 
 
 BRIDGE_TRUTH_TEXT = """
@@ -481,12 +538,11 @@ BRIDGE_TRUTH_TEXT = """
 ## Against the bridge's static deflection
 
 `d1_true` / `d2_true` are on the deck's flexure: its deflection less the straight line
-between its support displacements. The line of the rail holds the whole deck, and on
-elastic bearings their rigid-body part does not change with EI: it dilutes D by its share
-of the line, which here no fit can take out, since all that tells it from the deck's
-flexure is the deck's part at the supports, where the track on the deck has its own
-(`d1_bridge_true` / `d2_bridge_true`: Eq 24 on the deck with its bearings, the bridge's
-static deflection; points):
+between its support displacements, which elastic bearings add and EI does not change.
+`d1_bridge_true` / `d2_bridge_true` are Eq 24 on the deck with its bearings (the bridge's
+static deflection), lower by the bearings' share of the line. Which of the two D follows
+shows once the load levels are known (the next section: the flexure's); here D against
+the bridge's deflection (points):
 
 """
 
@@ -595,14 +651,34 @@ def page_coverage(out: Path) -> None:
         f = out / f"{name}.json"
         if f.exists():
             d = found[name] = json.loads(f.read_text())
-            rows.append([name, d["max_error"], f"{d['held']} / {d['n']}", d["median_width"]])
+            known = (
+                [d["known_max_error"], f"{d['known_held']} / {d['known_n']}"]
+                if "known_n" in d
+                else ["—", "—"]
+            )
+            rows.append(
+                [name, d["max_error"], f"{d['held']} / {d['n']}", d["median_width"], *known]
+            )
             held, n = held + d["held"], n + d["n"]
     text = header(
         "Coverage of the 95 % intervals", "python scripts/validate.py --pages coverage", 0
     )
-    text += markdown_table(["scenario", "largest |error|", "held", "median width"], rows)
+    text += (
+        "The last two columns: the same batches with their true globals taken as exact "
+        "(each page's last section): what the errors keep once the units' globals are "
+        "known, and how often the intervals then left hold.\n\n"
+    )
+    text += markdown_table(["scenario", "largest |error|", "held", "median width",
+                            "true globals: largest |error|", "held"], rows)  # fmt: skip
     if n:
         text += f"\n\nOver all: {held} of {n} damaged indicators ({100 * held / n:.0f} %).\n"
+    k_held = sum(d.get("known_held", 0) for d in found.values())
+    k_n = sum(d.get("known_n", 0) for d in found.values())
+    if k_n:
+        text += (
+            f"With the true globals taken as exact: {k_held} of {k_n} "
+            f"({100 * k_held / k_n:.0f} %).\n"
+        )
     indicators = _indicators()
     if indicators:
         text += (
@@ -613,20 +689,25 @@ def page_coverage(out: Path) -> None:
             f"{np.median([v[3] for v in indicators if v[5]]):.1f} "
             f"({sum(v[5] for v in indicators)} indicators).\n"
         )
-    left = {k: v for k, v in found.items() if v.get("left_rms") is not None}
-    clean = [v["left_rms"] for v in left.values() if not v.get("noise")]
+    known = {k: v for k, v in found.items() if v.get("known_rms_log") is not None}
+    clean = [v["known_rms_log"] for v in known.values() if not v.get("noise")]
     if clean:
         text += (
             "\n## The method's floor in every interval\n\n"
-            "What each scenario's errors keep after its batches' load levels (RMS over D1 "
-            "and D2, points; the scenario pages' last table): the separation of deck and "
-            "track and the deck's dynamics, which no run bootstrap sees once the load "
-            "levels cancel (one unit). `railopt.damage.METHOD_SD_LOG` is their RMS over "
-            "the clean scenarios, as a sd of ln(1 − D) (a point of D is about a per cent of it): "
-            f"{np.sqrt(np.mean(np.square(clean))):.2f} points, set at "
-            f"{100 * METHOD_SD_LOG:.2f} %.\n\n"
-            + markdown_table(["scenario", "sensor noise", "what is left (points)"],
-                             [[k, v.get("noise"), v["left_rms"]] for k, v in left.items()])
+            "What each scenario's errors keep with the batches' true globals taken as exact "
+            "(RMS of ln((1 − D) / (1 − D_true)) over its damaged indicators whose interval is "
+            f"at most {FLOOR_MAX_WIDTH:g} points wide, %; each page's last section): the "
+            "separation of deck and track, the deck's dynamics and the runs' body masses, "
+            "which no run bootstrap sees once the units' levels cancel (one unit). "
+            "`railopt.damage.METHOD_SD_LOG` is their RMS over the clean scenarios: "
+            f"{100 * np.sqrt(np.mean(np.square(clean))):.2f} %, set at "
+            f"{100 * METHOD_SD_LOG:.2f} %. Beside it, what the errors keep after the load "
+            "levels the batches' fits estimated (the pages' 'What the errors are made of', "
+            "points).\n\n"
+            + markdown_table(["scenario", "sensor noise", "true globals: RMS ln %",
+                              "after the estimated levels (points)"],
+                             [[k, v.get("noise"), 100 * v["known_rms_log"], v.get("left_rms")]
+                              for k, v in known.items()])
             + "\n"
         )  # fmt: skip
     text += _line_sensitive_section(indicators) + _sigma_point_section()
