@@ -186,12 +186,18 @@ def _named(folder: Path, unit: str, tmp: Path) -> Path:
     return _edited(folder, tmp, "named", lambda meta, _: meta["vehicle"].update(unit_id=unit))
 
 
-#: What the section on one number per unit writes into each batch.json from its truth,
-#: and the options it assesses the copies with.
+def _true_globals(meta: dict, truth: dict, keys=None) -> None:
+    """Write a batch's true globals (``keys`` of them; all: None) over its reference."""
+    glob = meta["vehicle"]["global"]
+    glob.update({k: v for k, v in truth["global_actual"].items() if k in (keys or glob)})
+
+
+#: What the section on one number per unit writes into each batch.json from its truth
+#: (``edit(meta, truth)``), and the options it assesses the copies with.
 KNOWN_CASES = (
-    ("as recorded (the reference globals)", (), {}),
-    ("each unit's true m_w", ("m_w",), {}),
-    ("each unit's true globals, taken as exact", GLOBAL_KEYS, {"globals_mode": "off"}),
+    ("as recorded (the reference globals)", lambda meta, truth: None, {}),
+    ("each unit's true m_w", lambda meta, truth: _true_globals(meta, truth, ("m_w",)), {}),
+    ("each unit's true globals, taken as exact", _true_globals, {"globals_mode": "off"}),
 )
 
 KNOWN_TEXT = """
@@ -213,11 +219,7 @@ def _known_rows(tmp: Path) -> list:
     """D on the samples with each unit's true m_w, or all its globals, in its batch.json."""
     rows = []
     for site in ("short-culvert", "sample-bridge"):
-        for i, (case, keys, options) in enumerate(KNOWN_CASES):
-
-            def edit(meta, truth, keys=keys):
-                meta["vehicle"]["global"].update({k: truth["global_actual"][k] for k in keys})
-
+        for i, (case, edit, options) in enumerate(KNOWN_CASES):
             tag = f"known-{i}"
             paths = [_edited(DATA / site / b, tmp, tag, edit) for b in ("healthy", "later")]
             pairs = [(str(p), read_batch(p)) for p in paths]
@@ -496,12 +498,6 @@ intervals then left (the runs' and the method's floor) hold the truth (points):
 FLOOR_MAX_WIDTH = 5.0
 
 
-def _true_globals(meta: dict, truth: dict) -> None:
-    """Write a batch's true globals over its reference (the keys both carry)."""
-    glob = meta["vehicle"]["global"]
-    glob.update({k: v for k, v in truth["global_actual"].items() if k in glob})
-
-
 def known_globals_section(name: str) -> tuple[str, dict]:
     """D of a scenario's batches with their true globals taken as exact: the page's
     section and its figures for the scenario's JSON."""
@@ -651,13 +647,13 @@ def page_coverage(out: Path) -> None:
         f = out / f"{name}.json"
         if f.exists():
             d = found[name] = json.loads(f.read_text())
-            known = (
+            with_true = (
                 [d["known_max_error"], f"{d['known_held']} / {d['known_n']}"]
                 if "known_n" in d
                 else ["—", "—"]
             )
             rows.append(
-                [name, d["max_error"], f"{d['held']} / {d['n']}", d["median_width"], *known]
+                [name, d["max_error"], f"{d['held']} / {d['n']}", d["median_width"], *with_true]
             )
             held, n = held + d["held"], n + d["n"]
     text = header(

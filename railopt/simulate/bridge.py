@@ -313,16 +313,23 @@ def deck_flexure(structure: Structure, x, Q: np.ndarray) -> np.ndarray:
     The deck's deflection at ``x[k]`` less the straight line between its two support
     displacements (each zero on a rigid support), m per unit of ``Q``.
     """
+    return _point_values(structure.deck, np.asarray(x, dtype=float), Q) - _support_line(
+        structure, x, Q
+    )
+
+
+def _support_line(structure: Structure, x, Q: np.ndarray):
+    """The straight line between the deck's two support displacements at ``x`` (0 on
+    rigid supports): the bearings' rigid-body part of the deck's deflection."""
     deck = structure.deck
-    x = np.asarray(x, dtype=float)
-    w = _point_values(deck, x, Q)
     ends = deck.dofs[[0, -1], 0]
     if np.all(ends == GROUND):
-        return w
+        return 0.0
+    x = np.asarray(x, dtype=float)
     Qx = np.vstack([Q, np.zeros((1, Q.shape[1]))])
     w0, w1 = Qx[np.where(ends == GROUND, Q.shape[0], ends)]
     a = (x - deck.x0) / (deck.x_end - deck.x0)
-    return w - ((1 - a) * w0 + a * w1)
+    return (1 - a) * w0 + a * w1
 
 
 def static_mril(structure: Structure, n_points: int = 201) -> StaticMrIl:
@@ -348,7 +355,7 @@ def static_mril(structure: Structure, n_points: int = 201) -> StaticMrIl:
     if structure.deck is None:
         return StaticMrIl(x, total, total, total)
     bridge = _point_values(structure.deck, x, Q)
-    return StaticMrIl(x, total, deck_flexure(structure, x, Q), bridge)
+    return StaticMrIl(x, total, bridge - _support_line(structure, x, Q), bridge)
 
 
 def static_deflection(structure: Structure, line: BeamLine, x_load, P, x_out) -> np.ndarray:
