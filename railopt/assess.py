@@ -196,7 +196,9 @@ def analyse_batch(
     il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
     unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
     if joint is not None and (model == "carriage" or halfcar_masses == "calibrated"):
+        from .calibration.globals import vehicle_band_hz
         from .vehicle_uncertainty import for_batch, line_sensitivities
+        from .wheelsets import wheelset_evidence
 
         # A half-car standing for a carriage's bogie has its own model error, several
         # points, which the load levels' uncertainty covers: it is not put at one level
@@ -205,6 +207,9 @@ def analyse_batch(
         vehicle = for_batch(joint, unit, member, props, matchable=own_model)
         if own_model and model == "carriage" and not pinned:
             vehicle = line_sensitivities(batch, props, il, vehicle)
+        if own_model and pinned:  # the loads' shape is the true one's (railopt.wheelsets)
+            ev = wheelset_evidence(profiles, batch.site.bridge_length_m, vehicle_band_hz(batch))
+            vehicle = replace(vehicle, wheelset=ev)
         il = replace(il, vehicle=vehicle)
     # The track condition is a by-product: a stretch too short for its band loses it
     # (said in the outputs), not the damage assessment.
@@ -578,6 +583,8 @@ def assessment_json(result: Assessment) -> dict:
                     f"differ by one factor only (the rest {b.damage.one_unit_rms_percent:.2f} % "
                     "RMS): taken as one unit and put at one load level (docs/fleet.md)"
                 )
+            if b.damage.wheelsets is not None:
+                row["wheelsets"] = b.damage.wheelsets
             if sd[0] is not None and max(sd) > VEHICLE_NOTE_SD_PERCENT:
                 row["vehicle_note"] = (
                     f"the vehicles' uncertainty alone moves D1 / D2 by ±{1.96 * sd[0]:.1f} / "

@@ -41,6 +41,7 @@ from .errors import InputError, RailoptError
 from .influence import InfluenceLine
 from .unit_match import match_levels, one_unit
 from .vehicle_uncertainty import pooled_variance, ratio_variance
+from .wheelsets import wheelset_levels
 
 #: How ``route="auto"`` picks the best estimate. The profile-free cross MR-IL when the
 #: analysis model is the recording vehicle's (a half-car standing for a carriage's bogie
@@ -150,6 +151,10 @@ class DamageIndicators:
     #: Of that, the baselines' vehicles' part, % (D1, D2; None where they carry none):
     #: what a network's estimate of their units' levels replaces (railopt.unit_levels).
     baseline_vehicle_sd_percent: tuple = (None, None)
+    #: The wheelsets' masses measured against the baselines' on the shared track
+    #: (:mod:`railopt.wheelsets`): ``batch_percent`` and ``baselines_percent`` (their
+    #: change from the analysis's, %), ``applied`` and ``note``; None where not measured.
+    wheelsets: dict | None = None
 
     def to_json(self) -> dict:
         """The fields of ``assessment.json`` (issue 6) plus the per-route values."""
@@ -168,6 +173,7 @@ class DamageIndicators:
             "one_unit_rms_percent": self.one_unit_rms_percent,
             "baseline_sd_percent": list(self.baseline_sd_percent),
             "baseline_vehicle_sd_percent": list(self.baseline_vehicle_sd_percent),
+            "wheelsets": self.wheelsets,
         }
 
 
@@ -363,6 +369,11 @@ def _indicator(il, baselines, route, what, adjust=False):
     vehicles, runs = [b.vehicle for b in baselines], [b.n_runs for b in baselines]
     match = match_levels(il.vehicle, vehicles, [il.n_runs, *runs]) if adjust else None
     f = match.factors if match is not None else [1.0] * (len(baselines) + 1)
+    # Otherwise their wheelsets, which the bogies cannot see, measured against each
+    # other on the track they share (railopt.wheelsets).
+    wl = wheelset_levels([il.vehicle, *vehicles]) if adjust and match is None else None
+    if wl is not None and wl.applied:
+        f = [a * b for a, b in zip(f, wl.factors, strict=True)]
     h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
     dvalue, db = _adjusted(il, route, what, beta, v_ref, shared, f[0])
     dval = float(_equal_alpha(h, dvalue, beta, v_ref))
@@ -373,7 +384,13 @@ def _indicator(il, baselines, route, what, adjust=False):
         ci = few_runs(dval, ci, db[:nb], hb[:nb], il.n_runs, runs)
     else:
         ci = (float("nan"), float("nan"))
-    var = match.var_log if match is not None else ratio_variance(il.vehicle, vehicles, runs, what)
+    if match is not None:
+        var = match.var_log
+    elif wl is not None and wl.applied:
+        var = ratio_variance(il.vehicle, vehicles, runs, what, without=("m_w",))
+        var = None if var is None else var + wl.var_log(runs)
+    else:
+        var = ratio_variance(il.vehicle, vehicles, runs, what)
     floor = METHOD_SD_LOG**2 if adjust else 0.0
     ci = widened(dval, ci, (var or 0.0) + floor)
     # What every later batch of the site shares: the baselines' runs and floor, and their
@@ -381,7 +398,7 @@ def _indicator(il, baselines, route, what, adjust=False):
     shared_var = baseline_variance(hb[:nb], runs, floor)
     pooled = None if match is not None else pooled_variance(vehicles, runs, what, il.vehicle)
     shared_var += pooled or 0.0
-    return dval, ci, beta, var, match, shared_var, pooled
+    return dval, ci, beta, var, match, shared_var, pooled, wl
 
 
 def baseline_variance(hb, baseline_runs: Sequence[int], floor: float = 0.0) -> float:
@@ -515,8 +532,8 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    d1, c1, b1, v1, match, s1, pv1 = _indicator(il, baseline_ils, route, "mid", speed_adjust)
-    d2, c2, b2, v2, _, s2, pv2 = _indicator(il, baseline_ils, route, "area", speed_adjust)
+    d1, c1, b1, v1, match, s1, pv1, wl = _indicator(il, baseline_ils, route, "mid", speed_adjust)
+    d2, c2, b2, v2, _, s2, pv2, _ = _indicator(il, baseline_ils, route, "area", speed_adjust)
     p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
     p2, pc2, *_ = _indicator(il, baseline_ils, "paper", "area")
     by_route = {}
@@ -550,4 +567,17 @@ def damage(
         baseline_vehicle_sd_percent=tuple(
             None if v is None else 100 * float(np.sqrt(v)) for v in (pv1, pv2)
         ),
+        wheelsets=None if wl is None else _wheelsets_json(wl),
     )
+
+
+def _wheelsets_json(wl) -> dict:
+    """The ``wheelsets`` entry of :class:`DamageIndicators` from a WheelsetLevels."""
+    pct = 100 * (np.exp(wl.mu) - 1)
+    return {
+        "batch_percent": float(pct[0]),
+        "baselines_percent": [float(p) for p in pct[1:]],
+        "sd_percent": [100 * float(np.sqrt(v)) for v in np.diag(wl.cov)],
+        "applied": bool(wl.applied),
+        "note": wl.note,
+    }

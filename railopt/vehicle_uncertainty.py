@@ -70,6 +70,9 @@ class VehicleUncertainty:
     #: Where ``grad`` came from: ``"load"`` (:func:`load_gradient`) or ``"line"`` (the
     #: line's own sigma-point differences, :func:`line_gradient`).
     sensitivity: str = "load"
+    #: What its off-bridge axle differences say of its wheelsets' mass
+    #: (:class:`railopt.wheelsets.WheelsetEvidence`), or None.
+    wheelset: object | None = None
 
     @property
     def cov(self) -> np.ndarray:
@@ -191,13 +194,15 @@ def ratio_variance(
     baselines: Sequence[VehicleUncertainty | None],
     weights: Sequence[float],
     what: str,
+    without: Sequence[str] = (),
 ) -> float | None:
-    """Var of ln(h / d) from the vehicles (module doc); None when a batch has none."""
+    """Var of ln(h / d) from the vehicles (module doc), the keys ``without`` left out
+    (measured otherwise: :mod:`railopt.wheelsets`); None when a batch has none."""
     if batch is None or any(b is None for b in baselines):
         return None
     w = np.asarray(weights, float)
     terms = [(-1.0, batch)] + [(float(c), b) for c, b in zip(w / w.sum(), baselines, strict=True)]
-    return _variance(terms, what)
+    return _variance(terms, what, without)
 
 
 def pooled_variance(
@@ -221,12 +226,14 @@ def pooled_variance(
     return max(var, 0.0)
 
 
-def _variance(terms, what: str) -> float:
-    """Var of Σ cᵢ ln sᵢ over ``terms`` (cᵢ, VehicleUncertainty)."""
+def _variance(terms, what: str, without: Sequence[str] = ()) -> float:
+    """Var of Σ cᵢ ln sᵢ over ``terms`` (cᵢ, VehicleUncertainty), ``without`` keys."""
     var = 0.0
     for ci, ui in terms:
+        keep = np.array([k not in without for k in ui.keys], float)
         for cj, uj in terms:
-            var += ci * cj * float(ui.grad[what] @ ui.cross(uj) @ uj.grad[what])
+            gi, gj = ui.grad[what] * keep, uj.grad[what] * keep
+            var += ci * cj * float(gi @ ui.cross(uj) @ gj)
     return max(var, 0.0)
 
 

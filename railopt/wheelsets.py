@@ -1,0 +1,211 @@
+"""The wheelsets' mass from the track the batches share.
+
+The wheelset mass ``m_w`` enters nothing the bogies measure, yet it is a sixth of the
+static axle load that turns the deck's deflection into a line: a batch from a unit whose
+wheelsets are 10 % heavier than its baseline's reads D about 1.6 points low. It does enter
+the wheels' dynamic loads ``ΔQ = −f − m_w r̈``
+(:func:`railopt.apparent_profile.dynamic_wheel_loads`). Off the bridge the two axles of a
+bogie pass every point of the track, so their APs differ by the track's deflection under
+the difference of their dynamic loads alone, ``r_A − r_B = c (ΔQ_A − ΔQ_B)``
+(:func:`railopt.influence.track_compliance`). Where the within-bogie refinement has pinned
+the vehicle's ratios on that difference (:mod:`railopt.refine`, ``shown``), the analysis's
+ΔQ has the true one's shape, and its scale is tied to the wheelsets' inertia, which is
+exact but for m_w: ΔQ is the true one times ``m_w / m_w,true``, and the fitted ``c`` is the
+track's times ``m_w,true / m_w``. The track is the site's, the same in every batch on it
+(:func:`railopt.damage.same_track`): the batches' compliances measure their wheelsets
+against each other.
+
+Model, over the lines of one comparison (a batch and its baselines), with ``μ_b = ln
+(m_w,true / m_w)`` of each::
+
+    ln c_b = γ + μ_b + ε_b,   ε_b ~ N(0, σ_b² + WHEELSET_MODEL_SD_LOG²),
+    μ ~ N(0, Σ),              γ flat (the track's own compliance),
+
+``σ_b`` the jackknife over the batch's runs, ``Σ`` the vehicles' prior of ln m_w (two
+batches of one named unit share theirs, :meth:`VehicleUncertainty.cross`). The posterior
+of μ (linear, Gaussian) moves each line by its load factor ``P / P'`` (``P`` the static
+axle load in mass, ``P' = P + m_w (e^μ − 1)``) and its covariance replaces the prior's m_w
+term in the interval of D. Only differences of μ are measured: their common level stays
+the prior's, which D does not see.
+
+Where a batch's compliance says its wheelsets differ from its baselines' by more than a
+fleet's could (:data:`MAX_PRIOR_Z` prior sds: the track itself changed, frozen ballast,
+a renewal), nothing is moved and the prior stays, said in the indicators' note.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .calibration.globals import PHI_KEYS
+from .influence.filters import band_limited_rows
+from .influence.references import offbridge_references, offbridge_rows
+
+#: Sd of ln c between batches on one track that no run scatter explains (the refinement
+#: pins the loads' shape only so far): docs/fleet.md, "Wheelsets from the track".
+WHEELSET_MODEL_SD_LOG = 0.025
+#: Largest |posterior μ| in prior sds before the track, not the wheelsets, is blamed.
+MAX_PRIOR_Z = 3.5
+_MW = PHI_KEYS.index("m_w")
+
+
+@dataclass(frozen=True, eq=False)
+class WheelsetEvidence:
+    """One batch's off-bridge axle differences, in the sums its compliance is fitted from.
+
+    Attributes
+    ----------
+    sums : ndarray (n_runs, 3)
+        Per run, over its bogies' off-bridge rows (band-limited, drift projected out):
+        ``y·y, y·q, q·q`` with ``y = r_A − r_B`` (m) and ``q = ΔQ_A − ΔQ_B`` (N).
+    """
+
+    sums: np.ndarray
+
+    def compliance(self, runs=None) -> float:
+        """Least-squares ``c`` of ``y ≈ c q`` over ``runs`` (all), m/N."""
+        _, yq, qq = self.sums.sum(0) if runs is None else self.sums[runs].sum(0)
+        return float(yq / qq)
+
+    def r2(self) -> float:
+        """Share of ``y`` the compliance explains."""
+        yy, yq, qq = self.sums.sum(0)
+        return float(yq**2 / (qq * yy)) if yy > 0 and qq > 0 else 0.0
+
+    def log_variance(self) -> float:
+        """Jackknife variance of ln c over the runs (0 with fewer than 3)."""
+        n = len(self.sums)
+        if n < 3:
+            return 0.0
+        loo = np.log([self.compliance(np.delete(np.arange(n), i)) for i in range(n)])
+        return float((n - 1) / n * np.sum((loo - loo.mean()) ** 2))
+
+
+def wheelset_evidence(profiles, bridge_length_m: float, band_hz: float | None):
+    """A batch's :class:`WheelsetEvidence` from its profiles (with the dynamic loads of
+    an analysis the refinement pinned), or None without off-bridge rows, with fewer than
+    three runs or a compliance that is not positive.
+
+    Parameters
+    ----------
+    profiles : BatchProfiles
+    bridge_length_m : float
+    band_hz : float or None
+        The vehicle's band (:func:`railopt.calibration.globals.vehicle_band_hz`), the
+        refinement's.
+    """
+    kept, files = [], []
+    for r in offbridge_references(profiles, bridge_length_m):
+        rows = offbridge_rows(r, bridge_length_m) if r.has_dynamic_loads else None
+        if rows is None:
+            continue
+        m, Qn = rows
+        wavelength = None if band_hz is None else r.speed_mps / band_hz
+        kept.append((np.vstack([r.r_a - r.r_b, r.dq_a - r.dq_b])[:, m], r.x[m], wavelength, Qn))
+        files.append(r.file)
+    per_run: dict[str, np.ndarray] = {}
+    filtered = band_limited_rows([k[:3] for k in kept])
+    for values, (*_, Qn), f in zip(filtered, kept, files, strict=True):
+        y, q = (v - Qn @ (Qn.T @ v) for v in values)
+        per_run[f] = per_run.get(f, 0.0) + np.array([y @ y, y @ q, q @ q])
+    if len(per_run) < 3:
+        return None
+    ev = WheelsetEvidence(np.array(list(per_run.values())))
+    return ev if ev.compliance() > 0 else None
+
+
+@dataclass(frozen=True)
+class WheelsetLevels:
+    """The wheelsets of a batch and its baselines, measured against each other.
+
+    Attributes
+    ----------
+    mu : ndarray
+        Posterior ln(m_w / analysis m_w) of each line, the batch first.
+    cov : ndarray
+        Its posterior covariance.
+    factors : tuple of float
+        ``P / P'`` of each line's statistics (1 where not applied).
+    shares : tuple of float
+        ``∂ ln P' / ∂μ = m_w κ / P'`` of each line.
+    applied : bool
+    note : str
+        Why not, where not applied.
+    """
+
+    mu: np.ndarray
+    cov: np.ndarray
+    factors: tuple
+    shares: tuple
+    applied: bool
+    note: str = ""
+
+    def var_log(self, weights: Sequence[float]) -> float:
+        """Var of ln(h / d) from the wheelsets' posterior, h the baselines pooled with
+        ``weights`` (their runs), d the batch."""
+        w = np.asarray(weights, float)
+        v = -np.r_[-1.0, w / w.sum()] * np.asarray(self.shares)
+        return float(max(v @ self.cov @ v, 0.0))
+
+
+def _prior(vehicles) -> np.ndarray:
+    """Prior covariance of ln m_w over the lines' vehicles (their cross-covariances)."""
+    n = len(vehicles)
+    P = np.array([[vehicles[i].cross(vehicles[j])[_MW, _MW] for j in range(n)] for i in range(n)])
+    return P + 1e-12 * np.eye(n)  # one named unit's batches share one m_w
+
+
+def _posterior(evs, P) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean and covariance of μ in the module doc's model (γ marginalised)."""
+    n = len(evs)
+    w = 1.0 / (np.array([e.log_variance() for e in evs]) + WHEELSET_MODEL_SD_LOG**2)
+    r = np.log([e.compliance() for e in evs])
+    # Unknowns [γ, μ]; observations r = γ + μ + ε; prior on μ only.
+    J = np.hstack([np.ones((n, 1)), np.eye(n)])
+    H = J.T @ (J * w[:, None])
+    H[1:, 1:] += np.linalg.inv(P)
+    cov = np.linalg.inv(H)
+    theta = cov @ (J.T @ (w * r))
+    return theta[1:], cov[1:, 1:]
+
+
+def wheelset_levels(vehicles: Sequence) -> WheelsetLevels | None:
+    """Posterior of the wheelsets' masses of a batch and its baselines (module doc).
+
+    Parameters
+    ----------
+    vehicles : sequence of VehicleUncertainty
+        The batch's, then each baseline's, each with its ``wheelset`` evidence and its
+        ``load_parts`` (kg).
+
+    Returns
+    -------
+    WheelsetLevels or None
+        None when a line lacks either.
+    """
+    evs = [getattr(v, "wheelset", None) for v in vehicles]
+    if len(vehicles) < 2 or any(e is None for e in evs):
+        return None
+    if any("m_w" not in v.load_parts for v in vehicles):
+        return None
+    P = _prior(vehicles)
+    mu, cov = _posterior(evs, P)
+    loads = np.array([sum(v.load_parts.values()) for v in vehicles])
+    m_w = np.array([v.load_parts["m_w"] for v in vehicles])
+    r = np.log([e.compliance() for e in evs])
+    var = np.array([e.log_variance() for e in evs]) + WHEELSET_MODEL_SD_LOG**2
+    # Each baseline's compliance against the batch's, in the sds the model gives it.
+    z = (r[1:] - r[0]) / np.sqrt(np.diag(P)[1:] + P[0, 0] - 2 * P[0, 1:] + var[1:] + var[0])
+    if np.any(np.abs(z) > MAX_PRIOR_Z):
+        note = (
+            "the off-bridge track compliances of the batch and a baseline differ by "
+            f"{100 * (np.exp(np.max(np.abs(r[1:] - r[0]))) - 1):.0f} %, more than a fleet's "
+            "wheelsets could: the track changed between them; the wheelsets' masses are "
+            "left at the prior"
+        )
+        return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note)
+    moved = loads + m_w * (np.exp(mu) - 1)
+    return WheelsetLevels(mu, cov, tuple(loads / moved), tuple(m_w * np.exp(mu) / moved), True)
