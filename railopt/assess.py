@@ -208,7 +208,8 @@ def analyse_batch(
         if own_model and model == "carriage" and not pinned:
             vehicle = line_sensitivities(batch, props, il, vehicle)
         if own_model and pinned:  # the loads' shape is the true one's (railopt.wheelsets)
-            ev = wheelset_evidence(profiles, batch.site.bridge_length_m, vehicle_band_hz(batch))
+            L, m_w = batch.site.bridge_length_m, props.global_["m_w"]
+            ev = wheelset_evidence(profiles, L, m_w, vehicle_band_hz(batch))
             vehicle = replace(vehicle, wheelset=ev)
         il = replace(il, vehicle=vehicle)
     # The track condition is a by-product: a stretch too short for its band loses it

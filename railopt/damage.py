@@ -27,6 +27,11 @@ Shared compliance (routes with a track-compliance term): the compliance belongs 
 track, not to the deck, so a batch and its baselines are given one value, their
 run-weighted mean; each batch's own estimate of it also holds part of its dynamic
 response, which would otherwise move its bridge part by as much.
+
+Wheelsets (batch and baselines of different units): the track they share measures their
+wheelsets' masses against each other (:mod:`railopt.wheelsets`); each line moves by its
+static axle load's change, and the interval takes that measurement's uncertainty in place
+of the m_w prior's.
 """
 
 from __future__ import annotations

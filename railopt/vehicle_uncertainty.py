@@ -9,7 +9,8 @@ uncertain as the prior says (docs/fleet.md):
   accelerations unchanged, while the static axle loads, which turn the deck's deflection
   into a line, scale with it: the level is fixed only by the priors, to about
   ``UNIT_SD / √(number of priors)``;
-- the wheelset mass enters the loads and nothing the bogies measure.
+- the wheelset mass enters the loads and nothing the bogies measure (but the track the
+  batches share measures it between them: :mod:`railopt.wheelsets`).
 
 So each batch carries ``Σ``, the covariance of ln φ (:data:`PHI_KEYS`), and the
 sensitivities ``g = ∂ ln s / ∂ ln φ`` of its line's mid-span and area statistics ``s``:

@@ -2,18 +2,20 @@
 
 The wheelset mass ``m_w`` enters nothing the bogies measure, yet it is a sixth of the
 static axle load that turns the deck's deflection into a line: a batch from a unit whose
-wheelsets are 10 % heavier than its baseline's reads D about 1.6 points low. It does enter
-the wheels' dynamic loads ``ΔQ = −f − m_w r̈``
-(:func:`railopt.apparent_profile.dynamic_wheel_loads`). Off the bridge the two axles of a
-bogie pass every point of the track, so their APs differ by the track's deflection under
-the difference of their dynamic loads alone, ``r_A − r_B = c (ΔQ_A − ΔQ_B)``
-(:func:`railopt.influence.track_compliance`). Where the within-bogie refinement has pinned
-the vehicle's ratios on that difference (:mod:`railopt.refine`, ``shown``), the analysis's
-ΔQ has the true one's shape, and its scale is tied to the wheelsets' inertia, which is
-exact but for m_w: ΔQ is the true one times ``m_w / m_w,true``, and the fitted ``c`` is the
-track's times ``m_w,true / m_w``. The track is the site's, the same in every batch on it
-(:func:`railopt.damage.same_track`): the batches' compliances measure their wheelsets
-against each other.
+wheelsets are 10 % heavier than its baseline's reads D about 1.6 points low. Off the
+bridge the two axles of a bogie pass every point of the track, so their APs differ by the
+track's deflection under the difference of their dynamic loads alone, ``r_A − r_B =
+c (ΔQ_A − ΔQ_B)`` (:func:`railopt.influence.track_compliance`), and the track is the
+site's, the same for every batch on it (:func:`railopt.damage.same_track`).
+
+Measured, not derived: a batch's fitted ``c`` follows its unit's ``m_w,true / m_w`` (the
+analysis's): on short-culvert the later unit's wheelsets are 15 % heavier and its ``c``
+is 15 % higher; over the blind test's 14 batches the within-track slope is 1.1,
+correlation 0.92. Why is not established (the wheelsets' inertia is about 1 % of the load
+difference the fit sees), and the relation is weaker elsewhere: pooled over the clean
+scenarios, correlation 0.39, and sample-bridge's two batches of one unit differ by 7 %
+(docs/coverage.md, "Wheelsets from the track"). So the batches' compliances are taken as
+a measurement of their wheelsets against each other with the sd measured around it.
 
 Model, over the lines of one comparison (a batch and its baselines), with ``μ_b = ln
 (m_w,true / m_w)`` of each::
@@ -26,11 +28,12 @@ batches of one named unit share theirs, :meth:`VehicleUncertainty.cross`). The p
 of μ (linear, Gaussian) moves each line by its load factor ``P / P'`` (``P`` the static
 axle load in mass, ``P' = P + m_w (e^μ − 1)``) and its covariance replaces the prior's m_w
 term in the interval of D. Only differences of μ are measured: their common level stays
-the prior's, which D does not see.
+the prior's, which D does not see. Only batches whose within-bogie refinement pinned the
+vehicle's ratios carry evidence (:mod:`railopt.refine`, ``shown``).
 
-Where a batch's compliance says its wheelsets differ from its baselines' by more than a
-fleet's could (:data:`MAX_PRIOR_Z` prior sds: the track itself changed, frozen ballast,
-a renewal), nothing is moved and the prior stays, said in the indicators' note.
+Where a batch's compliance differs from a baseline's by more than the model allows
+(:data:`MAX_PRIOR_Z` sds: the track itself changed, frozen ballast, a renewal), nothing is
+moved and the prior stays, said in the indicators' note.
 """
 
 from __future__ import annotations
@@ -44,10 +47,12 @@ from .calibration.globals import PHI_KEYS
 from .influence.filters import band_limited_rows
 from .influence.references import offbridge_references, offbridge_rows
 
-#: Sd of ln c between batches on one track that no run scatter explains (the refinement
-#: pins the loads' shape only so far): docs/fleet.md, "Wheelsets from the track".
-WHEELSET_MODEL_SD_LOG = 0.025
-#: Largest |posterior μ| in prior sds before the track, not the wheelsets, is blamed.
+#: Sd of ln c about ln(m_w,true / m_w) between batches on one track that no run scatter
+#: explains (the larger of the samples' and the clean scenarios', rounded up):
+#: docs/coverage.md, "Wheelsets from the track".
+WHEELSET_MODEL_SD_LOG = 0.07
+#: Largest difference of a baseline's ln c from the batch's, in the sds the model gives
+#: it (priors and evidence), before the track, not the wheelsets, is blamed.
 MAX_PRIOR_Z = 3.5
 _MW = PHI_KEYS.index("m_w")
 
@@ -58,22 +63,28 @@ class WheelsetEvidence:
 
     Attributes
     ----------
-    sums : ndarray (n_runs, 3)
+    sums : ndarray (n_runs, 4)
         Per run, over its bogies' off-bridge rows (band-limited, drift projected out):
-        ``y·y, y·q, q·q`` with ``y = r_A − r_B`` (m) and ``q = ΔQ_A − ΔQ_B`` (N).
+        ``y·y, y·q, q·q, q_w·q_w`` with ``y = r_A − r_B`` (m), ``q = ΔQ_A − ΔQ_B`` (N)
+        and ``q_w`` the wheelsets' inertia part of ``q``.
     """
 
     sums: np.ndarray
 
     def compliance(self, runs=None) -> float:
         """Least-squares ``c`` of ``y ≈ c q`` over ``runs`` (all), m/N."""
-        _, yq, qq = self.sums.sum(0) if runs is None else self.sums[runs].sum(0)
+        _, yq, qq, _ = self.sums.sum(0) if runs is None else self.sums[runs].sum(0)
         return float(yq / qq)
 
     def r2(self) -> float:
         """Share of ``y`` the compliance explains."""
-        yy, yq, qq = self.sums.sum(0)
+        yy, yq, qq, _ = self.sums.sum(0)
         return float(yq**2 / (qq * yy)) if yy > 0 and qq > 0 else 0.0
+
+    def inertia_share(self) -> float:
+        """Share of ``q·q`` that the wheelsets' inertia ``q_w·q_w`` makes."""
+        _, _, qq, ww = self.sums.sum(0)
+        return float(ww / qq) if qq > 0 else 0.0
 
     def log_variance(self) -> float:
         """Jackknife variance of ln c over the runs (0 with fewer than 3)."""
@@ -84,7 +95,7 @@ class WheelsetEvidence:
         return float((n - 1) / n * np.sum((loo - loo.mean()) ** 2))
 
 
-def wheelset_evidence(profiles, bridge_length_m: float, band_hz: float | None):
+def wheelset_evidence(profiles, bridge_length_m: float, m_w: float, band_hz: float | None):
     """A batch's :class:`WheelsetEvidence` from its profiles (with the dynamic loads of
     an analysis the refinement pinned), or None without off-bridge rows, with fewer than
     three runs or a compliance that is not positive.
@@ -93,6 +104,8 @@ def wheelset_evidence(profiles, bridge_length_m: float, band_hz: float | None):
     ----------
     profiles : BatchProfiles
     bridge_length_m : float
+    m_w : float
+        The analysis's wheelset mass, kg.
     band_hz : float or None
         The vehicle's band (:func:`railopt.calibration.globals.vehicle_band_hz`), the
         refinement's.
@@ -104,13 +117,19 @@ def wheelset_evidence(profiles, bridge_length_m: float, band_hz: float | None):
             continue
         m, Qn = rows
         wavelength = None if band_hz is None else r.speed_mps / band_hz
-        kept.append((np.vstack([r.r_a - r.r_b, r.dq_a - r.dq_b])[:, m], r.x[m], wavelength, Qn))
+        # The inertia part −m_w r̈ per unit m_w on the scan grid (r̈ = v² r″; nothing
+        # where a neighbour has no data).
+        acc = [np.gradient(np.gradient(a, r.h), r.h) for a in (r.r_a, r.r_b)]
+        q_w = np.nan_to_num(-(r.speed_mps**2) * (acc[0] - acc[1]))
+        y_q_w = np.vstack([r.r_a - r.r_b, r.dq_a - r.dq_b, q_w])[:, m]
+        kept.append((y_q_w, r.x[m], wavelength, Qn))
         files.append(r.file)
     per_run: dict[str, np.ndarray] = {}
     filtered = band_limited_rows([k[:3] for k in kept])
     for values, (*_, Qn), f in zip(filtered, kept, files, strict=True):
-        y, q = (v - Qn @ (Qn.T @ v) for v in values)
-        per_run[f] = per_run.get(f, 0.0) + np.array([y @ y, y @ q, q @ q])
+        y, q, q_w = (v - Qn @ (Qn.T @ v) for v in values)
+        q_w *= m_w
+        per_run[f] = per_run.get(f, 0.0) + np.array([y @ y, y @ q, q @ q, q_w @ q_w])
     if len(per_run) < 3:
         return None
     ev = WheelsetEvidence(np.array(list(per_run.values())))

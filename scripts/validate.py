@@ -51,6 +51,7 @@ from railopt.damage import METHOD_SD_LOG  # noqa: E402
 from railopt.report import markdown_table  # noqa: E402
 from railopt.simulate.config import load_scenario  # noqa: E402
 from railopt.unit_match import SAME_UNIT_RMS, UNIT_KEYS, level_gap  # noqa: E402
+from railopt.wheelsets import WHEELSET_MODEL_SD_LOG  # noqa: E402
 
 DOCS = ROOT / "docs"
 DATA = ROOT / "tests" / "data"
@@ -140,6 +141,9 @@ def _sample_rows(pairs, label, sens, props=None, **options):
     result = assess(pairs, workers=2, **options)
     if props is not None:
         props.update({b.path: b.analysis.properties for b in result.batches if b.analysis})
+        for b in result.batches:
+            vu = getattr(b.analysis.influence, "vehicle", None) if b.analysis else None
+            WHEELSET_EVIDENCE[b.path] = getattr(vu, "wheelset", None)
     for b in assessment_json(result)["batches"]:
         if b.get("vehicle"):
             sens.append((f"{label}: {Path(b['path']).name}", b["vehicle"]))
@@ -252,19 +256,24 @@ def _globals_rows():
 
 OFFBRIDGE_TEXT = """
 
-## What the axles' off-bridge difference adds (tried; not used)
+## Wheelsets from the track
 
 Off the bridge the two axles of a bogie pass the same rail, so what is left of their AP
-difference is the track's compliance c times their dynamic-load difference. That load
-is the primary suspension's force less the wheelset's inertia, m_w times its
-acceleration: two regressors, so in principle the difference fixes m_w (which nothing
-else shows), and c, being the track's, could carry the load level from a batch to its
-baseline. Measured on the samples (the batch's own fitted globals, every run's
-off-bridge rows, the table below): m_w does not come out (the four batches read nearly
-one value whatever their true m_w), and c of one track differs between two batches by
-far more than the couple of per cent of load level it would have to resolve (on the
-blind test, 14 batches of one track: 1.0-1.25e-8 m/N). So neither is used; the
-level stays with the priors, and the interval says so.
+difference is the track's compliance c times their dynamic-load difference, and the track
+is the same for every batch on it. Measured: a batch's fitted c follows its unit's
+m_w,true / m_w (the analysis's). On short-culvert the later unit's wheelsets are 15 %
+heavier and its c is 15 % higher (c m_w / m_w,true of the two agree to half a per cent,
+the table); over the blind test's batches the within-track slope is about 1. Why is not
+established: the wheelsets' inertia is about 1 % of the load difference the fit sees
+(`inertia_share`). And it does not always hold: sample-bridge's two batches, one unit's,
+differ by 7 %, and over the clean scenarios the relation is weaker (`docs/coverage.md`,
+"Wheelsets from the track"). So railopt takes the batches' compliances as a measurement
+of their wheelsets against each other, with the sd measured around it
+(`railopt.wheelsets`, `WHEELSET_MODEL_SD_LOG`; assessment.json's `wheelsets`): it moves D
+by about half of what the compliances say. Only the difference is measured; the
+wheelsets' common level stays the prior's, which D does not see. (An earlier reading of
+this table took the spread of c over the blind test's batches, two tracks and units with
+different wheelsets, for noise.)
 
 """
 
@@ -279,34 +288,30 @@ def _sensitivity_rows(sens):
     return rows
 
 
-def _offbridge_fit(path: Path, props) -> list:
-    """What the axles' off-bridge difference adds: ``r_A − r_B = c (q_f + m_w q_w)``.
+#: Wheelset evidence of the samples' batches as the fleet page assessed them, by path.
+WHEELSET_EVIDENCE: dict = {}
 
-    ``q_f`` is the two wheels' primary-force difference and ``q_w`` minus their
-    acceleration difference (:func:`railopt.apparent_profile.dynamic_wheel_loads`, linear
-    in m_w): least squares for ``c`` and ``c m_w`` over the off-bridge rows of every run,
-    on the properties the batch was assessed with (its own fitted globals). Returns the
-    row of the page's table.
-    """
-    from dataclasses import replace
 
-    from railopt.influence.references import offbridge_differences, offbridge_references
-    from railopt.profiles import profile_batch
+def _wheelset_record(path: Path, props) -> list | None:
+    """A sample batch's record for :func:`wheelset_spread` (None without evidence)."""
+    ev = WHEELSET_EVIDENCE.get(str(path))
+    if ev is None:
+        return None
+    ratio = _truth(path)["global_actual"]["m_w"] / props.global_["m_w"]
+    return [path.parent.name, float(np.log(ev.compliance())), float(np.log(ratio)),
+            ev.log_variance(), ev.inertia_share()]  # fmt: skip
 
-    batch = read_batch(path)
-    truth = json.loads((path / "truth.json").read_text())
-    L, g = batch.site.bridge_length_m, dict(props.global_)
-    y, q = {}, {}
-    for m_w in (g["m_w"], 0.0):
-        prof = profile_batch(batch, replace(props, global_={**g, "m_w": m_w}), "carriage")
-        y[m_w], q[m_w] = offbridge_differences(offbridge_references(prof, L), L)
-    A = np.c_[q[0.0], (q[g["m_w"]] - q[0.0]) / g["m_w"]]
-    (c, cm), *_ = np.linalg.lstsq(A, y[0.0], rcond=None)
-    res = y[0.0] - A @ [c, cm]
-    r2 = 1 - float(res @ res) / float(y[0.0] @ y[0.0])
-    m_w_true = truth["global_actual"]["m_w"]
-    return [f"{path.parent.name}/{path.name}", f"{m_w_true:.0f}", f"{g['m_w']:.0f}",
-            f"{cm / c:.0f}", f"{c:.3g}", r2]  # fmt: skip
+
+def _wheelset_row(path: Path, props) -> list:
+    """A sample batch's off-bridge compliance against its true and analysed m_w."""
+    truth = _truth(path)
+    ev = WHEELSET_EVIDENCE.get(str(path))
+    m_w, m_t = props.global_["m_w"], truth["global_actual"]["m_w"]
+    if ev is None:
+        return [f"{path.parent.name}/{path.name}", f"{m_t:.0f}", f"{m_w:.0f}", "—", "—", "—"]
+    c = ev.compliance()
+    return [f"{path.parent.name}/{path.name}", f"{m_t:.0f}", f"{m_w:.0f}", f"{c:.4g}",
+            f"{c * m_w / m_t:.4g}", ev.r2()]  # fmt: skip
 
 
 def page_fleet(out: Path) -> None:
@@ -327,7 +332,9 @@ def page_fleet(out: Path) -> None:
     known, tol = _known_rows(tmp), _tol_rows()
     sites = ("short-culvert", "sample-bridge")
     folders = [DATA / s / b for s in sites for b in ("healthy", "later")]
-    offbridge = [_offbridge_fit(f, analysed[str(f)]) for f in folders]
+    offbridge = [_wheelset_row(f, analysed[str(f)]) for f in folders]
+    records = [_wheelset_record(f, analysed[str(f)]) for f in folders]
+    (out / "fleet.json").write_text(json.dumps({"wheelsets": [r for r in records if r]}))
     text = header("A fleet: batches from several units", "python scripts/validate.py --pages fleet",
                   time.perf_counter() - t0)  # fmt: skip
     text += (
@@ -368,7 +375,7 @@ def page_fleet(out: Path) -> None:
         )  # fmt: skip
         + OFFBRIDGE_TEXT
         + markdown_table(
-            ["batch", "m_w true", "m_w prior", "m_w from the difference", "c (m/N)", "R²"],
+            ["batch", "m_w true", "m_w analysed", "c (m/N)", "c m_w / m_w,true", "R²"],
             offbridge,
         )  # fmt: skip
         + KNOWN_TEXT
@@ -475,10 +482,47 @@ def page_scenario(out: Path, name: str) -> None:
                 "max_error": max(errs) if errs else None,
                 "left_rms": left,
                 "noise": load_scenario(problem)["noise"]["relative_rms"],
+                "wheelsets": wheelset_records(results["carriage"]),
                 **known_stats,
             }
         )  # fmt: skip
     )
+
+
+def wheelset_records(result) -> list:
+    """Per batch with wheelset evidence (railopt.wheelsets): its track (site and profile),
+    ln c of its off-bridge compliance, ln(m_w,true / m_w) of its analysis, and the
+    jackknife variance of ln c."""
+    out = []
+    for b in result.batches:
+        vu = getattr(b.analysis.influence, "vehicle", None) if b.analysis else None
+        ev = getattr(vu, "wheelset", None)
+        if ev is None:
+            continue
+        t = _truth(Path(b.path))
+        m_w = b.analysis.properties.global_["m_w"]
+        out.append([f"{b.site_id}/{t['profile_id']}", float(np.log(ev.compliance())),
+                    float(np.log(t["global_actual"]["m_w"] / m_w)), ev.log_variance(),
+                    ev.inertia_share()])  # fmt: skip
+    return out
+
+
+def wheelset_spread(records) -> tuple[float, int]:
+    """Sd of ``ln c − ln(m_w,true / m_w)`` within each track, pooled over the tracks, less
+    the runs' jackknife share (what WHEELSET_MODEL_SD_LOG stands for), and the batches."""
+    by_track: dict = {}
+    for track, lc, lm, var, *_ in records:
+        by_track.setdefault(track, []).append((lc - lm, var))
+    ss = dof = jack = 0.0
+    for rows in by_track.values():
+        if len(rows) < 2:
+            continue
+        r = np.array([x for x, _ in rows])
+        ss, dof = ss + float(np.sum((r - r.mean()) ** 2)), dof + len(r) - 1
+        jack += float(np.sum([v for _, v in rows])) * (len(r) - 1) / len(r)
+    if dof == 0:
+        return float("nan"), 0
+    return float(np.sqrt(max(ss - jack, 0.0) / dof)), int(dof + len(by_track))
 
 
 KNOWN_GLOBALS_TEXT = """
@@ -560,12 +604,14 @@ def bridge_truth_section(name: str, scores) -> str:
     return BRIDGE_TRUTH_TEXT + markdown_table(head, rows) if rows else ""
 
 
-def load_level(props, truth: dict) -> float:
-    """The batch's estimated mean static axle load over the true one (m_v/4 + m_b/2 + m_w)."""
+def load_level(props, truth: dict, wheel_percent: float = 0.0) -> float:
+    """The batch's estimated mean static axle load over the true one (m_v/4 + m_b/2 + m_w),
+    its wheelsets moved by ``wheel_percent`` (their measurement, railopt.wheelsets)."""
     g, ga = props.global_, truth["global_actual"]
     m_v = np.mean([r.local["m_v"] for r in props.runs])
     m_t = np.mean([r["m_v"] for r in truth["runs"]])
-    return float((m_v / 4 + g["m_b"] / 2 + g["m_w"]) / (m_t / 4 + ga["m_b"] / 2 + ga["m_w"]))
+    m_w = g["m_w"] * (1 + wheel_percent / 100)
+    return float((m_v / 4 + g["m_b"] / 2 + m_w) / (m_t / 4 + ga["m_b"] / 2 + ga["m_w"]))
 
 
 def load_level_section(result) -> tuple[str, float]:
@@ -573,7 +619,7 @@ def load_level_section(result) -> tuple[str, float]:
     ``D_pred = 1 − (1 − D_true) r_d / r_h`` with r the estimated / true axle load; the
     text and the RMS of what is left (points)."""
     ok = [b for b in result.batches if b.analysis is not None]
-    r = {b.path: load_level(b.analysis.properties, _truth(Path(b.path))) for b in ok}
+    props = {x.path: x.analysis.properties for x in ok}
     rows, err, pred = [], [], []
     for b in ok:
         if b.damage is None or b.healthy:
@@ -581,14 +627,18 @@ def load_level_section(result) -> tuple[str, float]:
         t = _truth(Path(b.path))
         base = [h.path for h in ok if h.site_id == b.site_id and h.healthy]
         same = [h for h in base if _truth(Path(h))["profile_id"] == t["profile_id"]] or base
-        r_h = float(np.mean([r[h] for h in same]))
+        # The levels D was read at: the wheelsets as measured against the baselines'.
+        w = b.damage.wheelsets if b.damage.wheelsets and b.damage.wheelsets["applied"] else None
+        w_d, w_h = (w["batch_percent"], float(np.mean(w["baselines_percent"]))) if w else (0, 0)
+        r_d = load_level(props[b.path], t, w_d)
+        r_h = float(np.mean([load_level(props[h], _truth(Path(h)), w_h) for h in same]))
         one_unit = b.damage.one_unit_rms_percent is not None  # the levels were matched
         for k, tk in (("D1_percent", "d1_true"), ("D2_percent", "d2_true")):
             d = getattr(b.damage, k)
-            p = t[tk] if one_unit else 100 * (1 - (1 - t[tk] / 100) * r[b.path] / r_h)
+            p = t[tk] if one_unit else 100 * (1 - (1 - t[tk] / 100) * r_d / r_h)
             err.append(d - t[tk])
             pred.append(p - t[tk])
-        rows.append([Path(b.path).name, 100 * (r[b.path] - 1), 100 * (r_h - 1), err[-2], pred[-2]])
+        rows.append([Path(b.path).name, 100 * (r_d - 1), 100 * (r_h - 1), err[-2], pred[-2]])
     err, pred = np.array(err), np.array(pred)
     res = err - pred
     one = [b for b in ok if b.damage is not None and not b.healthy
@@ -597,7 +647,8 @@ def load_level_section(result) -> tuple[str, float]:
     corr = f" (correlation {np.corrcoef(err, pred)[0, 1]:.2f})" if np.ptp(pred) > 0 else ""
     return (
         "## What the errors are made of\n\n"
-        "Each batch's estimated mean static axle load against the truth (r − 1, %), its "
+        "Each batch's estimated mean static axle load against the truth (r − 1, %; its "
+        "wheelsets as measured against its baseline's, `railopt.wheelsets`), its "
         "baseline's, the D1 error and the error those load levels alone predict, "
         "D_pred = 1 − (1 − D_true) r_d / r_h (D_true where the batch and its baseline were "
         "taken as one unit and put at one level):\n\n"
@@ -706,8 +757,62 @@ def page_coverage(out: Path) -> None:
                               for k, v in known.items()])
             + "\n"
         )  # fmt: skip
+    text += _wheelset_section(found)
     text += _line_sensitive_section(indicators) + _sigma_point_section()
     (out / "coverage.md").write_text(text)
+
+
+def pooled_xy(found: dict) -> list:
+    """``[scenario, track, ln c, ln(m_w,true / m_w)]`` of the clean scenarios' batches,
+    each track's mean taken out of both."""
+    out = []
+    for name, d in found.items():
+        if d.get("noise"):
+            continue
+        tracks: dict = {}
+        for r in d.get("wheelsets", []):
+            tracks.setdefault(r[0], []).append(r[1:3])
+        for track, rows in tracks.items():
+            a = np.array(rows) - np.mean(rows, axis=0)
+            out += [[name, track, float(lc), float(lm)] for lc, lm in a]
+    return out
+
+
+def _wheelset_section(found: dict) -> str:
+    """The spread behind railopt.wheelsets.WHEELSET_MODEL_SD_LOG, per clean scenario."""
+    rows, pooled = [], []
+    for name, d in found.items():
+        if d.get("noise") or not d.get("wheelsets"):
+            continue
+        sd, n = wheelset_spread(d["wheelsets"])
+        rows.append([name, n, 100 * sd])
+        pooled += [[f"{name}:{r[0]}", *r[1:]] for r in d["wheelsets"]]
+    if not rows:
+        return ""
+    sd, n = wheelset_spread(pooled)
+    x = np.array([r[3] for r in pooled_xy(found)])
+    y = np.array([r[2] for r in pooled_xy(found)])
+    slope, corr = float(x @ y / (x @ x)), float(np.corrcoef(x, y)[0, 1])
+    share = np.median([r[4] for d in found.values() for r in d.get("wheelsets", []) if len(r) > 4])
+    fleet = DOCS / "fleet.json"
+    samples = json.loads(fleet.read_text())["wheelsets"] if fleet.exists() else []
+    s_sd, s_n = wheelset_spread(samples)
+    rows.append(["the samples (docs/fleet.md)", s_n, 100 * s_sd])
+    return (
+        "\n## Wheelsets from the track\n\n"
+        "railopt takes each batch's off-bridge compliance c as its track's times "
+        "m_w,true / m_w of its analysis (`railopt.wheelsets`). How well that holds: within "
+        "each track (site and profile) of the clean scenarios, the sd of ln c − ln(m_w,true "
+        "/ m_w) over its batches, less what the runs' jackknife explains, %. "
+        f"Pooled over the scenarios' {n} batches: {100 * sd:.2f} %; over the independent "
+        f"samples' {s_n} (two pairs, one of them one unit's whose c differ by 7 %): "
+        f"{100 * s_sd:.2f} %. `railopt.wheelsets.WHEELSET_MODEL_SD_LOG` is set at the "
+        f"larger, rounded up: {100 * WHEELSET_MODEL_SD_LOG:.1f} %. Within-track slope of "
+        f"ln c on ln(m_w,true / m_w) over the scenarios' batches: {slope:.2f}, correlation "
+        f"{corr:.2f}; the wheelsets' inertia makes a median {100 * share:.1f} % of the "
+        "load difference's energy the fit sees, so the mechanism is not their inertia."
+        "\n\n" + markdown_table(["scenario", "batches", "sd %"], rows) + "\n"
+    )
 
 
 #: The batch whose line is followed along its posterior's axes (a noisy stiff culvert).

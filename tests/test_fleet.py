@@ -64,14 +64,18 @@ def one_unit_assessment(tmp_path_factory):
 
 @pytest.mark.slow
 def test_other_units_intervals_hold_the_truth_and_say_why(culvert_assessment):
-    """short-culvert: two units, no unit_id. The data cannot fix the units' load levels
-    (they come from the priors), so the interval must be wide enough to hold the truth,
-    and assessment.json says so."""
+    """short-culvert: two units, no unit_id, the later one's wheelsets 15 % heavier. The
+    track both ran on measures the wheelsets against each other (railopt.wheelsets): the
+    later ones come out heavier, and D moves toward the truth (13.3 / 13.0 without). The
+    rest of the units' load levels comes from the priors, so the interval must be wide
+    enough to hold the truth, and assessment.json says so."""
     later = culvert_assessment["batches"][1]
     d1, d2 = _truth(CULVERT / "later")
     assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
     assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
-    assert abs(later["D1_percent"] - d1) < 3.0 and abs(later["D2_percent"] - d2) < 3.0
+    assert abs(later["D1_percent"] - d1) < 1.5 and abs(later["D2_percent"] - d2) < 1.5
+    wheels = later["wheelsets"]
+    assert wheels["applied"] and wheels["batch_percent"] - wheels["baselines_percent"][0] > 3
     assert "vehicle_note" in later and later["vehicle_sd_percent"][0] > 1.0
     assert later["vehicle"]["unit"] is None
 
