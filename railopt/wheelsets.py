@@ -17,8 +17,8 @@ scenarios, correlation 0.39, and sample-bridge's two batches of one unit differ 
 (docs/coverage.md, "Wheelsets from the track"). So the batches' compliances are taken as
 a measurement of their wheelsets against each other with the sd measured around it.
 
-Model, over the lines of one comparison (a batch and its baselines), with ``μ_b = ln
-(m_w,true / m_w)`` of each::
+Model, over the lines of one comparison (a batch and its baselines, whose analyses share
+one m_w, the class reference's), with ``μ_b = ln(m_w,true / m_w)`` of each::
 
     ln c_b = γ + μ_b + ε_b,   ε_b ~ N(0, σ_b² + WHEELSET_MODEL_SD_LOG²),
     μ ~ N(0, Σ),              γ flat (the track's own compliance),
@@ -211,9 +211,15 @@ def wheelset_levels(vehicles: Sequence) -> WheelsetLevels | None:
     if any("m_w" not in v.load_parts for v in vehicles):
         return None
     P = _prior(vehicles)
-    mu, cov = _posterior(evs, P)
     loads = np.array([sum(v.load_parts.values()) for v in vehicles])
     m_w = np.array([v.load_parts["m_w"] for v in vehicles])
+    mu, cov = _posterior(evs, P)
+    if np.ptp(m_w) > 1e-9 * m_w.mean():
+        # The batches give their units' own wheelset masses: those stand. (A batch's c
+        # also moves with its analysis's m_w, by about half as much on short-culvert, so
+        # the model above would not hold between them.)
+        note = "the batches give their units' wheelset masses; those stand"
+        return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note)
     r = np.log([e.compliance() for e in evs])
     var = np.array([e.log_variance() for e in evs]) + WHEELSET_MODEL_SD_LOG**2
     # Each baseline's compliance against the batch's, in the sds the model gives it.

@@ -271,7 +271,10 @@ differ by 7 %, and over the clean scenarios the relation is weaker (`docs/covera
 of their wheelsets against each other, with the sd measured around it
 (`railopt.wheelsets`, `WHEELSET_MODEL_SD_LOG`; assessment.json's `wheelsets`): it moves D
 by about half of what the compliances say. Only the difference is measured; the
-wheelsets' common level stays the prior's, which D does not see. (An earlier reading of
+wheelsets' common level stays the prior's, which D does not see. Where batch.json gives
+each unit's own m_w, those stand: a batch's c also moves with its analysis's m_w (with
+short-culvert's true masses written, its two c differ by 5.7 %, not 15 %), so the model
+would not hold between them (the table below, "each unit's true m_w"). (An earlier reading of
 this table took the spread of c over the blind test's batches, two tracks and units with
 different wheelsets, for noise.)
 

@@ -127,3 +127,11 @@ def test_no_evidence_no_levels():
     bare = VehicleUncertainty(v.joint, None, None, v.grad, load_parts=v.load_parts)
     assert wheelset_levels([v, bare]) is None
     assert wheelset_levels([v]) is None
+
+
+def test_wheelset_masses_given_per_unit_stand():
+    """Batches whose batch.json give their units' own wheelset masses (their analyses'
+    m_w differ) are not moved: the given masses stand."""
+    wl = wheelset_levels([_vehicle(1e-8, m_w=1800.0), _vehicle(1.1e-8, m_w=2000.0)])
+    assert not wl.applied and wl.factors == (1.0, 1.0)
+    assert "stand" in wl.note
