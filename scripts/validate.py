@@ -261,9 +261,9 @@ OFFBRIDGE_TEXT = """
 Off the bridge the two axles of a bogie pass the same rail, so what is left of their AP
 difference is the track's compliance c times their dynamic-load difference, and the track
 is the same for every batch on it. Measured: a batch's fitted c follows its unit's
-m_w,true / m_w (the analysis's). On short-culvert the later unit's wheelsets are 15 %
-heavier and its c is 15 % higher (c m_w / m_w,true of the two agree to half a per cent,
-the table); over the blind test's batches the within-track slope is about 1. Why is not
+m_w,true / m_w (the analysis's). On short-culvert the later unit's wheelsets are
+{mw_pct:.0f} % heavier than the healthy one's and its c is {c_pct:.0f} % higher (the table);
+over the blind test's batches the within-track slope is about 1. Why is not
 established: the wheelsets' inertia is about 1 % of the load difference the fit sees
 (`inertia_share`). And it does not always hold: sample-bridge's two batches, one unit's,
 differ by 7 %, and over the clean scenarios the relation is weaker (`docs/coverage.md`,
@@ -272,9 +272,9 @@ of their wheelsets against each other, with the sd measured around it
 (`railopt.wheelsets`, `WHEELSET_MODEL_SD_LOG`; assessment.json's `wheelsets`): it moves D
 by about half of what the compliances say. Only the difference is measured; the
 wheelsets' common level stays the prior's, which D does not see. Where batch.json gives
-each unit's own m_w, those stand: a batch's c also moves with its analysis's m_w (with
-short-culvert's true masses written, its two c differ by 5.7 %, not 15 %), so the model
-would not hold between them (the table below, "each unit's true m_w"). (An earlier reading of
+each unit's own m_w, those stand: a batch's c also moves with its analysis's m_w, so
+the model would not hold between them (the table below, "each unit's true m_w"). (An
+earlier reading of
 this table took the spread of c over the blind test's batches, two tracks and units with
 different wheelsets, for noise.)
 
@@ -293,6 +293,12 @@ def _sensitivity_rows(sens):
 
 #: Wheelset evidence of the samples' batches as the fleet page assessed them, by path.
 WHEELSET_EVIDENCE: dict = {}
+
+
+def _culvert_ratios(records) -> dict:
+    """short-culvert's later batch against its healthy one: m_w and c, % higher."""
+    (h, d) = [r for r in records if r and r[0] == "short-culvert"]
+    return {"mw_pct": 100 * np.expm1(d[2] - h[2]), "c_pct": 100 * np.expm1(d[1] - h[1])}
 
 
 def _wheelset_record(path: Path, props) -> list | None:
@@ -376,7 +382,7 @@ def page_fleet(out: Path) -> None:
             ],
             _one_unit_rows(analysed),
         )  # fmt: skip
-        + OFFBRIDGE_TEXT
+        + OFFBRIDGE_TEXT.format(**_culvert_ratios(records))
         + markdown_table(
             ["batch", "m_w true", "m_w analysed", "c (m/N)", "c m_w / m_w,true", "R²"],
             offbridge,
@@ -781,6 +787,28 @@ def pooled_xy(found: dict) -> list:
     return out
 
 
+def wheelset_experiment() -> tuple[float, float]:
+    """The controlled experiment: one unit, then the same with 15 % heavier wheelsets
+    (problems/wheelsets-*.toml), both analysed with the class reference's m_w. Returns
+    the ratio of their off-bridge compliances and its slope on the wheelset ratio."""
+    from railopt.simulate.scenarios import simulate_scenario
+
+    c, m_w = {}, {}
+    for name in ("reference", "heavy"):
+        out = ROOT / "out" / "validate" / "wheelsets" / name
+        if not out.exists():
+            simulate_scenario(ROOT / "problems" / f"wheelsets-{name}.toml", out, progress=False)
+        folder = sorted(p for p in out.iterdir() if (p / "batch.json").exists())[0]
+        meta = json.loads((folder / "batch.json").read_text())
+        m_w[name] = _truth(folder)["global_actual"]["m_w"]
+        meta["vehicle"]["global"]["m_w"] = m_w["reference"]  # the class reference's
+        (folder / "batch.json").write_text(json.dumps(meta))
+        b = assess([(str(folder), read_batch(folder))], workers=1).batches[0]
+        c[name] = b.analysis.influence.vehicle.wheelset.compliance()
+    ratio = c["heavy"] / c["reference"]
+    return ratio, float(np.log(ratio) / np.log(m_w["heavy"] / m_w["reference"]))
+
+
 def _wheelset_section(found: dict) -> str:
     """The spread behind railopt.wheelsets.WHEELSET_MODEL_SD_LOG, per clean scenario."""
     rows, pooled = [], []
@@ -793,9 +821,14 @@ def _wheelset_section(found: dict) -> str:
     if not rows:
         return ""
     sd, n = wheelset_spread(pooled)
+    ratio, slope = wheelset_experiment()
+    # What each model makes of two batches' compliances (prior UNIT_SD on ln m_w each).
+    sd_b = wheelset_spread([[r[0], r[1], slope * r[2], r[3]] for r in pooled])[0]
+    w_one = UNIT_SD**2 / (UNIT_SD**2 + WHEELSET_MODEL_SD_LOG**2)
+    w_b = UNIT_SD**2 / (UNIT_SD**2 + (sd_b / slope) ** 2) / slope
     x = np.array([r[3] for r in pooled_xy(found)])
     y = np.array([r[2] for r in pooled_xy(found)])
-    slope, corr = float(x @ y / (x @ x)), float(np.corrcoef(x, y)[0, 1])
+    pooled_slope, corr = float(x @ y / (x @ x)), float(np.corrcoef(x, y)[0, 1])
     share = np.median([r[4] for d in found.values() for r in d.get("wheelsets", []) if len(r) > 4])
     fleet = DOCS / "fleet.json"
     samples = json.loads(fleet.read_text())["wheelsets"] if fleet.exists() else []
@@ -811,9 +844,17 @@ def _wheelset_section(found: dict) -> str:
         f"samples' {s_n} (two pairs, one of them one unit's whose c differ by 7 %): "
         f"{100 * s_sd:.2f} %. `railopt.wheelsets.WHEELSET_MODEL_SD_LOG` is set at the "
         f"larger, rounded up: {100 * WHEELSET_MODEL_SD_LOG:.1f} %. Within-track slope of "
-        f"ln c on ln(m_w,true / m_w) over the scenarios' batches: {slope:.2f}, correlation "
+        f"ln c on ln(m_w,true / m_w) over the scenarios' batches: {pooled_slope:.2f}, correlation "
         f"{corr:.2f}; the wheelsets' inertia makes a median {100 * share:.1f} % of the "
-        "load difference's energy the fit sees, so the mechanism is not their inertia."
+        "load difference's energy the fit sees, so the mechanism is not their inertia. "
+        f"Controlled (problems/wheelsets-*.toml: one unit, then the same with 15 % heavier "
+        f"wheelsets, every draw alike, both analysed with the reference m_w): c rises by "
+        f"{100 * (ratio - 1):.1f} %, a slope of {slope:.2f}; on short-culvert a batch's c "
+        "also falls with its analysis's m_w (so given masses stand: docs/fleet.md). "
+        "With slope 1 and the sd "
+        f"above, the model moves μ's difference by {w_one:.2f} of the compliances' "
+        f"log-ratio; with the controlled slope and the sd measured about it "
+        f"({100 * sd_b:.1f} %) it would by {w_b:.2f}."
         "\n\n" + markdown_table(["scenario", "batches", "sd %"], rows) + "\n"
     )
 
