@@ -72,6 +72,7 @@ def _vehicle(c: float, sd: float = 0.065, unit=None, jack: float = 0.0, m_w=1800
     eps = np.sqrt(jack * n / (n - 1)) * np.r_[np.ones(n // 2), -np.ones(n // 2)] if jack else 0
     sums = np.c_[np.ones(n), c * (1 + eps) * np.ones(n), np.ones(n), 0.9 * np.ones(n)]
     g = np.zeros(9)
+    g[MW] = -m_w / (8000.0 + 1300.0 + m_w)  # the line as 1 / static load (load_gradient)
     return VehicleUncertainty(
         cov, unit, None, {"mid": g, "area": g},
         load_parts={"m_v": 8000.0, "m_b": 1300.0, "m_w": m_w},
@@ -135,3 +136,31 @@ def test_wheelset_masses_given_per_unit_stand():
     wl = wheelset_levels([_vehicle(1e-8, m_w=1800.0), _vehicle(1.1e-8, m_w=2000.0)])
     assert not wl.applied and wl.factors == (1.0, 1.0)
     assert "stand" in wl.note
+
+
+def test_damage_moves_by_the_wheelsets_load_factors():
+    """D of a batch against a baseline of another unit whose track compliance is 10 %
+    lower: the lines move by P / P' of each (the posterior's μ), Eq 24 on them, and the
+    interval narrows where the prior's m_w term is replaced by the posterior's."""
+    from dataclasses import replace
+
+    from test_damage import pair
+
+    from railopt.damage import damage
+
+    h, d = pair(0.08)
+    vb, vh = _vehicle(1.1e-8), _vehicle(1.0e-8)
+    plain = damage(d, [h])
+    res = damage(replace(d, vehicle=vb), [replace(h, vehicle=vh)])
+    wl = wheelset_levels([vb, vh])
+    expect = 100 * (1 - (1 - plain.D1_percent / 100) * wl.factors[1] / wl.factors[0])
+    # (to the equal-speed-parameter iteration's dependence on D itself)
+    assert res.D1_percent == pytest.approx(expect, abs=1e-3)
+    assert res.wheelsets["applied"] and res.wheelsets["batch_percent"] > 0
+    w = res.wheelsets  # equal priors and evidence: μ split evenly
+    assert np.log1p(w["baselines_percent"][0] / 100) == pytest.approx(
+        -np.log1p(w["batch_percent"] / 100)
+    )
+    prior = damage(replace(d, vehicle=replace(vb, wheelset=None)), [replace(h, vehicle=vh)])
+    width = lambda r: r.D1_ci95[1] - r.D1_ci95[0]  # noqa: E731
+    assert width(res) < width(prior)
