@@ -593,6 +593,12 @@ def assessment_json(result: Assessment) -> dict:
                     "recorded by one named unit, and the axle loads of a unit are fixed only "
                     "by the priors of its globals (docs/fleet.md); included in the intervals"
                 )
+                w = b.damage.wheelsets
+                if w is not None and w["applied"]:
+                    row["vehicle_note"] += (
+                        "; the wheelsets' masses measured against the baselines' on the "
+                        "shared track (`wheelsets`) in part"
+                    )
                 if _line_sensitive(b):
                     row["vehicle_note"] += (
                         "; the within-bogie refinement could not pin the vehicle's ratios "
