@@ -356,7 +356,7 @@ def _equal_alpha(h, d, beta, v_ref, iterations: int = 30):
     return 100.0 * D
 
 
-def _indicator(il, baselines, route, what, adjust=False):
+def _indicator(il, baselines, route, what, adjust=False, same_track_=False):
     """Eq 24 on one statistic with its bootstrap interval (and the slope used).
 
     With ``adjust`` the batch and its baselines share one track compliance (it is the
@@ -375,8 +375,9 @@ def _indicator(il, baselines, route, what, adjust=False):
     match = match_levels(il.vehicle, vehicles, [il.n_runs, *runs]) if adjust else None
     f = match.factors if match is not None else [1.0] * (len(baselines) + 1)
     # Otherwise their wheelsets, which the bogies cannot see, measured against each
-    # other on the track they share (railopt.wheelsets).
-    wl = wheelset_levels([il.vehicle, *vehicles]) if adjust and match is None else None
+    # other on the track they share (railopt.wheelsets): only where it is one track.
+    shared_track = adjust and match is None and same_track_
+    wl = wheelset_levels([il.vehicle, *vehicles]) if shared_track else None
     if wl is not None and wl.applied:
         f = [a * b for a, b in zip(f, wl.factors, strict=True)]
     h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
@@ -537,8 +538,9 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    d1, c1, b1, v1, match, s1, pv1, wl = _indicator(il, baseline_ils, route, "mid", speed_adjust)
-    d2, c2, b2, v2, _, s2, pv2, _ = _indicator(il, baseline_ils, route, "area", speed_adjust)
+    args = (speed_adjust, track_matched)
+    d1, c1, b1, v1, match, s1, pv1, wl = _indicator(il, baseline_ils, route, "mid", *args)
+    d2, c2, b2, v2, _, s2, pv2, _ = _indicator(il, baseline_ils, route, "area", *args)
     p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
     p2, pc2, *_ = _indicator(il, baseline_ils, "paper", "area")
     by_route = {}
@@ -546,8 +548,8 @@ def damage(
         if all(r in b.lines for b in baseline_ils):
             adj = speed_adjust and r != "paper"
             by_route[r] = (
-                _indicator(il, baseline_ils, r, "mid", adj)[0],
-                _indicator(il, baseline_ils, r, "area", adj)[0],
+                _indicator(il, baseline_ils, r, "mid", adj, track_matched)[0],
+                _indicator(il, baseline_ils, r, "area", adj, track_matched)[0],
             )
     return DamageIndicators(
         D1_percent=d1,

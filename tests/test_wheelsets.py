@@ -139,16 +139,23 @@ def test_wheelset_masses_given_per_unit_stand():
 
 
 def test_damage_moves_by_the_wheelsets_load_factors():
-    """D of a batch against a baseline of another unit whose track compliance is 10 %
-    lower: the lines move by P / P' of each (the posterior's μ), Eq 24 on them, and the
-    interval narrows where the prior's m_w term is replaced by the posterior's."""
+    """D of a batch against a baseline of another unit on its own track, whose compliance
+    is 10 % lower: the lines move by P / P' of each (the posterior's μ), Eq 24 on them,
+    and the interval narrows where the prior's m_w term is replaced by the posterior's.
+    On another track nothing is moved."""
     from dataclasses import replace
 
-    from test_damage import pair
+    from test_damage import EI, L
+    from test_influence import synthetic_batch
 
     from railopt.damage import damage
+    from railopt.influence import mr_il
 
-    h, d = pair(0.08)
+    h, d = (
+        mr_il(synthetic_batch(n_runs=6, L=L, EI=EI * k, seed=s, profile_rms=1e-3,
+                              profile_seed=7), L, site_id="s", n_boot=40)
+        for k, s in ((1.0, 1), (0.92, 2))
+    )  # fmt: skip
     vb, vh = _vehicle(1.1e-8), _vehicle(1.0e-8)
     plain = damage(d, [h])
     res = damage(replace(d, vehicle=vb), [replace(h, vehicle=vh)])
@@ -164,3 +171,5 @@ def test_damage_moves_by_the_wheelsets_load_factors():
     prior = damage(replace(d, vehicle=replace(vb, wheelset=None)), [replace(h, vehicle=vh)])
     width = lambda r: r.D1_ci95[1] - r.D1_ci95[0]  # noqa: E731
     assert width(res) < width(prior)
+    elsewhere = replace(h, track_ap=-h.track_ap, vehicle=vh)  # another track's signature
+    assert damage(replace(d, vehicle=vb), [elsewhere]).wheelsets is None
