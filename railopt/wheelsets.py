@@ -31,7 +31,9 @@ term in the interval of D. Only differences of μ are measured: their common lev
 the prior's, which D does not see. Only batches whose within-bogie refinement pinned the
 vehicle's ratios carry evidence (:mod:`railopt.refine`, ``shown``).
 
-Where a batch's compliance differs from a baseline's by more than the model allows
+Used only between a batch and baselines on its own track (:func:`railopt.damage.damage`
+keeps those where there are any; pooled baselines of other tracks keep the prior). Where a
+batch's compliance differs from a baseline's by more than the model allows
 (:data:`MAX_PRIOR_Z` sds: the track itself changed, frozen ballast, a renewal), nothing is
 moved and the prior stays, said in the indicators' note.
 """
