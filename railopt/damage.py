@@ -356,12 +356,13 @@ def _equal_alpha(h, d, beta, v_ref, iterations: int = 30):
     return 100.0 * D
 
 
-def _indicator(il, baselines, route, what, adjust=False, same_track_=False):
+def _indicator(il, baselines, route, what, adjust=False, wheels=None):
     """Eq 24 on one statistic with its bootstrap interval (and the slope used).
 
     With ``adjust`` the batch and its baselines share one track compliance (it is the
     track's, not the deck's), are compared at one reference speed and, where they are one
-    unnamed unit, at one load level.
+    unnamed unit, at one load level; otherwise at their wheelsets' measured levels
+    (``wheels``, :func:`_wheelsets`) where those were applied.
     """
     beta, v_ref, shared = 0.0, 0.0, None
     if adjust:
@@ -374,10 +375,7 @@ def _indicator(il, baselines, route, what, adjust=False, same_track_=False):
     vehicles, runs = [b.vehicle for b in baselines], [b.n_runs for b in baselines]
     match = match_levels(il.vehicle, vehicles, [il.n_runs, *runs]) if adjust else None
     f = match.factors if match is not None else [1.0] * (len(baselines) + 1)
-    # Otherwise their wheelsets, which the bogies cannot see, measured against each
-    # other on the track they share (railopt.wheelsets): only where it is one track.
-    shared_track = adjust and match is None and same_track_
-    wl = wheelset_levels([il.vehicle, *vehicles]) if shared_track else None
+    wl = wheels if adjust else None  # None where one unit (match) or no evidence
     if wl is not None and wl.applied:
         f = [a * b for a, b in zip(f, wl.factors, strict=True)]
     h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
@@ -538,7 +536,8 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    args = (speed_adjust, track_matched)
+    wheels = _wheelsets(il, baseline_ils) if speed_adjust and track_matched else None
+    args = (speed_adjust, wheels)
     d1, c1, b1, v1, match, s1, pv1, wl = _indicator(il, baseline_ils, route, "mid", *args)
     d2, c2, b2, v2, _, s2, pv2, _ = _indicator(il, baseline_ils, route, "area", *args)
     p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
@@ -548,8 +547,8 @@ def damage(
         if all(r in b.lines for b in baseline_ils):
             adj = speed_adjust and r != "paper"
             by_route[r] = (
-                _indicator(il, baseline_ils, r, "mid", adj, track_matched)[0],
-                _indicator(il, baseline_ils, r, "area", adj, track_matched)[0],
+                _indicator(il, baseline_ils, r, "mid", adj, wheels)[0],
+                _indicator(il, baseline_ils, r, "area", adj, wheels)[0],
             )
     return DamageIndicators(
         D1_percent=d1,
@@ -576,6 +575,16 @@ def damage(
         ),
         wheelsets=None if wl is None else _wheelsets_json(wl),
     )
+
+
+def _wheelsets(il, baselines):
+    """The wheelsets of a batch and its baselines on its own track, measured against each
+    other (:mod:`railopt.wheelsets`), once for every statistic and route; None where they
+    are one unnamed unit (then at one load level already) or carry no evidence."""
+    vehicles = [b.vehicle for b in baselines]
+    if match_levels(il.vehicle, vehicles, [il.n_runs, *[b.n_runs for b in baselines]]):
+        return None
+    return wheelset_levels([il.vehicle, *vehicles])
 
 
 def _wheelsets_json(wl) -> dict:

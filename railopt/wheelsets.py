@@ -179,11 +179,10 @@ def _prior(vehicles) -> np.ndarray:
     return P + 1e-12 * np.eye(n)  # one named unit's batches share one m_w
 
 
-def _posterior(evs, P) -> tuple[np.ndarray, np.ndarray]:
-    """Posterior mean and covariance of μ in the module doc's model (γ marginalised)."""
-    n = len(evs)
-    w = 1.0 / (np.array([e.log_variance() for e in evs]) + WHEELSET_MODEL_SD_LOG**2)
-    r = np.log([e.compliance() for e in evs])
+def _posterior(r, var, P) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean and covariance of μ in the module doc's model (γ marginalised), from
+    the observed ``r = ln c``, their variances ``var`` and the prior ``P``."""
+    n, w = len(r), 1.0 / var
     # Unknowns [γ, μ]; observations r = γ + μ + ε; prior on μ only.
     J = np.hstack([np.ones((n, 1)), np.eye(n)])
     H = J.T @ (J * w[:, None])
@@ -215,15 +214,15 @@ def wheelset_levels(vehicles: Sequence) -> WheelsetLevels | None:
     P = _prior(vehicles)
     loads = np.array([sum(v.load_parts.values()) for v in vehicles])
     m_w = np.array([v.load_parts["m_w"] for v in vehicles])
-    mu, cov = _posterior(evs, P)
+    r = np.log([e.compliance() for e in evs])
+    var = np.array([e.log_variance() for e in evs]) + WHEELSET_MODEL_SD_LOG**2
+    mu, cov = _posterior(r, var, P)
     if np.ptp(m_w) > 1e-9 * m_w.mean():
         # The batches give their units' own wheelset masses: those stand. (A batch's c
         # also moves with its analysis's m_w, by about half as much on short-culvert, so
         # the model above would not hold between them.)
         note = "the batches give their units' wheelset masses; those stand"
         return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note)
-    r = np.log([e.compliance() for e in evs])
-    var = np.array([e.log_variance() for e in evs]) + WHEELSET_MODEL_SD_LOG**2
     # Each baseline's compliance against the batch's, in the sds the model gives it.
     z = (r[1:] - r[0]) / np.sqrt(np.diag(P)[1:] + P[0, 0] - 2 * P[0, 1:] + var[1:] + var[0])
     if np.any(np.abs(z) > MAX_PRIOR_Z):
