@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calibration.globals import PHI_KEYS
+from .influence.constants import MIN_COMPLIANCE_R2
 from .influence.filters import band_limited_rows
 from .influence.references import offbridge_references, offbridge_rows
 
@@ -100,7 +101,8 @@ class WheelsetEvidence:
 def wheelset_evidence(profiles, bridge_length_m: float, m_w: float, band_hz: float | None):
     """A batch's :class:`WheelsetEvidence` from its profiles (with the dynamic loads of
     an analysis the refinement pinned), or None without off-bridge rows, with fewer than
-    three runs or a compliance that is not positive.
+    three runs, a compliance (of all runs, or of all but one) that is not positive or one
+    that explains less than MIN_COMPLIANCE_R2 of the axles' difference.
 
     Parameters
     ----------
@@ -135,7 +137,13 @@ def wheelset_evidence(profiles, bridge_length_m: float, m_w: float, band_hz: flo
     if len(per_run) < 3:
         return None
     ev = WheelsetEvidence(np.array(list(per_run.values())))
-    return ev if ev.compliance() > 0 else None
+    # Its log and jackknife need every leave-one-out compliance positive (else no evidence:
+    # a NaN would pass silently into D).
+    n = len(ev.sums)
+    loo = [ev.compliance(np.delete(np.arange(n), i)) for i in range(n)]
+    ok = ev.compliance() > 0 and min(loo) > 0 and np.isfinite(ev.log_variance())
+    ok = ok and ev.r2() >= MIN_COMPLIANCE_R2  # the loads explain the difference
+    return ev if ok else None
 
 
 @dataclass(frozen=True)

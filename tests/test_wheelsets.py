@@ -173,3 +173,9 @@ def test_damage_moves_by_the_wheelsets_load_factors():
     assert width(res) < width(prior)
     elsewhere = replace(h, track_ap=-h.track_ap, vehicle=vh)  # another track's signature
     assert damage(replace(d, vehicle=vb), [elsewhere]).wheelsets is None
+
+
+def test_a_track_that_does_not_deflect_gives_no_evidence():
+    """A rigid track (c = 0: the axles' off-bridge APs agree) or loads that disagree in sign
+    leave no positive compliance, so no evidence (never a NaN in D)."""
+    assert wheelset_evidence(_profiles(0.0), L, 1800.0, band_hz=None) is None
