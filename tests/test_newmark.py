@@ -70,7 +70,9 @@ def test_lfilter_rows_equals_lfilter_per_series(seed, n_den, n_x, N):
     y = lfilter_rows(nums, den, x)
     assert y.shape == (2, n_den, n_x, N)
     for o, i, j in np.ndindex(y.shape[:3]):
-        np.testing.assert_allclose(y[o, i, j], lfilter(nums[o], den[i, 0], x[j]), rtol=1e-10)
+        want = lfilter(nums[o], den[i, 0], x[j])
+        # Round-off is relative to the series' scale, not to an element crossing zero.
+        np.testing.assert_allclose(y[o, i, j], want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
     np.testing.assert_array_equal(lfilter_rows(nums[0], den, x), y[0])
 
 
