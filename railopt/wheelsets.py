@@ -8,28 +8,20 @@ track's deflection under the difference of their dynamic loads alone, ``r_A − 
 c (ΔQ_A − ΔQ_B)`` (:func:`railopt.influence.track_compliance`), and the track is the
 site's, the same for every batch on it (:func:`railopt.damage.same_track`).
 
-Measured, not derived: a batch's fitted ``c`` follows its unit's ``m_w,true / m_w`` (the
-analysis's): on short-culvert the later unit's wheelsets are 15 % heavier and its ``c``
-is 15 % higher; over the blind test's 14 batches the within-track slope is 1.1,
-correlation 0.92. Why is not established (the wheelsets' inertia is about 1 % of the load
-difference the fit sees), and the relation is weaker elsewhere: pooled over the clean
-scenarios, correlation 0.39, and sample-bridge's two batches of one unit differ by 7 %
-(docs/coverage.md, "Wheelsets from the track"). So the batches' compliances are taken as
-a measurement of their wheelsets against each other with the sd measured around it.
-
-Model, over the lines of one comparison (a batch and its baselines, whose analyses share
-one m_w, the class reference's), with ``μ_b = ln(m_w,true / m_w)`` of each::
-
-    ln c_b = γ + μ_b + ε_b,   ε_b ~ N(0, σ_b² + WHEELSET_MODEL_SD_LOG²),
-    μ ~ N(0, Σ),              γ flat (the track's own compliance),
-
-``σ_b`` the jackknife over the batch's runs, ``Σ`` the vehicles' prior of ln m_w (two
-batches of one named unit share theirs, :meth:`VehicleUncertainty.cross`). The posterior
-of μ (linear, Gaussian) moves each line by its load factor ``P / P'`` (``P`` the static
-axle load in mass, ``P' = P + m_w (e^μ − 1)``) and its covariance replaces the prior's m_w
-term in the interval of D. Only differences of μ are measured: their common level stays
-the prior's, which D does not see. Only batches whose within-bogie refinement pinned the
-vehicle's ratios carry evidence (:mod:`railopt.refine`, ``shown``).
+Why: the wheelsets' inertia. The refinement (:mod:`railopt.refine`) frees the primary
+suspension's stiffness, whose compliance error is in series with the track's and adds to
+``y`` a term of the same flat shape as ``c`` times the primary force: that part of the fit
+is taken by ``k_p``. What only the compliance can explain is the inertia part of the loads,
+``−m_w r̈``, whose true size is ``c m_w,true`` while the analysis writes ``c m_w``; so the
+refined ``c`` reads the track's times ``m_w,true / m_w``. Measured (docs/coverage.md,
+"Wheelsets from the track"): with every other global true, ``c`` without the refinement
+does not move with the analysis's m_w, with it it does, by most of the ratio; one unit
+with 15 % heavier wheelsets, every draw alike, raises ``c`` by 8 %. The evidence is
+therefore only as strong as that inertia part: a batch whose wheelsets make a share ``s``
+of the load difference's energy (:meth:`WheelsetEvidence.inertia_share`; it falls steeply
+with speed: a hundredth of a per cent at 8-12 m/s on the 6 m culvert, a third of one at
+25-35 m/s) measures ``ln c`` to ``WHEELSET_MODEL_KAPPA / √s``, what the model errors of the
+track and vehicle leave on that part.
 
 Used only between a batch and baselines on its own track (:func:`railopt.damage.damage`
 keeps those where there are any; pooled baselines of other tracks keep the prior). Where a
@@ -51,9 +43,9 @@ from .influence.filters import band_limited_rows
 from .influence.references import offbridge_references, offbridge_rows
 
 #: Sd of ln c about ln(m_w,true / m_w) between batches on one track that no run scatter
-#: explains (the larger of the samples' and the clean scenarios', rounded up):
-#: docs/coverage.md, "Wheelsets from the track".
-WHEELSET_MODEL_SD_LOG = 0.07
+#: explains, times the root of the batch's inertia share (the larger of the samples' and
+#: the clean scenarios' fits, rounded up): docs/coverage.md, "Wheelsets from the track".
+WHEELSET_MODEL_KAPPA = 0.004
 #: Largest difference of a baseline's ln c from the batch's, in the sds the model gives
 #: it (priors and evidence), before the track, not the wheelsets, is blamed.
 MAX_PRIOR_Z = 3.5
@@ -88,6 +80,10 @@ class WheelsetEvidence:
         """Share of ``q·q`` that the wheelsets' inertia ``q_w·q_w`` makes."""
         _, _, qq, ww = self.sums.sum(0)
         return float(ww / qq) if qq > 0 else 0.0
+
+    def model_variance(self) -> float:
+        """Variance of ln c the model errors leave on the inertia part (module doc)."""
+        return WHEELSET_MODEL_KAPPA**2 / self.inertia_share()
 
     def log_variance(self) -> float:
         """Jackknife variance of ln c over the runs (0 with fewer than 3)."""
@@ -143,6 +139,7 @@ def wheelset_evidence(profiles, bridge_length_m: float, m_w: float, band_hz: flo
     loo = [ev.compliance(np.delete(np.arange(n), i)) for i in range(n)]
     ok = ev.compliance() > 0 and min(loo) > 0 and np.isfinite(ev.log_variance())
     ok = ok and ev.r2() >= MIN_COMPLIANCE_R2  # the loads explain the difference
+    ok = ok and ev.inertia_share() > 0  # the evidence is the inertia's (module doc)
     return ev if ok else None
 
 
@@ -223,12 +220,11 @@ def wheelset_levels(vehicles: Sequence) -> WheelsetLevels | None:
     loads = np.array([sum(v.load_parts.values()) for v in vehicles])
     m_w = np.array([v.load_parts["m_w"] for v in vehicles])
     r = np.log([e.compliance() for e in evs])
-    var = np.array([e.log_variance() for e in evs]) + WHEELSET_MODEL_SD_LOG**2
+    var = np.array([e.log_variance() + e.model_variance() for e in evs])
     mu, cov = _posterior(r, var, P)
     if np.ptp(m_w) > 1e-9 * m_w.mean():
-        # The batches give their units' own wheelset masses: those stand. (A batch's c
-        # also moves with its analysis's m_w, by about half as much on short-culvert, so
-        # the model above would not hold between them.)
+        # The batches give their units' own wheelset masses: those are taken as known
+        # (a user's weighing beats a ratio measured to a few per cent).
         note = "the batches give their units' wheelset masses; those stand"
         return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note)
     # Each baseline's compliance against the batch's, in the sds the model gives it.

@@ -51,7 +51,7 @@ from railopt.damage import METHOD_SD_LOG  # noqa: E402
 from railopt.report import markdown_table  # noqa: E402
 from railopt.simulate.config import load_scenario  # noqa: E402
 from railopt.unit_match import SAME_UNIT_RMS, UNIT_KEYS, level_gap  # noqa: E402
-from railopt.wheelsets import WHEELSET_MODEL_SD_LOG  # noqa: E402
+from railopt.wheelsets import WHEELSET_MODEL_KAPPA, wheelset_evidence  # noqa: E402
 
 DOCS = ROOT / "docs"
 DATA = ROOT / "tests" / "data"
@@ -260,23 +260,20 @@ OFFBRIDGE_TEXT = """
 
 Off the bridge the two axles of a bogie pass the same rail, so what is left of their AP
 difference is the track's compliance c times their dynamic-load difference, and the track
-is the same for every batch on it. Measured: a batch's fitted c follows its unit's
-m_w,true / m_w (the analysis's). On short-culvert the later unit's wheelsets are
-{mw_pct:.0f} % heavier than the healthy one's and its c is {c_pct:.0f} % higher (the table);
-over the blind test's batches the within-track slope is about 1. Why is not
-established: the wheelsets' inertia is about 1 % of the load difference the fit sees
-(`inertia_share`). And it does not always hold: sample-bridge's two batches, one unit's,
-differ by 7 %, and over the clean scenarios the relation is weaker (`docs/coverage.md`,
-"Wheelsets from the track"). So railopt takes the batches' compliances as a measurement
-of their wheelsets against each other, with the sd measured around it
-(`railopt.wheelsets`, `WHEELSET_MODEL_SD_LOG`; assessment.json's `wheelsets`): it moves D
-by about half of what the compliances say. Only the difference is measured; the
-wheelsets' common level stays the prior's, which D does not see. Where batch.json gives
-each unit's own m_w, those stand: a batch's c also moves with its analysis's m_w, so
-the model would not hold between them (the table below, "each unit's true m_w"). (An
-earlier reading of
-this table took the spread of c over the blind test's batches, two tracks and units with
-different wheelsets, for noise.)
+is the same for every batch on it. The within-bogie refinement frees the primary
+stiffness, whose compliance is in series with the track's: the flat part of the fit goes
+to k_p, and what only c explains is the wheelsets' inertia part of the loads, −m_w r̈,
+whose true size is c m_w,true where the analysis writes c m_w. So the refined c reads the
+track's times m_w,true / m_w. On short-culvert the later unit's wheelsets are
+{mw_pct:.0f} % heavier than the healthy one's and its c is {c_pct:.0f} % higher (the
+table); the controlled experiment and the spread over the scenarios are on
+`docs/coverage.md`, "Wheelsets from the track". The inertia is a small part of the loads,
+so the evidence is weak where it is smallest (a slow train): each batch's ln c is given
+the sd `WHEELSET_MODEL_KAPPA / √s`, s its inertia share (`railopt.wheelsets`;
+assessment.json's `wheelsets`). Only the difference is measured; the wheelsets' common
+level stays the prior's, which D does not see. sample-bridge's two batches, one unit's,
+differ by 7 %: their units are matched, so it is not used there, but it is in the spread.
+Where batch.json gives each unit's own m_w, those are taken as known.
 
 """
 
@@ -516,9 +513,35 @@ def wheelset_records(result) -> list:
     return out
 
 
+def wheelset_kappa(records) -> tuple[float, int]:
+    """REML estimate of ``κ`` in ``ln c − ln(m_w,true / m_w) = γ_track + ε``, ``Var ε =
+    jackknife + κ² / s`` (s the batch's inertia share; railopt.wheelsets), over the
+    tracks with two batches or more, and the batches used."""
+    from scipy.optimize import minimize_scalar
+
+    by_track: dict = {}
+    for track, lc, lm, var, share in records:
+        by_track.setdefault(track, []).append((lc - lm, var, share))
+    groups = [np.array(rows) for rows in by_track.values() if len(rows) > 1]
+    if not groups:
+        return float("nan"), 0
+
+    def nll(kappa):
+        total = 0.0
+        for e, jack, share in (g.T for g in groups):
+            v = jack + kappa**2 / share
+            w = 1 / v
+            gamma = w @ e / w.sum()  # the track's level, profiled (REML: + its log-det)
+            total += 0.5 * (np.sum(np.log(v) + (e - gamma) ** 2 / v) + np.log(w.sum()))
+        return total
+
+    fit = minimize_scalar(nll, bounds=(1e-6, 0.1), method="bounded")
+    return float(fit.x), int(sum(len(g) for g in groups))
+
+
 def wheelset_spread(records) -> tuple[float, int]:
     """Sd of ``ln c − ln(m_w,true / m_w)`` within each track, pooled over the tracks, less
-    the runs' jackknife share (what WHEELSET_MODEL_SD_LOG stands for), and the batches."""
+    the runs' jackknife share (one sd for every batch, whatever its inertia share)."""
     by_track: dict = {}
     for track, lc, lm, var, *_ in records:
         by_track.setdefault(track, []).append((lc - lm, var))
@@ -787,13 +810,15 @@ def pooled_xy(found: dict) -> list:
     return out
 
 
-def wheelset_experiment() -> tuple[float, float]:
+def wheelset_experiment() -> tuple[float, float, float]:
     """The controlled experiment: one unit, then the same with 15 % heavier wheelsets
     (problems/wheelsets-*.toml), both analysed with the class reference's m_w. Returns
-    the ratio of their off-bridge compliances and its slope on the wheelset ratio."""
+    the ratio of their refined off-bridge compliances, its slope on the wheelset ratio,
+    and the ratio without the refinement (the mechanism: railopt.wheelsets)."""
+    from railopt.calibration.globals import vehicle_band_hz
     from railopt.simulate.scenarios import simulate_scenario
 
-    c, m_w = {}, {}
+    c, raw, m_w = {}, {}, {}
     for name in ("reference", "heavy"):
         out = ROOT / "out" / "validate" / "wheelsets" / name
         if not out.exists():
@@ -805,57 +830,70 @@ def wheelset_experiment() -> tuple[float, float]:
         (folder / "batch.json").write_text(json.dumps(meta))
         b = assess([(str(folder), read_batch(folder))], workers=1).batches[0]
         c[name] = b.analysis.influence.vehicle.wheelset.compliance()
+        a = assess([(str(folder), read_batch(folder))], workers=1, refine=False).batches[0].analysis
+        L = a.batch.site.bridge_length_m
+        ev = wheelset_evidence(a.profiles, L, m_w["reference"], vehicle_band_hz(a.batch))
+        raw[name] = ev.compliance()
     ratio = c["heavy"] / c["reference"]
-    return ratio, float(np.log(ratio) / np.log(m_w["heavy"] / m_w["reference"]))
+    slope = float(np.log(ratio) / np.log(m_w["heavy"] / m_w["reference"]))
+    return ratio, slope, raw["heavy"] / raw["reference"]
 
 
 def _wheelset_section(found: dict) -> str:
-    """The spread behind railopt.wheelsets.WHEELSET_MODEL_SD_LOG, per clean scenario."""
+    """The spread behind railopt.wheelsets.WHEELSET_MODEL_KAPPA, per clean scenario."""
     rows, pooled = [], []
     for name, d in found.items():
         if d.get("noise") or not d.get("wheelsets"):
             continue
-        sd, n = wheelset_spread(d["wheelsets"])
-        rows.append([name, n, 100 * sd])
+        kappa, n = wheelset_kappa(d["wheelsets"])
+        share = np.median([r[4] for r in d["wheelsets"]])
+        rows.append([name, n, 100 * share, 100 * wheelset_spread(d["wheelsets"])[0], 1e3 * kappa])
         pooled += [[f"{name}:{r[0]}", *r[1:]] for r in d["wheelsets"]]
     if not rows:
         return ""
-    sd, n = wheelset_spread(pooled)
-    ratio, slope = wheelset_experiment()
-    # What each model makes of two batches' compliances (prior UNIT_SD on ln m_w each).
-    sd_b = wheelset_spread([[r[0], r[1], slope * r[2], r[3]] for r in pooled])[0]
-    w_one = UNIT_SD**2 / (UNIT_SD**2 + WHEELSET_MODEL_SD_LOG**2)
-    w_b = UNIT_SD**2 / (UNIT_SD**2 + (sd_b / slope) ** 2) / slope
+    kappa, n = wheelset_kappa(pooled)
+    ratio, slope, raw = wheelset_experiment()
     x = np.array([r[3] for r in pooled_xy(found)])
     y = np.array([r[2] for r in pooled_xy(found)])
     pooled_slope, corr = float(x @ y / (x @ x)), float(np.corrcoef(x, y)[0, 1])
-    share = np.median([r[4] for d in found.values() for r in d.get("wheelsets", []) if len(r) > 4])
+    share = float(np.median([r[4] for r in pooled]))
     fleet = DOCS / "fleet.json"
     samples = json.loads(fleet.read_text())["wheelsets"] if fleet.exists() else []
-    s_sd, s_n = wheelset_spread(samples)
-    rows.append(["the samples (docs/fleet.md)", s_n, 100 * s_sd])
+    s_kappa, s_n = wheelset_kappa(samples)
+    s_share = float(np.median([r[4] for r in samples])) if samples else float("nan")
+    rows.append(["the samples (docs/fleet.md)", s_n, 100 * s_share,
+                 100 * wheelset_spread(samples)[0], 1e3 * s_kappa])  # fmt: skip
+    # What the model makes of two batches' compliances at the median share (prior UNIT_SD
+    # on ln m_w each): the part of their log-ratio it moves μ's difference by.
+    sigma = WHEELSET_MODEL_KAPPA / np.sqrt(share)
+    w = UNIT_SD**2 / (UNIT_SD**2 + sigma**2)
     return (
         "\n## Wheelsets from the track\n\n"
-        "railopt takes each batch's off-bridge compliance c as its track's times "
-        "m_w,true / m_w of its analysis (`railopt.wheelsets`). How well that holds: within "
-        "each track (site and profile) of the clean scenarios, the sd of ln c − ln(m_w,true "
-        "/ m_w) over its batches, less what the runs' jackknife explains, %. "
-        f"Pooled over the scenarios' {n} batches: {100 * sd:.2f} %; over the independent "
-        f"samples' {s_n} (two pairs, one of them one unit's whose c differ by 7 %): "
-        f"{100 * s_sd:.2f} %. `railopt.wheelsets.WHEELSET_MODEL_SD_LOG` is set at the "
-        f"larger, rounded up: {100 * WHEELSET_MODEL_SD_LOG:.1f} %. Within-track slope of "
-        f"ln c on ln(m_w,true / m_w) over the scenarios' batches: {pooled_slope:.2f}, correlation "
-        f"{corr:.2f}; the wheelsets' inertia makes a median {100 * share:.1f} % of the "
-        "load difference's energy the fit sees, so the mechanism is not their inertia. "
-        f"Controlled (problems/wheelsets-*.toml: one unit, then the same with 15 % heavier "
-        f"wheelsets, every draw alike, both analysed with the reference m_w): c rises by "
-        f"{100 * (ratio - 1):.1f} %, a slope of {slope:.2f}; on short-culvert a batch's c "
-        "also falls with its analysis's m_w (so given masses stand: docs/fleet.md). "
-        "With slope 1 and the sd "
-        f"above, the model moves μ's difference by {w_one:.2f} of the compliances' "
-        f"log-ratio; with the controlled slope and the sd measured about it "
-        f"({100 * sd_b:.1f} %) it would by {w_b:.2f}."
-        "\n\n" + markdown_table(["scenario", "batches", "sd %"], rows) + "\n"
+        "railopt takes each batch's refined off-bridge compliance c as its track's times "
+        "m_w,true / m_w of its analysis (`railopt.wheelsets`). Why: the within-bogie "
+        "refinement frees k_p, whose compliance is in series with the track's, so the flat "
+        "part of the fit goes to k_p and what only c explains is the wheelsets' inertia "
+        "part of the loads, −m_w r̈, truly c m_w,true. Controlled (problems/wheelsets-*.toml: "
+        "one unit, then the same with 15 % heavier wheelsets, every draw alike, both "
+        f"analysed with the reference m_w): the refined c rises by {100 * (ratio - 1):.1f} %, "
+        f"a slope of {slope:.2f}; without the refinement it moves by {100 * (raw - 1):.1f} %. "
+        "The evidence is therefore only as strong as the inertia part: over the clean "
+        "scenarios' batches the wheelsets make a median "
+        f"{100 * share:.2f} % of the load difference's energy (s), and one sd for every "
+        "batch (column 'sd %': within each track, sd of ln c − ln(m_w,true / m_w), less the "
+        "runs' jackknife) ranges from one to twenty per cent, largest on the slow train, "
+        "where s is smallest. With the sd κ / √s (REML over the tracks, the jackknife added) "
+        f"κ is steady: pooled over the scenarios' {n} batches {1e3 * kappa:.2f} × 10⁻³, over "
+        f"the independent samples' {s_n} {1e3 * s_kappa:.2f} × 10⁻³ (two pairs, one of them "
+        "one unit's whose c differ by 7 %). `railopt.wheelsets.WHEELSET_MODEL_KAPPA` is set "
+        f"at the larger, rounded up: {1e3 * WHEELSET_MODEL_KAPPA:.1f} × 10⁻³. At the median "
+        f"s that is an sd of {100 * sigma:.1f} % per batch, and the model moves μ's "
+        f"difference by {w:.2f} of the compliances' log-ratio. Within-track slope of ln c on "
+        f"ln(m_w,true / m_w) over the scenarios' batches: {pooled_slope:.2f}, correlation "
+        f"{corr:.2f}."
+        "\n\n"
+        + markdown_table(["scenario", "batches", "median s %", "sd %", "κ × 10³"], rows)
+        + "\n"
     )
 
 

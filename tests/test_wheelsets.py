@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from railopt.profiles import BatchProfiles, RunProfile
 from railopt.vehicle_uncertainty import PHI_KEYS, VehicleUncertainty
 from railopt.wheelsets import (
-    WHEELSET_MODEL_SD_LOG,
+    WHEELSET_MODEL_KAPPA,
     WheelsetEvidence,
     wheelset_evidence,
     wheelset_levels,
@@ -63,14 +63,14 @@ def test_offbridge_fit_returns_the_tracks_compliance_and_scales_with_the_loads()
     assert heavy.compliance() == pytest.approx(1.1 * c, rel=1e-6)
 
 
-def _vehicle(c: float, sd: float = 0.065, unit=None, jack: float = 0.0, m_w=1800.0):
-    """A batch's vehicle whose evidence has compliance ``c`` in every run and a
-    jackknife variance near ``jack``."""
+def _vehicle(c: float, sd=0.065, unit=None, jack=0.0, m_w=1800.0, share=0.005):
+    """A batch's vehicle whose evidence has compliance ``c`` in every run, a jackknife
+    variance near ``jack`` and its wheelsets' inertia ``share`` of the loads' energy."""
     cov = np.zeros((9, 9))
     cov[MW, MW] = sd**2
     n = 10
     eps = np.sqrt(jack * n / (n - 1)) * np.r_[np.ones(n // 2), -np.ones(n // 2)] if jack else 0
-    sums = np.c_[np.ones(n), c * (1 + eps) * np.ones(n), np.ones(n), 0.9 * np.ones(n)]
+    sums = np.c_[np.ones(n), c * (1 + eps) * np.ones(n), np.ones(n), share * np.ones(n)]
     g = np.zeros(9)
     g[MW] = -m_w / (8000.0 + 1300.0 + m_w)  # the line as 1 / static load (load_gradient)
     return VehicleUncertainty(
@@ -81,14 +81,14 @@ def _vehicle(c: float, sd: float = 0.065, unit=None, jack: float = 0.0, m_w=1800
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.floats(-0.15, 0.15), st.floats(0.02, 0.1), st.floats(0.2, 5.0))
-def test_two_batches_split_the_measured_ratio_shrunk_by_the_prior(r, sd, track):
+@given(st.floats(-0.15, 0.15), st.floats(0.02, 0.1), st.floats(0.2, 5.0), st.floats(1e-3, 0.05))
+def test_two_batches_split_the_measured_ratio_shrunk_by_the_prior(r, sd, track, share):
     """ln c₁ − ln c₀ = r: with γ flat only the difference is measured, δ = μ₁ − μ₀ has
-    prior variance 2 sd² and noise 2 σ², so E δ = r · 2sd² / (2sd² + 2σ²), split evenly;
-    a common factor on both compliances (the track) changes nothing."""
+    prior variance 2 sd² and noise 2 σ² (σ = κ / √share), so E δ = r · 2sd² / (2sd² +
+    2σ²), split evenly; a common factor on both compliances (the track) changes nothing."""
     c0 = 1e-8 * track
-    wl = wheelset_levels([_vehicle(c0, sd), _vehicle(c0 * np.exp(r), sd)])
-    s2 = WHEELSET_MODEL_SD_LOG**2
+    wl = wheelset_levels([_vehicle(c0, sd, share=share), _vehicle(c0 * np.exp(r), sd, share=share)])
+    s2 = WHEELSET_MODEL_KAPPA**2 / share
     delta = r * sd**2 / (sd**2 + s2)
     assert wl.mu == pytest.approx([-delta / 2, delta / 2], abs=1e-9)
     assert wl.cov[1, 1] - 2 * wl.cov[0, 1] + wl.cov[0, 0] == pytest.approx(
@@ -121,6 +121,15 @@ def test_the_batchs_own_runs_scatter_weakens_its_evidence():
     firm = wheelset_levels([_vehicle(1e-8), _vehicle(1.1e-8)])
     loose = wheelset_levels([_vehicle(1e-8), _vehicle(1.1e-8, jack=0.05**2)])
     assert abs(loose.mu[1] - loose.mu[0]) < abs(firm.mu[1] - firm.mu[0])
+
+
+def test_small_wheelset_inertia_is_weak_evidence():
+    """The evidence is the inertia part of the loads: a batch whose wheelsets make a
+    hundredth of a per cent of them (a slow train) is hardly moved by a 10 % ratio."""
+    fast = wheelset_levels([_vehicle(1e-8), _vehicle(1.1e-8)])
+    slow = wheelset_levels([_vehicle(1e-8, share=1e-4), _vehicle(1.1e-8, share=1e-4)])
+    assert abs(slow.mu[1] - slow.mu[0]) < 0.25 * abs(fast.mu[1] - fast.mu[0])
+    assert slow.applied  # weak, not refused
 
 
 def test_no_evidence_no_levels():
