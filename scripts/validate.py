@@ -830,7 +830,10 @@ def wheelset_experiment() -> tuple[float, float, float]:
         (folder / "batch.json").write_text(json.dumps(meta))
         b = assess([(str(folder), read_batch(folder))], workers=1).batches[0]
         c[name] = b.analysis.influence.vehicle.wheelset.compliance()
-        a = assess([(str(folder), read_batch(folder))], workers=1, refine=False).batches[0].analysis
+        # Unrefined, the flat part of c is the calibration's k_p error: given the true
+        # globals (all but m_w: global_noise 0), what is left is the track's.
+        kw = {"workers": 1, "refine": False, "globals_mode": "off"}
+        a = assess([(str(folder), read_batch(folder))], **kw).batches[0].analysis
         L = a.batch.site.bridge_length_m
         ev = wheelset_evidence(a.profiles, L, m_w["reference"], vehicle_band_hz(a.batch))
         raw[name] = ev.compliance()
@@ -876,7 +879,8 @@ def _wheelset_section(found: dict) -> str:
         "part of the loads, −m_w r̈, truly c m_w,true. Controlled (problems/wheelsets-*.toml: "
         "one unit, then the same with 15 % heavier wheelsets, every draw alike, both "
         f"analysed with the reference m_w): the refined c rises by {100 * (ratio - 1):.1f} %, "
-        f"a slope of {slope:.2f}; without the refinement it moves by {100 * (raw - 1):.1f} %. "
+        f"a slope of {slope:.2f}; without the refinement, given the true globals but m_w, it "
+        f"moves by {100 * (raw - 1):.1f} %. "
         "The evidence is therefore only as strong as the inertia part: over the clean "
         "scenarios' batches the wheelsets make a median "
         f"{100 * share:.2f} % of the load difference's energy (s), and one sd for every "

@@ -73,9 +73,10 @@ def test_other_units_intervals_hold_the_truth_and_say_why(culvert_assessment):
     d1, d2 = _truth(CULVERT / "later")
     assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
     assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
-    assert abs(later["D1_percent"] - d1) < 1.5 and abs(later["D2_percent"] - d2) < 1.5
+    assert abs(later["D1_percent"] - d1) < 1.0 and abs(later["D2_percent"] - d2) < 1.0
     wheels = later["wheelsets"]
-    assert wheels["applied"] and wheels["batch_percent"] - wheels["baselines_percent"][0] > 3
+    # True: the later unit's wheelsets are 14.9 % heavier; the prior keeps part of it back.
+    assert wheels["applied"] and wheels["batch_percent"] - wheels["baselines_percent"][0] > 7
     assert "vehicle_note" in later and later["vehicle_sd_percent"][0] > 1.0
     assert later["vehicle"]["unit"] is None
 
