@@ -158,7 +158,9 @@ class DamageIndicators:
     baseline_vehicle_sd_percent: tuple = (None, None)
     #: The wheelsets' masses measured against the baselines' on the shared track
     #: (:mod:`railopt.wheelsets`): ``batch_percent`` and ``baselines_percent`` (their
-    #: change from the analysis's, %), ``applied`` and ``note``; None where not measured.
+    #: change from the analysis's, %), their posterior ``sd_percent``, the sd of each
+    #: line's measurement ``evidence_sd_percent``, ``applied`` and ``note``; None where
+    #: not measured.
     wheelsets: dict | None = None
 
     def to_json(self) -> dict:
@@ -594,6 +596,7 @@ def _wheelsets_json(wl) -> dict:
         "batch_percent": float(pct[0]),
         "baselines_percent": [float(p) for p in pct[1:]],
         "sd_percent": [100 * float(np.sqrt(v)) for v in np.diag(wl.cov)],
+        "evidence_sd_percent": [100 * v for v in wl.evidence_sd],
         "applied": bool(wl.applied),
         "note": wl.note,
     }

@@ -160,6 +160,9 @@ class WheelsetLevels:
     applied : bool
     note : str
         Why not, where not applied.
+    evidence_sd : tuple of float
+        Sd of each line's measured ln c (its runs' jackknife and the model's
+        ``WHEELSET_MODEL_KAPPA / √s``): how much its track says.
     """
 
     mu: np.ndarray
@@ -168,6 +171,7 @@ class WheelsetLevels:
     shares: tuple
     applied: bool
     note: str = ""
+    evidence_sd: tuple = ()
 
     def var_log(self, weights: Sequence[float]) -> float:
         """Var of ln(h / d) from the wheelsets' posterior, h the baselines pooled with
@@ -222,11 +226,12 @@ def wheelset_levels(vehicles: Sequence) -> WheelsetLevels | None:
     r = np.log([e.compliance() for e in evs])
     var = np.array([e.log_variance() + e.model_variance() for e in evs])
     mu, cov = _posterior(r, var, P)
+    sd = tuple(float(v) for v in np.sqrt(var))
     if np.ptp(m_w) > 1e-9 * m_w.mean():
         # The batches give their units' own wheelset masses: those are taken as known
         # (a user's weighing beats a ratio measured to a few per cent).
         note = "the batches give their units' wheelset masses; those stand"
-        return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note)
+        return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note, sd)
     # Each baseline's compliance against the batch's, in the sds the model gives it.
     z = (r[1:] - r[0]) / np.sqrt(np.diag(P)[1:] + P[0, 0] - 2 * P[0, 1:] + var[1:] + var[0])
     if np.any(np.abs(z) > MAX_PRIOR_Z):
@@ -236,6 +241,7 @@ def wheelset_levels(vehicles: Sequence) -> WheelsetLevels | None:
             "wheelsets could: the track changed between them; the wheelsets' masses are "
             "left at the prior"
         )
-        return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note)
+        return WheelsetLevels(mu, cov, (1.0,) * len(mu), tuple(m_w / loads), False, note, sd)
     moved = loads + m_w * (np.exp(mu) - 1)
-    return WheelsetLevels(mu, cov, tuple(loads / moved), tuple(m_w * np.exp(mu) / moved), True)
+    factors, shares = tuple(loads / moved), tuple(m_w * np.exp(mu) / moved)
+    return WheelsetLevels(mu, cov, factors, shares, True, "", sd)

@@ -129,7 +129,8 @@ def test_small_wheelset_inertia_is_weak_evidence():
     fast = wheelset_levels([_vehicle(1e-8), _vehicle(1.1e-8)])
     slow = wheelset_levels([_vehicle(1e-8, share=1e-4), _vehicle(1.1e-8, share=1e-4)])
     assert abs(slow.mu[1] - slow.mu[0]) < 0.25 * abs(fast.mu[1] - fast.mu[0])
-    assert slow.applied  # weak, not refused
+    assert slow.applied  # weak, not refused, and said: κ / √s
+    assert slow.evidence_sd == pytest.approx((WHEELSET_MODEL_KAPPA / 1e-2,) * 2, rel=1e-9)
 
 
 def test_no_evidence_no_levels():
