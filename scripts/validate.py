@@ -789,7 +789,7 @@ def page_coverage(out: Path) -> None:
                               for k, v in known.items()])
             + "\n"
         )  # fmt: skip
-    text += _wheelset_section(found)
+    text += _wheelset_section(found, out)
     text += _line_sensitive_section(indicators) + _sigma_point_section()
     (out / "coverage.md").write_text(text)
 
@@ -842,7 +842,48 @@ def wheelset_experiment() -> tuple[float, float, float]:
     return ratio, slope, raw["heavy"] / raw["reference"]
 
 
-def _wheelset_section(found: dict) -> str:
+def _track_deviations(records) -> list:
+    """``[s, |deviation|]`` per batch: its ln c − ln(m_w,true / m_w) from its track's mean,
+    scaled by √(n / (n − 1)) (n batches on the track), against its inertia share s."""
+    by_track: dict = {}
+    for track, lc, lm, _, share in records:
+        by_track.setdefault(track, []).append((lc - lm, share))
+    out = []
+    for rows in by_track.values():
+        if len(rows) > 1:
+            e = np.array([r[0] for r in rows])
+            dev = (e - e.mean()) * np.sqrt(len(e) / (len(e) - 1))
+            out += [[r[1], abs(d)] for r, d in zip(rows, dev, strict=True)]
+    return out
+
+
+def wheelset_figure(found: dict, samples: list, path: Path) -> None:
+    """Each batch's deviation of ln c from its track's against its inertia share, with
+    the model's sd κ / √s (railopt.wheelsets)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    groups = [(n, d["wheelsets"]) for n, d in found.items() if not d.get("noise")]
+    for name, records in [*groups, ("the samples", samples)]:
+        pts = np.array(_track_deviations(records) or np.zeros((0, 2)))
+        if len(pts):
+            ax.loglog(100 * pts[:, 0], 100 * pts[:, 1], "o", ms=4, label=name)
+    s = np.logspace(-2.3, 0.5, 50) / 100
+    ax.loglog(100 * s, 100 * WHEELSET_MODEL_KAPPA / np.sqrt(s), "k-", label="κ / √s")
+    ax.loglog(100 * s, 200 * WHEELSET_MODEL_KAPPA / np.sqrt(s), "k--", lw=0.8, label="2 κ / √s")
+    ax.set_xlabel("wheelsets' inertia share s of the load difference (%)")
+    ax.set_ylabel("|ln c − ln(m_w,true / m_w)| from its track's (%)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _wheelset_section(found: dict, out: Path) -> str:
     """The spread behind railopt.wheelsets.WHEELSET_MODEL_KAPPA, per clean scenario."""
     rows, pooled = [], []
     for name, d in found.items():
@@ -870,6 +911,7 @@ def _wheelset_section(found: dict) -> str:
     # on ln m_w each): the part of their log-ratio it moves μ's difference by.
     sigma = WHEELSET_MODEL_KAPPA / np.sqrt(share)
     w = UNIT_SD**2 / (UNIT_SD**2 + sigma**2)
+    wheelset_figure(found, samples, out / "coverage-wheelsets.png")
     return (
         "\n## Wheelsets from the track\n\n"
         "railopt takes each batch's refined off-bridge compliance c as its track's times "
@@ -895,6 +937,7 @@ def _wheelset_section(found: dict) -> str:
         f"difference by {w:.2f} of the compliances' log-ratio. Within-track slope of ln c on "
         f"ln(m_w,true / m_w) over the scenarios' batches: {pooled_slope:.2f}, correlation "
         f"{corr:.2f}."
+        "\n\n![Wheelset evidence: deviation against inertia share](./coverage-wheelsets.png)"
         "\n\n"
         + markdown_table(["scenario", "batches", "median s %", "sd %", "κ × 10³"], rows)
         + "\n"
