@@ -115,20 +115,26 @@ def batch_properties(
     phi_cov = None
     # This batch's unit, its own globals: the carriage's fit, which the half-car takes as
     # well (it stands for the carriage's bogie): with the carriage's masses, or with only
-    # its globals beside the site means (Section 6.2).
+    # its globals beside the site means (Section 6.2), refined as the carriage's: a unit's
+    # ratios a few per cent off moved the site-mean half-car by up to 11.6 points on
+    # `make run`'s blind test, 3.6 refined (README, "Limits").
     if calibrate_globals and batch.vehicle.model == CARRIAGE:
         if model == "carriage" or halfcar_masses == "calibrated":
             props, info = _globals.calibrate_globals(batch, props)
             phi_cov = info["phi_cov"][0]
         else:
             own = calibrate(batch, method=method).properties
-            glob = _globals.calibrate_globals(batch, own)[0].global_
-            props = replace(props, global_=dict(glob))
+            own, info = _globals.calibrate_globals(batch, own)
+            if refine:  # the unit's ratios, pinned on the carriage's two bogies
+                from .refine import refine_bogie
+
+                own = refine_bogie(batch, own, "carriage", prior_cov=info["phi_cov"][0]).properties
+            props = replace(props, global_=dict(own.global_))
     prior_cov = phi_cov if phi_cov is not None else prior_cov
     refined = None
     # Refined on the carriage's two bogies: the carriage, and the half-car with the
     # carriage's masses, which stands for its bogie and so takes its refined ratios (the
-    # figures: README, "Limits"). The site-mean half-car is left as Section 6.2 has it.
+    # figures: README, "Limits"). The site-mean half-car takes the refined globals above.
     carriage_masses = model == "carriage" or halfcar_masses == "calibrated"
     if refine and carriage_masses and batch.vehicle.model == CARRIAGE:
         from .refine import refine_bogie

@@ -351,14 +351,14 @@ def test_no_line_sensitivities_without_a_posterior_or_a_cross_line():
     assert line_sensitivities(None, None, without, finite) is finite
 
 
-def _halfcar_with_the_carriages_masses_within(folder, points):
-    """Assess a sample's two batches with the half-car and the carriage's masses; check
-    its later batch's D1, D2 within ``points`` of the truth and its intervals holding it;
-    the result and the later batch's row of assessment.json."""
+def _halfcar_with_the_carriages_masses_within(folder, points, masses="calibrated"):
+    """Assess a sample's two batches with the half-car and the carriage's masses (or
+    ``masses``); check its later batch's D1, D2 within ``points`` of the truth and its
+    intervals holding it; the result and the later batch's row of assessment.json."""
     from railopt.assess import assess, assessment_json
 
     pairs = [(str(folder / b), read_batch(folder / b)) for b in ("healthy", "later")]
-    result = assess(pairs, model="halfcar", halfcar_masses="calibrated", workers=2)
+    result = assess(pairs, model="halfcar", halfcar_masses=masses, workers=2)
     later = assessment_json(result)["batches"][1]
     d1, d2 = _truth(folder / "later")
     assert abs(later["D1_percent"] - d1) < points and abs(later["D2_percent"] - d2) < points
@@ -413,3 +413,14 @@ def test_halfcar_with_the_carriages_masses_across_two_units():
     refinement is reported for it."""
     later = _halfcar_with_the_carriages_masses_within(CULVERT, 2.0)[1]
     assert later["refinement"]["applied"] and later["refinement"]["shown"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("folder", [SAMPLES, CULVERT], ids=["sample-bridge", "short-culvert"])
+def test_site_mean_halfcar_within_the_papers_four_points(folder):
+    """The paper's half-car (Section 6.2: the site's mean body masses) with its unit's
+    globals and the ratios the carriage's two bogies pin: within the paper's 4 points
+    on both samples, its interval holding the truth (measured: sample-bridge 11.21 /
+    11.57 against 9.27 / 9.05; short-culvert 12.84 / 11.94 against 11.31 / 11.11, 15.15
+    / 15.66 with the unrefined ratios)."""
+    _halfcar_with_the_carriages_masses_within(folder, 4.0, masses="site-mean")
