@@ -912,6 +912,7 @@ def _wheelset_section(found: dict, out: Path) -> str:
     sigma = WHEELSET_MODEL_KAPPA / np.sqrt(share)
     w = UNIT_SD**2 / (UNIT_SD**2 + sigma**2)
     wheelset_figure(found, samples, out / "coverage-wheelsets.png")
+    lo, hi = min(rows[:-1], key=lambda r: r[3]), max(rows[:-1], key=lambda r: r[3])
     return (
         "\n## Wheelsets from the track\n\n"
         "railopt takes each batch's refined off-bridge compliance c as its track's times "
@@ -927,8 +928,8 @@ def _wheelset_section(found: dict, out: Path) -> str:
         "scenarios' batches the wheelsets make a median "
         f"{100 * share:.2f} % of the load difference's energy (s), and one sd for every "
         "batch (column 'sd %': within each track, sd of ln c − ln(m_w,true / m_w), less the "
-        "runs' jackknife) ranges from one to twenty per cent, largest on the slow train, "
-        "where s is smallest. With the sd κ / √s (REML over the tracks, the jackknife added) "
+        f"runs' jackknife) ranges from {lo[3]:.1f} % ({lo[0]}) to {hi[3]:.1f} % ({hi[0]}, "
+        f"median s {hi[2]:.2f} %). With the sd κ / √s (REML over the tracks, the jackknife added) "
         f"κ is steady: pooled over the scenarios' {n} batches {1e3 * kappa:.2f} × 10⁻³, over "
         f"the independent samples' {s_n} {1e3 * s_kappa:.2f} × 10⁻³ (two pairs, one of them "
         "one unit's whose c differ by 7 %). `railopt.wheelsets.WHEELSET_MODEL_KAPPA` is set "
