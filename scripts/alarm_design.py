@@ -3,7 +3,7 @@
 For a site charted for ``--batches`` batches after its baselines, with each batch's own
 sd σ (its runs and unit: ``assessment.json``'s interval less the shared part) and the
 baselines' shared error τ (``baseline_sd_percent``; with a unit of the fleet per batch
-about 2.2 points over √(number of baselines), 1.12 at four on
+about 2.6 points over √(number of baselines), 1.32 at four on
 ``docs/network-study.md``), the chance of a false alarm on a healthy site
 (:func:`railopt.monitor.false_alarm_chance`) and the chance that a sudden loss of
 ``--loss`` % alarms within 4 batches (:func:`railopt.monitor.detection_delays`,
