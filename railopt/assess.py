@@ -103,6 +103,7 @@ def batch_properties(
     """
     from .calibration import calibrate
     from .calibration import globals as _globals
+    from .refine import refine_bogie
 
     # On a carriage batch the half-car's speeds come from the carriage problem; its body
     # masses are the site means (Section 6.2) unless halfcar_masses="calibrated".
@@ -126,8 +127,6 @@ def batch_properties(
             own = calibrate(batch, method=method).properties
             own, info = _globals.calibrate_globals(batch, own)
             if refine:  # the unit's ratios, pinned on the carriage's two bogies
-                from .refine import refine_bogie
-
                 own = refine_bogie(batch, own, "carriage", prior_cov=info["phi_cov"][0]).properties
             props = replace(props, global_=dict(own.global_))
     prior_cov = phi_cov if phi_cov is not None else prior_cov
@@ -137,8 +136,6 @@ def batch_properties(
     # figures: README, "Limits"). The site-mean half-car takes the refined globals above.
     carriage_masses = model == "carriage" or halfcar_masses == "calibrated"
     if refine and carriage_masses and batch.vehicle.model == CARRIAGE:
-        from .refine import refine_bogie
-
         refined = refine_bogie(batch, props, "carriage", prior_cov=prior_cov)
         props = refined.properties
     return calib, props, refined, phi_cov

@@ -85,12 +85,17 @@ class WheelsetEvidence:
         """Variance of ln c the model errors leave on the inertia part (module doc)."""
         return WHEELSET_MODEL_KAPPA**2 / self.inertia_share()
 
+    def leave_one_out(self) -> np.ndarray:
+        """The compliance of all runs but one, for each run, m/N."""
+        n = len(self.sums)
+        return np.array([self.compliance(np.delete(np.arange(n), i)) for i in range(n)])
+
     def log_variance(self) -> float:
         """Jackknife variance of ln c over the runs (0 with fewer than 3)."""
         n = len(self.sums)
         if n < 3:
             return 0.0
-        loo = np.log([self.compliance(np.delete(np.arange(n), i)) for i in range(n)])
+        loo = np.log(self.leave_one_out())
         return float((n - 1) / n * np.sum((loo - loo.mean()) ** 2))
 
 
@@ -135,9 +140,7 @@ def wheelset_evidence(profiles, bridge_length_m: float, m_w: float, band_hz: flo
     ev = WheelsetEvidence(np.array(list(per_run.values())))
     # Its log and jackknife need every leave-one-out compliance positive (else no evidence:
     # a NaN would pass silently into D).
-    n = len(ev.sums)
-    loo = [ev.compliance(np.delete(np.arange(n), i)) for i in range(n)]
-    ok = ev.compliance() > 0 and min(loo) > 0 and np.isfinite(ev.log_variance())
+    ok = ev.compliance() > 0 and ev.leave_one_out().min() > 0 and np.isfinite(ev.log_variance())
     ok = ok and ev.r2() >= MIN_COMPLIANCE_R2  # the loads explain the difference
     ok = ok and ev.inertia_share() > 0  # the evidence is the inertia's (module doc)
     return ev if ok else None

@@ -298,14 +298,20 @@ def _culvert_ratios(records) -> dict:
     return {"mw_pct": 100 * np.expm1(d[2] - h[2]), "c_pct": 100 * np.expm1(d[1] - h[1])}
 
 
+def _record(track: str, ev, m_w_true: float, m_w: float) -> list:
+    """A batch's wheelset record: its track, ln c, ln(m_w,true / m_w), the jackknife
+    variance of ln c and its inertia share (railopt.wheelsets)."""
+    return [track, float(np.log(ev.compliance())), float(np.log(m_w_true / m_w)),
+            ev.log_variance(), ev.inertia_share()]  # fmt: skip
+
+
 def _wheelset_record(path: Path, props) -> list | None:
     """A sample batch's record for :func:`wheelset_spread` (None without evidence)."""
     ev = WHEELSET_EVIDENCE.get(str(path))
     if ev is None:
         return None
-    ratio = _truth(path)["global_actual"]["m_w"] / props.global_["m_w"]
-    return [path.parent.name, float(np.log(ev.compliance())), float(np.log(ratio)),
-            ev.log_variance(), ev.inertia_share()]  # fmt: skip
+    m_w_true = _truth(path)["global_actual"]["m_w"]
+    return _record(path.parent.name, ev, m_w_true, props.global_["m_w"])
 
 
 def _wheelset_row(path: Path, props) -> list:
@@ -507,10 +513,17 @@ def wheelset_records(result) -> list:
             continue
         t = _truth(Path(b.path))
         m_w = b.analysis.properties.global_["m_w"]
-        out.append([f"{b.site_id}/{t['profile_id']}", float(np.log(ev.compliance())),
-                    float(np.log(t["global_actual"]["m_w"] / m_w)), ev.log_variance(),
-                    ev.inertia_share()])  # fmt: skip
+        out.append(_record(f"{b.site_id}/{t['profile_id']}", ev, t["global_actual"]["m_w"], m_w))
     return out
+
+
+def _by_track(records) -> dict:
+    """Wheelset records grouped by track: ``(ln c − ln(m_w,true / m_w), jackknife
+    variance, inertia share)`` of each batch."""
+    by_track: dict = {}
+    for track, lc, lm, var, share in records:
+        by_track.setdefault(track, []).append((lc - lm, var, share))
+    return by_track
 
 
 def wheelset_kappa(records) -> tuple[float, int]:
@@ -519,10 +532,7 @@ def wheelset_kappa(records) -> tuple[float, int]:
     tracks with two batches or more, and the batches used."""
     from scipy.optimize import minimize_scalar
 
-    by_track: dict = {}
-    for track, lc, lm, var, share in records:
-        by_track.setdefault(track, []).append((lc - lm, var, share))
-    groups = [np.array(rows) for rows in by_track.values() if len(rows) > 1]
+    groups = [np.array(rows) for rows in _by_track(records).values() if len(rows) > 1]
     if not groups:
         return float("nan"), 0
 
@@ -542,16 +552,14 @@ def wheelset_kappa(records) -> tuple[float, int]:
 def wheelset_spread(records) -> tuple[float, int]:
     """Sd of ``ln c − ln(m_w,true / m_w)`` within each track, pooled over the tracks, less
     the runs' jackknife share (one sd for every batch, whatever its inertia share)."""
-    by_track: dict = {}
-    for track, lc, lm, var, *_ in records:
-        by_track.setdefault(track, []).append((lc - lm, var))
+    by_track = _by_track(records)
     ss = dof = jack = 0.0
     for rows in by_track.values():
         if len(rows) < 2:
             continue
-        r = np.array([x for x, _ in rows])
+        r = np.array([x for x, *_ in rows])
         ss, dof = ss + float(np.sum((r - r.mean()) ** 2)), dof + len(r) - 1
-        jack += float(np.sum([v for _, v in rows])) * (len(r) - 1) / len(r)
+        jack += float(np.sum([v for _, v, _ in rows])) * (len(r) - 1) / len(r)
     if dof == 0:
         return float("nan"), 0
     return float(np.sqrt(max(ss - jack, 0.0) / dof)), int(dof + len(by_track))
@@ -845,15 +853,12 @@ def wheelset_experiment() -> tuple[float, float, float]:
 def _track_deviations(records) -> list:
     """``[s, |deviation|]`` per batch: its ln c − ln(m_w,true / m_w) from its track's mean,
     scaled by √(n / (n − 1)) (n batches on the track), against its inertia share s."""
-    by_track: dict = {}
-    for track, lc, lm, _, share in records:
-        by_track.setdefault(track, []).append((lc - lm, share))
     out = []
-    for rows in by_track.values():
+    for rows in _by_track(records).values():
         if len(rows) > 1:
             e = np.array([r[0] for r in rows])
             dev = (e - e.mean()) * np.sqrt(len(e) / (len(e) - 1))
-            out += [[r[1], abs(d)] for r, d in zip(rows, dev, strict=True)]
+            out += [[r[2], abs(d)] for r, d in zip(rows, dev, strict=True)]
     return out
 
 
