@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from railopt.profiles import BatchProfiles, RunProfile
 from railopt.vehicle_uncertainty import PHI_KEYS, VehicleUncertainty
 from railopt.wheelsets import (
+    MAX_PRIOR_Z,
     WHEELSET_MODEL_KAPPA,
     WheelsetEvidence,
     wheelset_evidence,
@@ -94,9 +95,12 @@ def test_two_batches_split_the_measured_ratio_shrunk_by_the_prior(r, sd, track, 
     assert wl.cov[1, 1] - 2 * wl.cov[0, 1] + wl.cov[0, 0] == pytest.approx(
         2 * sd**2 * 2 * s2 / (2 * sd**2 + 2 * s2), rel=1e-6
     )
-    assert wl.applied
+    # Applied unless the ratio is more than MAX_PRIOR_Z of its sds (2 sd² + 2 σ²): a
+    # firm measurement and a tight prior refuse a large ratio (the track changed).
+    assert wl.applied == (abs(r) <= MAX_PRIOR_Z * np.sqrt(2 * sd**2 + 2 * s2))
     P = 8000 + 1300 + 1800
-    assert wl.factors[1] == pytest.approx(P / (P + 1800 * (np.exp(delta / 2) - 1)), rel=1e-8)
+    moved = P / (P + 1800 * (np.exp(delta / 2) - 1)) if wl.applied else 1.0
+    assert wl.factors[1] == pytest.approx(moved, rel=1e-8)
 
 
 def test_one_named_unit_is_moved_alike():
