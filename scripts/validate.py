@@ -20,6 +20,8 @@ Pages:
   NLP spends its time (``scripts/compare_solvers.py``).
 - ``solvers-all``: the Newmark-constrained NLP against the condensed problem on every
   scenario of ``problems/`` (``docs/solvers-all.md``): the same optimum, iterations, time.
+- ``seeds``: the fleet-variety scenarios drawn again on other seeds, as recorded and with
+  the true globals: bias against one draw's scatter (``docs/seeds.md``).
 - ``coverage``: the intervals' coverage over every scenario page present
   (``docs/coverage.md``; read from the pages' JSON beside them).
 
@@ -44,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 
 from railopt.assess import assess, assessment_json  # noqa: E402
 from railopt.batch import read_batch  # noqa: E402
-from railopt.blindtest import coverage, run_blind_test  # noqa: E402
+from railopt.blindtest import coverage, run_blind_test, score  # noqa: E402
 from railopt.calibration import calibrate  # noqa: E402
 from railopt.calibration.globals import GLOBAL_KEYS, UNIT_SD, calibrate_globals  # noqa: E402
 from railopt.damage import METHOD_SD_LOG  # noqa: E402
@@ -582,35 +584,53 @@ intervals then left (the runs' and the method's floor) hold the truth (points):
 FLOOR_MAX_WIDTH = 5.0
 
 
-def known_globals_section(name: str) -> tuple[str, dict]:
-    """D of a scenario's batches with their true globals taken as exact: the page's
-    section and its figures for the scenario's JSON."""
-    src = ROOT / "out" / "validate" / name
+def known_scores(src: Path, model: str = "carriage", halfcar_masses: str = "site-mean") -> list:
+    """Blind-test scores of the batches simulated under ``src/batches`` with each batch's
+    true globals written into a copy of its batch.json (``src/known-globals``) and taken
+    as exact (``--globals off``; the runs' body masses still calibrated)."""
     folders = sorted(p for p in (src / "batches").iterdir() if (p / "batch.json").exists())
     copies = [_edited(f, src, "known-globals", _true_globals) for f in folders]
-    result = assess([(str(p), read_batch(p)) for p in copies], workers=2, globals_mode="off")
-    rows, errors, held, logs = [], [], [], []
-    for b in assessment_json(result)["batches"]:
-        t = _truth(Path(b["path"]))
-        if not t["damage_percent"] > 0 or b.get("D1_percent") is None:
-            continue
-        row = [Path(b["path"]).name]
-        for i in (1, 2):
-            d, ci, true = b[f"D{i}_percent"], b[f"D{i}_ci95"], t[f"d{i}_true"]
-            errors.append(d - true)
-            held.append(ci is not None and ci[0] <= true <= ci[1])
-            if ci is not None and ci[1] - ci[0] <= FLOOR_MAX_WIDTH:
-                logs.append(np.log((1 - d / 100) / (1 - true / 100)))
-            row += [true, d, _ci(ci), d - true]
-        rows.append(row)
-    head = ["batch", "d1_true", "D1", "D1 95 %", "D1 err", "d2_true", "D2", "D2 95 %", "D2 err"]
-    stats = {
+    result = assess(
+        [(str(p), read_batch(p)) for p in copies],
+        model=model,
+        halfcar_masses=halfcar_masses,
+        workers=2,
+        globals_mode="off",
+    )
+    return [s for s in score(result, model) if s.damage_percent > 0 and s.D1 is not None]
+
+
+def _known_stats(scores) -> dict:
+    errors = [e for s in scores for e in (s.err1, s.err2)]
+    held = [
+        ci is not None and ci[0] <= true <= ci[1]
+        for s in scores
+        for ci, true in ((s.D1_ci95, s.d1_true), (s.D2_ci95, s.d2_true))
+    ]
+    logs = [
+        np.log((1 - d / 100) / (1 - true / 100))
+        for s in scores
+        for d, ci, true in ((s.D1, s.D1_ci95, s.d1_true), (s.D2, s.D2_ci95, s.d2_true))
+        if ci is not None and ci[1] - ci[0] <= FLOOR_MAX_WIDTH
+    ]
+    return {
         "known_max_error": max(map(abs, errors)) if errors else None,
         "known_held": int(sum(held)),
         "known_n": len(held),
         "known_rms_log": float(np.sqrt(np.mean(np.square(logs)))) if logs else None,
     }
-    return KNOWN_GLOBALS_TEXT + markdown_table(head, rows), stats
+
+
+def known_globals_section(name: str) -> tuple[str, dict]:
+    """D of a scenario's batches with their true globals taken as exact: the page's
+    section and its figures for the scenario's JSON."""
+    scores = known_scores(ROOT / "out" / "validate" / name)
+    rows = [
+        [s.batch, s.d1_true, s.D1, _ci(s.D1_ci95), s.err1, s.d2_true, s.D2, _ci(s.D2_ci95), s.err2]
+        for s in scores
+    ]
+    head = ["batch", "d1_true", "D1", "D1 95 %", "D1 err", "d2_true", "D2", "D2 95 %", "D2 err"]
+    return KNOWN_GLOBALS_TEXT + markdown_table(head, rows), _known_stats(scores)
 
 
 BRIDGE_TRUTH_TEXT = """
@@ -730,6 +750,114 @@ def figure(scores, path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+#: Scenarios measured again on other seeds (track, units, runs and noise drawn afresh;
+#: offset 0 is the scenario's own page): whether what one page shows is the method's
+#: bias or one draw's scatter.
+SEED_SCENARIOS = (
+    "fleet-deck-track",
+    "fleet-transition",
+    "fleet-bearings",
+    "fleet-culvert-6m",
+    "fleet-culvert-6m-slow",
+    "fleet-culvert-8m-noisy",
+)
+SEED_OFFSETS = (0, 1, 2, 3)
+
+SEEDS_TEXT = """
+Each fleet-variety scenario drawn again on other seeds (the scenario's seed plus
+the offset: its track, units, runs and noise afresh; offset 0 is its own page) and
+assessed twice, as recorded (the default configuration) and with each batch's true
+globals taken as exact (`--globals off`). A scenario page shows one draw; over the
+draws, the mean error is what the method keeps (its bias) and the sd what one draw
+adds. Errors of D1 and D2 (points) over every damaged indicator of every draw:
+
+"""
+
+
+def _seed_scores(name: str, k: int) -> tuple[list, list]:
+    """Default and known-globals scores of scenario ``name`` on its seed plus ``k``."""
+    problem = ROOT / "problems" / SCENARIOS[name]
+    src = ROOT / "out" / "validate" / (name if k == 0 else f"seeds/{name}-{k}")
+    seed = None if k == 0 else int(load_scenario(problem)["scenario"]["seed"]) + k
+    scores, _ = run_blind_test(src, seed=seed, problem=problem, models=("carriage",))
+    return [s for s in scores if s.damage_percent > 0 and s.D1 is not None], known_scores(src)
+
+
+def _seed_stats(scores) -> dict:
+    e = np.array([x for s in scores for x in (s.err1, s.err2)])
+    held = [
+        ci is not None and ci[0] <= t <= ci[1]
+        for s in scores
+        for ci, t in ((s.D1_ci95, s.d1_true), (s.D2_ci95, s.d2_true))
+    ]
+    return {
+        "n": int(e.size),
+        "mean": float(e.mean()),
+        "sd": float(e.std(ddof=1)),
+        "max": float(np.abs(e).max()),
+        "within_1": int(np.sum(np.abs(e) <= 1.0)),
+        "held": int(sum(held)),
+        "errors": e.tolist(),
+    }
+
+
+def seeds_figure(stats: dict, path: Path) -> None:
+    """Each draw's D errors per scenario, as recorded and with the true globals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    labels = {"default": "as recorded", "known": "true globals"}
+    for i, st in enumerate(stats.values()):
+        for dx, mode, colour in ((-0.15, "default", "C0"), (0.15, "known", "C1")):
+            e = st[mode]["errors"]
+            label = None if i else labels[mode]
+            ax.plot(np.full(len(e), i + dx), e, "o", ms=3, alpha=0.6, color=colour, label=label)
+            ax.plot([i + dx - 0.1, i + dx + 0.1], [st[mode]["mean"]] * 2, color=colour, lw=2)
+    ax.axhline(0, color="k", lw=0.8)
+    for y in (-1, 1):
+        ax.axhline(y, color="k", lw=0.5, ls="--")
+    ax.set_xticks(range(len(stats)), [n.removeprefix("fleet-") for n in stats], rotation=20)
+    ax.set_ylabel("D error (points), bar: mean")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def page_seeds(out: Path) -> None:
+    t0 = time.perf_counter()
+    stats = {}
+    for name in SEED_SCENARIOS:
+        drawn = [_seed_scores(name, k) for k in SEED_OFFSETS]
+        stats[name] = {
+            mode: _seed_stats([s for d in drawn for s in d[i]])
+            for i, mode in enumerate(("default", "known"))
+        }
+    rows = [
+        [name, len(SEED_OFFSETS)]
+        + [f(st[m]) for m in ("default", "known") for f in (
+            lambda x: x["mean"], lambda x: x["sd"], lambda x: x["max"],
+            lambda x: f"{x['within_1']}/{x['n']}", lambda x: f"{x['held']}/{x['n']}")]
+        for name, st in stats.items()
+    ]  # fmt: skip
+    head = ["scenario", "draws"] + [
+        f"{m} {c}" for m in ("recorded:", "true globals:")
+        for c in ("mean", "sd", "max", "within 1", "held")
+    ]  # fmt: skip
+    offsets = ",".join(map(str, SEED_OFFSETS))
+    command = "python scripts/validate.py --pages seeds"
+    body = header("D over several draws of each scenario", command, time.perf_counter() - t0)
+    body += SEEDS_TEXT + markdown_table(head, rows)
+    body += f"\n\nSeed offsets {offsets}.\n\n![errors per draw](./seeds.png)\n"
+    seeds_figure(stats, out / "seeds.png")
+    (out / "seeds.md").write_text(body)
+    (out / "seeds.json").write_text(json.dumps(stats))
 
 
 def page_coverage(out: Path) -> None:
@@ -1194,7 +1322,8 @@ SOLVER_PAIR = ("ipopt-constrained", "ipopt-condensed")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
-        "--pages", default=",".join(["fleet", *SCENARIOS, "solvers", "solvers-all", "coverage"])
+        "--pages",
+        default=",".join(["fleet", *SCENARIOS, "seeds", "solvers", "solvers-all", "coverage"]),
     )
     args = ap.parse_args(argv)
     DOCS.mkdir(exist_ok=True)
@@ -1204,6 +1333,8 @@ def main(argv=None) -> int:
             page_fleet(DOCS)
         elif page == "coverage":
             page_coverage(DOCS)
+        elif page == "seeds":
+            page_seeds(DOCS)
         elif page == "solvers":
             page_solvers(DOCS)
         elif page == "solvers-all":
