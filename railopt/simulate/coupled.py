@@ -353,6 +353,123 @@ def _initial_state(solver, vehicle, profile, v: float, x0, shapes, rp0, rpp0):
     return q, sv, qdd, z0, zd0, P0 + dP
 
 
+@dataclass(frozen=True, eq=False)
+class _Contacts:
+    """The wheels' contact kinematics over a run's integration steps (``na`` axles)."""
+
+    X: np.ndarray  # (steps, na) positions, m
+    IDX: np.ndarray  # (steps, na, 4) rail DOFs of the contact elements (n: grounded)
+    W: np.ndarray  # (steps, na, 4) Hermite shape values N_j(x_j)
+    dW: np.ndarray  # their slope N'_j
+    NS: np.ndarray  # (steps, 3, na, 4) N, N', N''
+    R: np.ndarray  # (steps, na) unloaded profile r(x_j), m
+    Rp: np.ndarray  # its slope r'
+    Rpp: np.ndarray  # its curvature r''
+
+
+def _contacts(st: Structure, vehicle: LinearVehicle, profile: Profile, X) -> _Contacts:
+    IDX, W, dW, d2W = st.contact.shape(X)
+    IDX = np.where(IDX == GROUND, st.n, IDX)
+    NS = np.stack([W, dW, d2W], axis=1)
+    return _Contacts(X, IDX, W, dW, NS, profile(X), profile(X, 1), profile(X, 2))
+
+
+@dataclass
+class _MarchState:
+    """The structure's Newmark state (whole structure, one dummy DOF at the end), the
+    sprung state and the last contact loads, carried from one window to the next."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    sv: np.ndarray
+    f_prev: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Operators:
+    """What every step of a run applies (:func:`_contact_operator`, the profile's part
+    ``O_rr`` of the contact equations and the Newmark update ``Mup``)."""
+
+    T_sv: np.ndarray
+    T_nl: np.ndarray
+    MGv: np.ndarray
+    Mup: np.ndarray
+    O_rr: np.ndarray
+    substeps: int
+
+
+def _segment(win: Window, c: _Contacts, ops: _Operators, k0: int, k1: int, st: _MarchState,
+             out_sv, out_P, out_G) -> None:  # fmt: skip
+    """Steps ``k0 … k1 − 1`` on one window of track: the state advanced in place and the
+    output samples among them written to ``out_*``."""
+    na, nw = c.X.shape[1], win.n
+    # Local DOF indices of the contacts for steps k0 − 1 … k1 − 1.
+    IDXl = c.IDX[k0 - 1 : k1] - win.lo
+    outside = (IDXl < 0) | (IDXl >= nw)
+    if np.any(outside & (c.IDX[k0 - 1 : k1] != len(st.q) - 1)):  # pragma: no cover
+        raise RuntimeError("a wheel left the structure window")
+    IDXl[outside] = nw
+    CIDXl = win.colmap[IDXl]
+    changed = np.any(CIDXl[1:] != CIDXl[:-1], axis=2)
+    any_changed = np.any(changed, axis=1)
+    IDXf = IDXl.reshape(len(IDXl), 4 * na)
+    # Shape vectors of the steps k0 … k1 − 1 as block matrices over the wheels:
+    # WB[(j, k), (j, c)] = (N, N', N'')_c[j, k], NB[(j, k), j] = N[j, k].
+    seg = c.NS[k0:k1]
+    WB = np.zeros((k1 - k0, na, 4, na, 3))
+    for j in range(na):
+        WB[:, j, :, j, :] = seg[:, :, j, :].transpose(0, 2, 1)
+    WB = WB.reshape(k1 - k0, 4 * na, 3 * na)
+    NB = np.ascontiguousarray(WB[:, :, 0::3])
+    # o = T_sv sv + TW (q, q̇, q̈, qs) at the contact DOFs + O_rr, and the contact
+    # matrix and the sprung state's ΔP term from MG K̂⁻¹[contacts, contacts] NB.
+    TW = np.matmul(ops.T_nl.reshape(1, -1, 3 * na), WB.transpose(0, 2, 1))
+    TW = TW.reshape(k1 - k0, -1, 4, 4 * na).reshape(k1 - k0, -1, 16 * na)
+    MG = np.matmul(ops.MGv, WB.transpose(0, 2, 1))
+    lo, hi = win.lo, win.hi
+    Y = np.zeros((5, nw + 1))  # q, q̇, q̈, the prediction qs, and Δq
+    Y[0, :nw], Y[1, :nw], Y[2, :nw] = st.q[lo:hi], st.qd[lo:hi], st.qdd[lo:hi]
+    qs, dq = Y[3], Y[4]
+    c_out = win.K_out @ st.q[:-1]
+    Xs = Y[:2].reshape(-1)
+    rows = np.ascontiguousarray(win.ZT[CIDXl[0].ravel()])
+    Zs = rows[:, IDXf[0]]
+    Zf = st.f_prev @ rows  # K̂⁻¹ of the last contact loads
+    hx = np.empty(nw + 1)
+    matvec = _csr_matvec(win.H, Xs, hx)
+    eye, sv, f_prev = np.eye(na), st.sv, st.f_prev
+    for m, k in enumerate(range(k0, k1), start=1):
+        s_ = k - k0
+        idx = IDXf[m]
+        x, info = dpbtrs(win.cb, matvec()[:nw] + c_out, overwrite_b=True)
+        qs[:nw] = x
+        qs += Zf
+        if any_changed[m - 1]:
+            for j in np.flatnonzero(changed[m - 1]):
+                rows[4 * j : 4 * j + 4] = win.ZT[CIDXl[m, j]]
+            Zs = rows[:, idx]
+        o = ops.T_sv @ sv + TW[s_] @ Y[:4, idx].ravel() + ops.O_rr[k]
+        B = MG[s_] @ Zs @ NB[s_]
+        _, _, P, info = dgesv(eye + B[:na], o[:na])
+        f_prev = NB[s_] @ P
+        Zf = f_prev @ rows
+        # New state: q' = qs + K̂⁻¹ N P, then Newmark acceleration and velocity.
+        np.subtract(qs, Y[0], out=dq)
+        dq += Zf
+        Y[:3] = ops.Mup @ Y
+        sv = o[na:] + B[na:] @ P
+        if k % ops.substeps == 0:
+            i = k // ops.substeps
+            out_sv[i], out_P[i] = sv, P
+            out_G[i] = Y[:2, idx]
+    # Back to the whole structure; DOFs that the next window leaves out stay put.
+    st.q[lo:hi], st.qd[lo:hi], st.qdd[lo:hi] = Y[0, :nw], Y[1, :nw], Y[2, :nw]
+    st.qd[:lo] = st.qd[hi:] = 0.0
+    st.qdd[:lo] = st.qdd[hi:] = 0.0
+    st.sv, st.f_prev = sv, f_prev
+
+
 def simulate_run(
     solver: StructureSolver,
     vehicle: LinearVehicle,
@@ -385,134 +502,57 @@ def simulate_run(
     -------
     RunRecord
     """
-    st = solver.structure
-    n, ns, na = st.n, vehicle.M.shape[0], vehicle.n_axles
-    dt = solver.dt
+    ns, na, v = vehicle.M.shape[0], vehicle.n_axles, float(speed)
     n_steps = (n_out - 1) * substeps
-    t = dt * np.arange(n_steps + 1)
-    X = x1_start + speed * t[:, None] - vehicle.axle_offsets_m[None, :]
-    IDX, W, dW, d2W = st.contact.shape(X)
-    IDX = np.where(IDX == GROUND, n, IDX)
-    R = profile(X)
-
-    Rp = profile(X, 1)
-    Rpp = profile(X, 2)
-    NS = np.stack([W, dW, d2W], axis=1)  # (steps, 3, na, 4)
-    T_sv, T_rr, T_nl, t_const, MGv, Mup = _contact_operator(solver, vehicle, float(speed))
-    v = float(speed)
-    RR = np.concatenate([R, Rp, Rpp], axis=1)  # (steps, 3 na)
-    O_rr = RR @ T_rr.T + t_const  # (steps, n_o)
-    eye = np.eye(na)
+    t = solver.dt * np.arange(n_steps + 1)
+    c = _contacts(solver.structure, vehicle, profile,
+                  x1_start + v * t[:, None] - vehicle.axle_offsets_m[None, :])  # fmt: skip
+    T_sv, T_rr, T_nl, t_const, MGv, Mup = _contact_operator(solver, vehicle, v)
+    O_rr = np.concatenate([c.R, c.Rp, c.Rpp], axis=1) @ T_rr.T + t_const  # (steps, n_o)
+    ops = _Operators(T_sv, T_nl, MGv, Mup, O_rr, substeps)
     # Initial state: static equilibrium, at speed.
+    IDX0 = c.IDX[0]
     q, sv, qdd, z0, zd0, P0 = _initial_state(
-        solver, vehicle, profile, v, X[0], (IDX[0], W[0], dW[0], d2W[0]), Rp[0], Rpp[0]
+        solver, vehicle, profile, v, c.X[0], (IDX0, c.W[0], c.dW[0], c.NS[0, 2]), c.Rp[0], c.Rpp[0]
     )
-    acc = np.array(vehicle.acc_dofs)
-    rate = ns + np.array(vehicle.rate_dofs)
-    accs = 2 * ns + acc
-    out_acc = np.empty((n_out, len(acc)))
-    out_rate = np.empty((n_out, len(rate)))
-    out_z = np.empty((n_out, na))
-    out_zd = np.empty((n_out, na))
-    out_P = np.empty((n_out, na))
-    out_acc[0], out_rate[0], out_z[0], out_zd[0], out_P[0] = (
-        sv[accs],
-        sv[rate],
-        z0,
-        zd0,
-        P0,
-    )
-
     # The structure's history in trapezoidal form (equivalent to average-acceleration
     # Newmark when every step is in equilibrium): K̂ q' = H (q, q̇) + f + f', with f the
     # contact loads of the previous step: one sparse product and one banded solve per
     # step, over the window of track around the vehicle.
-    qdd_g = qdd
-    qd_g = np.zeros(n + 1)
-    q_g = q
-    lo_k, hi_k = solver.windows_for(X[:, -1], X[:, 0])
-    cuts = np.flatnonzero((np.diff(lo_k[1:]) != 0) | (np.diff(hi_k[1:]) != 0)) + 2
-    bounds = [1, *cuts.tolist(), n_steps + 1]
-    f_prev = (W[0] * P0[:, None]).ravel()
+    state = _MarchState(
+        q, np.zeros(solver.structure.n + 1), qdd, sv, (c.W[0] * P0[:, None]).ravel()
+    )
     # Per output sample: the sprung state, the contact forces and (q, q̇) at the contact
     # DOFs (the wheel kinematics are formed after the loop).
     out_sv = np.empty((n_out, 3 * ns))
+    out_sv[0] = sv
+    out_P = np.empty((n_out, na))
+    out_P[0] = P0
     out_G = np.zeros((n_out, 2, 4 * na))
+    lo_k, hi_k = solver.windows_for(c.X[:, -1], c.X[:, 0])
+    cuts = np.flatnonzero((np.diff(lo_k[1:]) != 0) | (np.diff(hi_k[1:]) != 0)) + 2
+    bounds = [1, *cuts.tolist(), n_steps + 1]
     for k0, k1 in zip(bounds[:-1], bounds[1:], strict=False):
-        if k1 <= k0:
-            continue
-        lo, hi = int(lo_k[k0]), int(hi_k[k0])
-        win = solver.window(lo, hi)
-        nw = win.n
-        # Local DOF indices of the contacts for steps k0 − 1 … k1 − 1.
-        IDXl = IDX[k0 - 1 : k1] - lo
-        outside = (IDXl < 0) | (IDXl >= nw)
-        if np.any(outside & (IDX[k0 - 1 : k1] != n)):  # pragma: no cover - window too short
-            raise RuntimeError("a wheel left the structure window")
-        IDXl[outside] = nw
-        CIDXl = win.colmap[IDXl]
-        changed = np.any(CIDXl[1:] != CIDXl[:-1], axis=2)
-        any_changed = np.any(changed, axis=1)
-        IDXf = IDXl.reshape(len(IDXl), 4 * na)
-        # Shape vectors of the steps k0 … k1 − 1 as block matrices over the wheels:
-        # WB[(j, k), (j, c)] = (N, N', N'')_c[j, k], NB[(j, k), j] = N[j, k].
-        seg = NS[k0:k1]
-        WB = np.zeros((k1 - k0, na, 4, na, 3))
-        for j in range(na):
-            WB[:, j, :, j, :] = seg[:, :, j, :].transpose(0, 2, 1)
-        WB = WB.reshape(k1 - k0, 4 * na, 3 * na)
-        NB = np.ascontiguousarray(WB[:, :, 0::3])
-        # o = T_sv sv + TW (q, q̇, q̈, qs) at the contact DOFs + O_rr, and the contact
-        # matrix and the sprung state's ΔP term from MG K̂⁻¹[contacts, contacts] NB.
-        TW = np.matmul(T_nl.reshape(1, -1, 3 * na), WB.transpose(0, 2, 1))
-        TW = TW.reshape(k1 - k0, -1, 4, 4 * na).reshape(k1 - k0, -1, 16 * na)
-        MG = np.matmul(MGv, WB.transpose(0, 2, 1))
-        H, ZT, cb = win.H, win.ZT, win.cb
-        Y = np.zeros((5, nw + 1))  # q, q̇, q̈, the prediction qs, and Δq
-        Y[0, :nw], Y[1, :nw], Y[2, :nw] = q_g[lo:hi], qd_g[lo:hi], qdd_g[lo:hi]
-        qs, dq = Y[3], Y[4]
-        c_out = win.K_out @ q_g[:n]
-        Xs = Y[:2].reshape(-1)
-        rows = np.ascontiguousarray(ZT[CIDXl[0].ravel()])
-        Zs = rows[:, IDXf[0]]
-        Zf = f_prev @ rows  # K̂⁻¹ of the last contact loads
-        hx = np.empty(nw + 1)
-        matvec = _csr_matvec(H, Xs, hx)
-        for m, k in enumerate(range(k0, k1), start=1):
-            s_ = k - k0
-            idx = IDXf[m]
-            x, info = dpbtrs(cb, matvec()[:nw] + c_out, overwrite_b=True)
-            qs[:nw] = x
-            qs += Zf
-            if any_changed[m - 1]:
-                for j in np.flatnonzero(changed[m - 1]):
-                    rows[4 * j : 4 * j + 4] = ZT[CIDXl[m, j]]
-                Zs = rows[:, idx]
-            o = T_sv @ sv + TW[s_] @ Y[:4, idx].ravel() + O_rr[k]
-            B = MG[s_] @ Zs @ NB[s_]
-            _, _, P, info = dgesv(eye + B[:na], o[:na])
-            f_prev = NB[s_] @ P
-            Zf = f_prev @ rows
-            # New state: q' = qs + K̂⁻¹ N P, then Newmark acceleration and velocity.
-            np.subtract(qs, Y[0], out=dq)
-            dq += Zf
-            Y[:3] = Mup @ Y
-            sv = o[na:] + B[na:] @ P
-            if k % substeps == 0:
-                i = k // substeps
-                out_sv[i], out_P[i] = sv, P
-                out_G[i] = Y[:2, idx]
-        # Back to the whole structure; DOFs that the next window leaves out stay put.
-        q_g[lo:hi], qd_g[lo:hi], qdd_g[lo:hi] = Y[0, :nw], Y[1, :nw], Y[2, :nw]
-        qd_g[:lo] = qd_g[hi:] = 0.0
-        qdd_g[:lo] = qdd_g[hi:] = 0.0
+        if k1 > k0:
+            win = solver.window(int(lo_k[k0]), int(hi_k[k0]))
+            _segment(win, c, ops, k0, k1, state, out_sv, out_P, out_G)
+    return _record(vehicle, c, v, t[::substeps][:n_out], substeps, out_sv, out_P, out_G, z0, zd0)
+
+
+def _record(vehicle, c: _Contacts, v, t_out, substeps, out_sv, out_P, out_G, z0, zd0):
+    """The run's record from the output samples of the march."""
+    ns, na, n_out = vehicle.M.shape[0], vehicle.n_axles, len(t_out)
+    acc = 2 * ns + np.array(vehicle.acc_dofs)
+    rate = ns + np.array(vehicle.rate_dofs)
     ko = substeps * np.arange(1, n_out)
     Gq, Gqd = out_G[1:, 0].reshape(-1, na, 4), out_G[1:, 1].reshape(-1, na, 4)
-    out_z[1:] = np.sum(W[ko] * Gq, 2) + R[ko]
-    out_zd[1:] = np.sum(W[ko] * Gqd + v * dW[ko] * Gq, 2) + v * Rp[ko]
-    out_acc[1:], out_rate[1:] = out_sv[1:, accs], out_sv[1:, rate]
+    out_z = np.empty((n_out, na))
+    out_zd = np.empty((n_out, na))
+    out_z[0], out_zd[0] = z0, zd0
+    out_z[1:] = np.sum(c.W[ko] * Gq, 2) + c.R[ko]
+    out_zd[1:] = np.sum(c.W[ko] * Gqd + v * c.dW[ko] * Gq, 2) + v * c.Rp[ko]
     signals = {}
     for b in range(len(acc)):
-        signals[f"bogie{b + 1}_acc"] = out_acc[:, b]
-        signals[f"bogie{b + 1}_pitch_rate"] = out_rate[:, b]
-    return RunRecord(t[::substeps][:n_out], signals, out_z, out_zd, out_P)
+        signals[f"bogie{b + 1}_acc"] = out_sv[:, acc[b]]
+        signals[f"bogie{b + 1}_pitch_rate"] = out_sv[:, rate[b]]
+    return RunRecord(t_out, signals, out_z, out_zd, out_P)
