@@ -466,23 +466,57 @@ def _one_unit_rows(analysed: dict) -> list:
     return rows
 
 
+#: Pages that also show the half-car with the carriage calibration's masses (make run's
+#: blind test, where its 2-point target is set), as recorded and with the true globals.
+HALFCAR_PAGES = ("blind-test",)
+
+HALFCAR_TEXT = """
+
+## The half-car with the carriage's masses
+
+The same batches assessed with the half-car (one bogie) and the runs' body masses of the
+carriage's calibration (`make run`'s third analysis), as recorded and with each batch's
+true globals taken as exact (as in the section above): the largest error (points), the
+RMS error and the intervals holding the truth:
+
+"""
+
+
+def halfcar_section(name: str, recorded: list) -> str:
+    """The half-car with the carriage's masses on a scenario: recorded and known globals
+    ("" where the page has none)."""
+    if not recorded:
+        return ""
+    known = known_scores(ROOT / "out" / "validate" / name, "halfcar", "calibrated")
+    rows = []
+    for label, scores in (("as recorded", recorded), ("true globals", known)):
+        e = np.array([x for s in scores if s.damage_percent > 0 for x in (s.err1, s.err2)])
+        held, n, _ = coverage(scores)
+        rows.append([label, float(np.abs(e).max()), float(np.sqrt(np.mean(e**2))), f"{held}/{n}"])
+    return HALFCAR_TEXT + markdown_table(["globals", "largest error", "RMS", "held"], rows)
+
+
 def page_scenario(out: Path, name: str) -> None:
     t0 = time.perf_counter()
     problem = ROOT / "problems" / SCENARIOS[name]
     results = {}
+    halfcar = name in HALFCAR_PAGES
     scores, text = run_blind_test(
         ROOT / "out" / "validate" / name,
         problem=problem,
-        models=("carriage",),
+        models=("carriage", "halfcar-calibrated-masses") if halfcar else ("carriage",),
         on_result=lambda model, res: results.setdefault(model, res),
     )
+    halfcar_text = halfcar_section(name, [s for s in scores if s.model != "carriage"])
+    scores = [s for s in scores if s.model == "carriage"]
     held, n, width = coverage(scores)
     body = header(f"Blind test: {name}", f"python scripts/validate.py --pages {name}",
                   time.perf_counter() - t0)  # fmt: skip
-    body += f"Scenario `problems/{SCENARIOS[name]}`, carriage, default configuration.\n\n"
+    models = "carriage and the half-car with its masses" if halfcar else "carriage"
+    body += f"Scenario `problems/{SCENARIOS[name]}`, {models}, default configuration.\n\n"
     levels, left = load_level_section(results["carriage"])
     known, known_stats = known_globals_section(name)
-    text += "\n\n" + levels + bridge_truth_section(name, scores) + known
+    text += "\n\n" + levels + bridge_truth_section(name, scores) + known + halfcar_text
     figure(scores, out / f"{name}.png", name)
     body += f"![D against the truth](./{name}.png)\n\n"
     (out / f"{name}.md").write_text(body + text + "\n")
