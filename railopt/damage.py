@@ -288,26 +288,30 @@ def _stats(il, route, what, shared):
     return value, boot, runs
 
 
-def speed_slope(ils: Sequence[InfluenceLine], route: str, what: str, shared=None) -> float:
-    """Relative change of a per-run statistic per m/s, pooled within batches (1/(m/s)).
+def speed_slope(
+    ils: Sequence[InfluenceLine], route: str, what: str, shared=None
+) -> tuple[float, float]:
+    """Relative change of a per-run statistic per m/s, pooled within batches, and its
+    standard error from the pooled residuals (1/(m/s)).
 
-    0 when the runs' speeds barely vary (pooled SD below :data:`MIN_SPEED_SD_MPS`) or the
-    route has no per-run statistics.
+    (0, 0) when the runs' speeds barely vary (pooled SD below :data:`MIN_SPEED_SD_MPS`),
+    the runs are too few to leave a residual or the route has no per-run statistics.
     """
-    num = den = 0.0
-    n = 0
+    pts = []
     for il in ils:
         vals = _stats(il, route, what, shared)[2]
         v = il.speeds_mps
         if len(vals) != len(v) or len(v) < 2:
-            return 0.0
-        dv = v - v.mean()
-        num += float(dv @ (vals / vals.mean() - 1.0))
-        den += float(dv @ dv)
-        n += len(v)
-    if n == 0 or den < n * MIN_SPEED_SD_MPS**2:
-        return 0.0
-    return num / den
+            return 0.0, 0.0
+        pts.append((v - v.mean(), vals / vals.mean() - 1.0))
+    dv, y = (np.concatenate(a) for a in zip(*pts, strict=True))
+    den = float(dv @ dv)
+    dof = len(dv) - len(pts) - 1  # a mean per batch and the slope
+    if den < len(dv) * MIN_SPEED_SD_MPS**2 or dof < 1:
+        return 0.0, 0.0
+    beta = float(dv @ y) / den
+    res = y - beta * dv
+    return beta, float(np.sqrt(res @ res / dof / den))
 
 
 def _adjusted(il, route, what, beta, v_ref, shared=None, factor=1.0):
@@ -358,6 +362,30 @@ def _equal_alpha(h, d, beta, v_ref, iterations: int = 30):
     return 100.0 * D
 
 
+def _point(il, baselines, route, what, beta, v_ref, shared, f):
+    """The pooled baselines' statistic and the batch's, with their replicates, adjusted
+    (:func:`_adjusted`; ``f``: the load-level factors, batch first)."""
+    h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
+    dvalue, db = _adjusted(il, route, what, beta, v_ref, shared, f[0])
+    return h, hb, dvalue, db
+
+
+def _slope_variance(il, baselines, route, what, slope, v_ref, shared, f) -> float:
+    """Var of ln(1 − D) from the speed slope's standard error: the slope is measured on
+    the runs (:func:`speed_slope`), so its error moves D along the speed adjustment and
+    the equal-α shift (one se each way, halved)."""
+    beta, se = slope
+    if beta == 0.0 or se == 0.0:
+        return 0.0
+    q = []
+    for b in (beta - se, beta + se):
+        h, _, d, _ = _point(il, baselines, route, what, b, v_ref, shared, f)
+        q.append(1.0 - float(_equal_alpha(h, d, b, v_ref)) / 100.0)
+    if min(q) <= 0:
+        return 0.0
+    return float((np.log(q[1]) - np.log(q[0])) ** 2 / 4.0)
+
+
 def _indicator(il, baselines, route, what, adjust=False, wheels=None):
     """Eq 24 on one statistic with its bootstrap interval (and the slope used).
 
@@ -366,11 +394,11 @@ def _indicator(il, baselines, route, what, adjust=False, wheels=None):
     unnamed unit, at one load level; otherwise at their wheelsets' measured levels
     (``wheels``, :func:`_wheelsets`) where those were applied.
     """
-    beta, v_ref, shared = 0.0, 0.0, None
+    beta, beta_se, v_ref, shared = 0.0, 0.0, 0.0, None
     if adjust:
         group = list({id(g): g for g in [il, *baselines]}.values())  # each batch once
         shared = _shared_offset(group, route)
-        beta = speed_slope(group, route, what, shared)
+        beta, beta_se = speed_slope(group, route, what, shared)
         v_ref = float(np.concatenate([g.speeds_mps for g in group]).mean())
     # One unit, unnamed (railopt.unit_match): the batches are put at one load level
     # (never a half-car standing for a carriage's bogie: railopt.assess.analyse_batch).
@@ -380,8 +408,7 @@ def _indicator(il, baselines, route, what, adjust=False, wheels=None):
     wl = wheels if adjust else None  # None where one unit (match) or no evidence
     if wl is not None and wl.applied:
         f = [a * b for a, b in zip(f, wl.factors, strict=True)]
-    h, hb = _pooled(baselines, route, what, beta, v_ref, shared, list(f[1:]))
-    dvalue, db = _adjusted(il, route, what, beta, v_ref, shared, f[0])
+    h, hb, dvalue, db = _point(il, baselines, route, what, beta, v_ref, shared, f)
     dval = float(_equal_alpha(h, dvalue, beta, v_ref))
     nb = min(len(db), len(hb))
     if nb >= 10:
@@ -398,7 +425,8 @@ def _indicator(il, baselines, route, what, adjust=False, wheels=None):
     else:
         var = ratio_variance(il.vehicle, vehicles, runs, what)
     floor = METHOD_SD_LOG**2 if adjust else 0.0
-    ci = widened(dval, ci, (var or 0.0) + floor)
+    slope = _slope_variance(il, baselines, route, what, (beta, beta_se), v_ref, shared, f)
+    ci = widened(dval, ci, (var or 0.0) + floor + slope)
     # What every later batch of the site shares: the baselines' runs and floor, and their
     # vehicles less what the batch cancels of them (a batch of a baseline's own unit).
     shared_var = baseline_variance(hb[:nb], runs, floor)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy import stats
 from test_influence import synthetic_batch
 
 from railopt.damage import (
@@ -19,9 +21,11 @@ from railopt.damage import (
     eq24,
     few_runs,
     gls_margin,
+    speed_slope,
 )
 from railopt.errors import InputError, RailoptError
 from railopt.influence import mr_il
+from railopt.influence.line import Line
 
 L, EI = 15.0, 5e9
 
@@ -275,3 +279,19 @@ def test_baselines_of_the_batchs_own_unit_are_used_at_its_load_level():
     expect = 100 * (1 - (1 - plain.D1_percent / 100) * f_h / f_d)
     assert res.D1_percent == pytest.approx(expect, abs=0.05)
     assert abs(res.D1_percent - plain.D1_percent) > 0.5  # the correction is there
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31), st.integers(4, 30), st.floats(-0.02, 0.02))
+def test_speed_slope_and_its_error_are_one_batchs_regression(seed, n, beta):
+    """One batch: the slope of its runs' relative statistic on speed and its standard
+    error are ordinary linear regression's (scipy.stats.linregress, n − 2 dof)."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(20.0, 40.0, n)
+    y = 1e-9 * (1 + beta * (v - v.mean()) + 0.03 * rng.standard_normal(n))
+    z = np.zeros(0)
+    line = Line(np.zeros(1), np.zeros(1), 1e-9, 1e-9, z, z, run_mid=y, run_area=y)
+    b, se = speed_slope([SimpleNamespace(lines={"cross": line}, speeds_mps=v)], "cross", "mid")
+    ref = stats.linregress(v, y / y.mean() - 1.0)
+    assert b == pytest.approx(ref.slope, rel=1e-9, abs=1e-12)
+    assert se == pytest.approx(ref.stderr, rel=1e-9)
