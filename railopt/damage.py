@@ -38,6 +38,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy import stats
@@ -386,7 +387,23 @@ def _slope_variance(il, baselines, route, what, slope, v_ref, shared, f) -> floa
     return float((np.log(q[1]) - np.log(q[0])) ** 2 / 4.0)
 
 
-def _indicator(il, baselines, route, what, adjust=False, wheels=None):
+class _Indicator(NamedTuple):
+    """One statistic's Eq 24 (:func:`_indicator`): D (%), its interval, the speed slope
+    used, the vehicles' Var of ln(1 − D) (None: none), the one-unit match (or None), the
+    Var every later batch of the site shares, its baselines' vehicles' part and the
+    wheelsets' levels used (or None)."""
+
+    D: float
+    ci: tuple
+    beta: float
+    var: float | None
+    match: object
+    shared_var: float
+    pooled: float | None
+    wheels: object
+
+
+def _indicator(il, baselines, route, what, adjust=False, wheels=None) -> _Indicator:
     """Eq 24 on one statistic with its bootstrap interval (and the slope used).
 
     With ``adjust`` the batch and its baselines share one track compliance (it is the
@@ -432,7 +449,7 @@ def _indicator(il, baselines, route, what, adjust=False, wheels=None):
     shared_var = baseline_variance(hb[:nb], runs, floor)
     pooled = None if match is not None else pooled_variance(vehicles, runs, what, il.vehicle)
     shared_var += pooled or 0.0
-    return dval, ci, beta, var, match, shared_var, pooled, wl
+    return _Indicator(dval, ci, beta, var, match, shared_var, pooled, wl)
 
 
 def baseline_variance(hb, baseline_runs: Sequence[int], floor: float = 0.0) -> float:
@@ -522,11 +539,57 @@ def damage(
         When a baseline belongs to another site or span, or lacks the route.
     """
     site = il.site_id or "this site"
-    if not baseline_ils:
+    _check_baselines(il, baseline_ils, site)
+    baseline_ils, track_matched = _chosen_baselines(il, baseline_ils)
+    route = best_route(il, baseline_ils) if route == "auto" else route
+    _check_route(il, baseline_ils, route, site)
+    wheels = _wheelsets(il, baseline_ils) if speed_adjust and track_matched else None
+    i1 = _indicator(il, baseline_ils, route, "mid", speed_adjust, wheels)
+    i2 = _indicator(il, baseline_ils, route, "area", speed_adjust, wheels)
+    p1, p2 = (_indicator(il, baseline_ils, "paper", what) for what in ("mid", "area"))
+    by_route = {}
+    for r in il.lines:
+        if all(r in b.lines for b in baseline_ils):
+            adj = speed_adjust and r != "paper"
+            by_route[r] = tuple(
+                _indicator(il, baseline_ils, r, what, adj, wheels).D for what in ("mid", "area")
+            )
+
+    def sd(v):
+        return None if v is None else 100 * float(np.sqrt(v))
+
+    return DamageIndicators(
+        D1_percent=i1.D,
+        D2_percent=i2.D,
+        D1_ci95=i1.ci,
+        D2_ci95=i2.ci,
+        D1_paper_percent=p1.D,
+        D2_paper_percent=p2.D,
+        D1_paper_ci95=p1.ci,
+        D2_paper_ci95=p2.ci,
+        mid_span_il=float(il.lines["paper"].mid),
+        il_area=float(il.lines["paper"].area),
+        route=route,
+        by_route=by_route,
+        n_runs=il.n_runs,
+        n_baseline_runs=int(sum(b.n_runs for b in baseline_ils)),
+        speed_slope_per_mps=(i1.beta, i2.beta),
+        same_track_baselines=track_matched,
+        vehicle_sd_percent=(sd(i1.var), sd(i2.var)),
+        one_unit_rms_percent=None if i1.match is None else 100 * i1.match.rms,
+        baseline_sd_percent=(sd(i1.shared_var), sd(i2.shared_var)),
+        baseline_vehicle_sd_percent=(sd(i1.pooled), sd(i2.pooled)),
+        wheelsets=None if i1.wheels is None else _wheelsets_json(i1.wheels),
+    )
+
+
+def _check_baselines(il: InfluenceLine, baselines: Sequence[InfluenceLine], site: str) -> None:
+    """Refuse no baseline, or one of another site or span."""
+    if not baselines:
         raise NoBaselineError(
             f"site {site}: no healthy baseline batch (site.healthy = true) to compare with"
         )
-    for b in baseline_ils:
+    for b in baselines:
         if il.site_id and b.site_id and b.site_id != il.site_id:
             raise InputError(f"baseline of site {b.site_id} given for site {il.site_id}")
         if abs(b.bridge_length_m - il.bridge_length_m) > 1e-6:
@@ -534,18 +597,24 @@ def damage(
                 f"site {site}: baseline span {b.bridge_length_m} m differs from "
                 f"{il.bridge_length_m} m"
             )
-    # Baselines on the same track as the batch, when there are any (else all of them).
-    matches = [same_track(il, b) for b in baseline_ils]
-    if any(m is True for m in matches):
-        baseline_ils = [b for b, m in zip(baseline_ils, matches, strict=True) if m is True]
-        track_matched = True
-    else:
-        track_matched = False
-    # And of those, the baselines of the batch's own unit when it names none but one of
-    # them is its unit's (railopt.unit_match): their load levels then cancel.
-    own_unit = [b for b in baseline_ils if one_unit(il.vehicle, b.vehicle)]
-    baseline_ils = own_unit or baseline_ils
-    route = best_route(il, baseline_ils) if route == "auto" else route
+
+
+def _chosen_baselines(il: InfluenceLine, baselines: Sequence[InfluenceLine]):
+    """The baselines on the batch's own track when there are any (else all of them),
+    and of those its own unit's when it names none but one of them is its unit's
+    (:mod:`railopt.unit_match`: their load levels then cancel); and whether the track
+    matched."""
+    matches = [same_track(il, b) for b in baselines]
+    track_matched = any(m is True for m in matches)
+    if track_matched:
+        baselines = [b for b, m in zip(baselines, matches, strict=True) if m is True]
+    own_unit = [b for b in baselines if one_unit(il.vehicle, b.vehicle)]
+    return own_unit or list(baselines), track_matched
+
+
+def _check_route(il: InfluenceLine, baselines, route: str, site: str) -> None:
+    """Refuse a route that cannot tell the deflection from the profile, that a line
+    lacks, or whose line comes out upward."""
     if route == "bridge" and "cross" not in il.lines and il.spacing_m >= il.bridge_length_m:
         # Eq 16 then compares the profile at points d apart: on a rough track that
         # difference is as large as the deflection itself.
@@ -555,7 +624,7 @@ def damage(
             "loads do not vary (site means): the deflection cannot be told from the track "
             "profile (a bogie shorter than the span, or runs of known mass, are needed)"
         )
-    if route not in il.lines or any(route not in b.lines for b in baseline_ils):
+    if route not in il.lines or any(route not in b.lines for b in baselines):
         raise InputError(f"site {site}: the {route!r} MR-IL was not computed for every batch")
     # A deck deflects downward under the train (positive, FORMAT): an upward line says the
     # signals follow the other sign convention, which the axles' agreement cannot see
@@ -566,45 +635,6 @@ def damage(
             f"{route}): check the signs of the bogie signals (down positive; pitch positive "
             "when the leading end moves down)"
         )
-    wheels = _wheelsets(il, baseline_ils) if speed_adjust and track_matched else None
-    args = (speed_adjust, wheels)
-    d1, c1, b1, v1, match, s1, pv1, wl = _indicator(il, baseline_ils, route, "mid", *args)
-    d2, c2, b2, v2, _, s2, pv2, _ = _indicator(il, baseline_ils, route, "area", *args)
-    p1, pc1, *_ = _indicator(il, baseline_ils, "paper", "mid")
-    p2, pc2, *_ = _indicator(il, baseline_ils, "paper", "area")
-    by_route = {}
-    for r in il.lines:
-        if all(r in b.lines for b in baseline_ils):
-            adj = speed_adjust and r != "paper"
-            by_route[r] = (
-                _indicator(il, baseline_ils, r, "mid", adj, wheels)[0],
-                _indicator(il, baseline_ils, r, "area", adj, wheels)[0],
-            )
-    return DamageIndicators(
-        D1_percent=d1,
-        D2_percent=d2,
-        D1_ci95=c1,
-        D2_ci95=c2,
-        D1_paper_percent=p1,
-        D2_paper_percent=p2,
-        D1_paper_ci95=pc1,
-        D2_paper_ci95=pc2,
-        mid_span_il=float(il.lines["paper"].mid),
-        il_area=float(il.lines["paper"].area),
-        route=route,
-        by_route=by_route,
-        n_runs=il.n_runs,
-        n_baseline_runs=int(sum(b.n_runs for b in baseline_ils)),
-        speed_slope_per_mps=(b1, b2),
-        same_track_baselines=track_matched,
-        vehicle_sd_percent=tuple(None if v is None else 100 * float(np.sqrt(v)) for v in (v1, v2)),
-        one_unit_rms_percent=None if match is None else 100 * match.rms,
-        baseline_sd_percent=(100 * float(np.sqrt(s1)), 100 * float(np.sqrt(s2))),
-        baseline_vehicle_sd_percent=tuple(
-            None if v is None else 100 * float(np.sqrt(v)) for v in (pv1, pv2)
-        ),
-        wheelsets=None if wl is None else _wheelsets_json(wl),
-    )
 
 
 def _wheelsets(il, baselines):
