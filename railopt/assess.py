@@ -542,6 +542,19 @@ def _line_sensitive(b: BatchAssessment) -> bool:
     return getattr(vehicle, "sensitivity", "load") == "line"
 
 
+#: The damage fields of ``assessment.json``, each a number, an interval or null.
+DAMAGE_KEYS = (
+    "D1_percent",
+    "D2_percent",
+    "D1_ci95",
+    "D2_ci95",
+    "D1_paper_percent",
+    "D2_paper_percent",
+    "mid_span_il",
+    "il_area",
+)
+
+
 def assessment_json(result: Assessment) -> dict:
     """The fixed ``assessment.json`` schema (issue 6)."""
     rows = []
@@ -552,84 +565,92 @@ def assessment_json(result: Assessment) -> dict:
             "healthy": b.healthy,
             "runs": len(b.analysis.batch.runs) if b.analysis else None,
         }
-        keys = (
-            "D1_percent",
-            "D2_percent",
-            "D1_ci95",
-            "D2_ci95",
-            "D1_paper_percent",
-            "D2_paper_percent",
-            "mid_span_il",
-            "il_area",
-        )
-        for k in keys:
+        for k in DAMAGE_KEYS:
             v = getattr(b.damage, k, None) if b.damage is not None else None
             if isinstance(v, (tuple, list)):  # an interval; null where there is none
                 row[k] = [float(x) for x in v] if all(map(math.isfinite, v)) else None
             else:
                 row[k] = None if v is None else float(v)
         if b.damage is not None:
-            row["route"] = b.damage.route
-            sd = b.damage.vehicle_sd_percent
-            row["vehicle_sd_percent"] = list(sd)
-            row["baseline_sd_percent"] = list(b.damage.baseline_sd_percent)
-            row["baseline_vehicle_sd_percent"] = list(b.damage.baseline_vehicle_sd_percent)
-            unit_id = b.analysis.batch.vehicle.unit_id if b.analysis else None
-            if unit_id is not None and unit_id.startswith(INFERRED_UNIT):
-                row["one_unit"] = (
-                    "the batch names no unit, but its fitted global properties and those of "
-                    f"{unit_id[len(INFERRED_UNIT) :]} differ by one factor only: taken as one "
-                    "unit, whose globals were fitted jointly on its batches (docs/fleet.md)"
-                )
-            if b.damage.one_unit_rms_percent is not None:
-                row["one_unit"] = (
-                    "the batch and its baselines name no unit, but their global properties "
-                    f"differ by one factor only (the rest {b.damage.one_unit_rms_percent:.2f} % "
-                    "RMS): taken as one unit and put at one load level (docs/fleet.md)"
-                )
-            if b.damage.wheelsets is not None:
-                row["wheelsets"] = b.damage.wheelsets
-            if sd[0] is not None and max(sd) > VEHICLE_NOTE_SD_PERCENT:
-                row["vehicle_note"] = (
-                    f"the vehicles' uncertainty alone moves D1 / D2 by ±{1.96 * sd[0]:.1f} / "
-                    f"±{1.96 * sd[1]:.1f} points (95 %): the batch and its baselines were not "
-                    "recorded by one named unit, and the axle loads of a unit are fixed only "
-                    "by the priors of its globals (docs/fleet.md); included in the intervals"
-                )
-                w = b.damage.wheelsets
-                if w is not None and w["applied"]:
-                    row["vehicle_note"] += (
-                        "; the wheelsets' masses measured against the baselines' on the "
-                        "shared track (`wheelsets`) in part"
-                    )
-                if _line_sensitive(b):
-                    row["vehicle_note"] += (
-                        "; the within-bogie refinement could not pin the vehicle's ratios "
-                        "(sensor noise; at most its prior's update), so what is left of them "
-                        "moves the line too (its own sensitivities, docs/coverage.md)"
-                    )
+            row |= _damage_json(b)
         if b.analysis is not None:
-            tc = b.analysis.track
-            row["track_sd_d1_mm"] = None if tc is None else tc.sd_d1_mm
-            if b.analysis.track_note:
-                row["track_note"] = b.analysis.track_note
-            cal = b.analysis.calibration
-            if cal is not None:
-                row["calibration"] = {
-                    "converged": bool(cal.converged),
-                    "seconds": float(cal.seconds),
-                    "objective": float(cal.objective),
-                }
-            if b.analysis.refinement is not None:
-                row["refinement"] = b.analysis.refinement.to_json()
-            vu = b.analysis.influence.vehicle
-            if vu is not None:
-                row["vehicle"] = vu.to_json()
-            lam = b.analysis.influence.lam
-            if "track_compliance" in lam:
-                row["track_compliance_m_per_N"] = float(lam["track_compliance"])
-                row["dynamic_loads"] = bool(lam.get("dynamic_loads", 0.0))
+            row |= _analysis_json(b.analysis)
         if b.error:
             row["error"] = b.error
         rows.append(row)
     return {"model": result.model, "method": result.method, "batches": rows}
+
+
+def _damage_json(b: BatchAssessment) -> dict:
+    """The route, the interval's parts and the notes on what the batch's D rests on."""
+    dmg = b.damage
+    sd = dmg.vehicle_sd_percent
+    row = {
+        "route": dmg.route,
+        "vehicle_sd_percent": list(sd),
+        "baseline_sd_percent": list(dmg.baseline_sd_percent),
+        "baseline_vehicle_sd_percent": list(dmg.baseline_vehicle_sd_percent),
+    }
+    unit_id = b.analysis.batch.vehicle.unit_id if b.analysis else None
+    if unit_id is not None and unit_id.startswith(INFERRED_UNIT):
+        row["one_unit"] = (
+            "the batch names no unit, but its fitted global properties and those of "
+            f"{unit_id[len(INFERRED_UNIT) :]} differ by one factor only: taken as one "
+            "unit, whose globals were fitted jointly on its batches (docs/fleet.md)"
+        )
+    if dmg.one_unit_rms_percent is not None:
+        row["one_unit"] = (
+            "the batch and its baselines name no unit, but their global properties "
+            f"differ by one factor only (the rest {dmg.one_unit_rms_percent:.2f} % "
+            "RMS): taken as one unit and put at one load level (docs/fleet.md)"
+        )
+    if dmg.wheelsets is not None:
+        row["wheelsets"] = dmg.wheelsets
+    if sd[0] is not None and max(sd) > VEHICLE_NOTE_SD_PERCENT:
+        row["vehicle_note"] = _vehicle_note(b, sd)
+    return row
+
+
+def _vehicle_note(b: BatchAssessment, sd) -> str:
+    note = (
+        f"the vehicles' uncertainty alone moves D1 / D2 by ±{1.96 * sd[0]:.1f} / "
+        f"±{1.96 * sd[1]:.1f} points (95 %): the batch and its baselines were not "
+        "recorded by one named unit, and the axle loads of a unit are fixed only "
+        "by the priors of its globals (docs/fleet.md); included in the intervals"
+    )
+    w = b.damage.wheelsets
+    if w is not None and w["applied"]:
+        note += (
+            "; the wheelsets' masses measured against the baselines' on the "
+            "shared track (`wheelsets`) in part"
+        )
+    if _line_sensitive(b):
+        note += (
+            "; the within-bogie refinement could not pin the vehicle's ratios "
+            "(sensor noise; at most its prior's update), so what is left of them "
+            "moves the line too (its own sensitivities, docs/coverage.md)"
+        )
+    return note
+
+
+def _analysis_json(a: BatchAnalysis) -> dict:
+    """The track's condition, the calibration, the refinement and the vehicle's part."""
+    row = {"track_sd_d1_mm": None if a.track is None else a.track.sd_d1_mm}
+    if a.track_note:
+        row["track_note"] = a.track_note
+    cal = a.calibration
+    if cal is not None:
+        row["calibration"] = {
+            "converged": bool(cal.converged),
+            "seconds": float(cal.seconds),
+            "objective": float(cal.objective),
+        }
+    if a.refinement is not None:
+        row["refinement"] = a.refinement.to_json()
+    if a.influence.vehicle is not None:
+        row["vehicle"] = a.influence.vehicle.to_json()
+    lam = a.influence.lam
+    if "track_compliance" in lam:
+        row["track_compliance_m_per_N"] = float(lam["track_compliance"])
+        row["dynamic_loads"] = bool(lam.get("dynamic_loads", 0.0))
+    return row
