@@ -153,14 +153,7 @@ def calibrate(
         Too short an off-bridge stretch, an unknown method, or site means that the data
         contradict (a wrong prior).
     """
-    if halfcar_masses not in HALFCAR_MASSES:
-        raise CalibrationError(
-            f"halfcar_masses must be one of {', '.join(HALFCAR_MASSES)}, not {halfcar_masses!r}"
-        )
-    if method not in METHODS:
-        raise CalibrationError(
-            f"unknown calibration method {method!r} (one of {', '.join(METHODS)})"
-        )
+    _check_options(method, mass_level, halfcar_masses)
     t0 = time.perf_counter()
     # The speed is the run's, whatever the analysis model. The half-car standing for
     # bogie 1 is only an approximation of the carriage's bogie (no body coupling), and
@@ -170,42 +163,12 @@ def calibrate(
     fit_model = "carriage" if batch.vehicle.model == CARRIAGE else analysis
     problem = build_problem(batch, fit_model, problem_options)
     build_s = time.perf_counter() - t0
-    cb = None
-    bar = None
-    if progress and method == "ce":
-        import sys
-
-        from tqdm import tqdm
-
-        bar = tqdm(desc="CE generations", unit="gen", leave=False, file=sys.stderr)
-
-        def cb(gen, best):
-            bar.update(1)
-            bar.set_postfix(objective=f"{best:.4g}")
-
-    try:
-        theta, rep = solve(problem, method, progress=cb, **options)
-    finally:
-        if bar is not None:
-            bar.close()
-    # A speed on its box edge: the box was too tight for this batch; widen and solve again.
-    for _ in range(2):
-        edge = _on_speed_edge(problem, theta)
-        if not edge.any():
-            break
-        opt = replace(problem.options, speed_bound=3 * problem.options.speed_bound)
-        problem = build_problem(batch, fit_model, opt)
-        theta, rep2 = solve(problem, method, progress=cb, **options)
-        rep2["seconds"] += rep["seconds"]
-        rep2["evaluations"] += rep["evaluations"]
-        rep = rep2
+    problem, theta, rep = _solve_widening(batch, fit_model, problem, method, progress, options)
     _check_prior(problem, theta, batch)
     fisher = problem.fisher(theta)
     theta_fit = theta
     if mass_level == "site-mean":
         theta = problem.anchor(theta_fit)
-    elif mass_level != "data":
-        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
     own = analysis == "carriage" or (fit_model == "carriage" and halfcar_masses == "calibrated")
     keys = problem.local_keys if own else ()
     if not keys:  # the half-car reports the site means
@@ -233,6 +196,51 @@ def calibrate(
         extra={k: v for k, v in rep.items() if k not in ("history",)}
         | {"theta_fit": theta_fit, "theta_site_level": problem.anchor(theta_fit)},
     )
+
+
+def _check_options(method: str, mass_level: str, halfcar_masses: str) -> None:
+    if halfcar_masses not in HALFCAR_MASSES:
+        raise CalibrationError(
+            f"halfcar_masses must be one of {', '.join(HALFCAR_MASSES)}, not {halfcar_masses!r}"
+        )
+    if method not in METHODS:
+        raise CalibrationError(
+            f"unknown calibration method {method!r} (one of {', '.join(METHODS)})"
+        )
+    if mass_level not in ("site-mean", "data"):
+        raise CalibrationError(f"mass_level must be 'site-mean' or 'data', got {mass_level!r}")
+
+
+def _solve_widening(batch, fit_model, problem, method, progress, options):
+    """:func:`solve`, again on a wider speed box (up to twice) where a speed ends on its
+    edge: the box was too tight for this batch. CE shows its generations if ``progress``."""
+    cb = bar = None
+    if progress and method == "ce":
+        import sys
+
+        from tqdm import tqdm
+
+        bar = tqdm(desc="CE generations", unit="gen", leave=False, file=sys.stderr)
+
+        def cb(gen, best):
+            bar.update(1)
+            bar.set_postfix(objective=f"{best:.4g}")
+
+    try:
+        theta, rep = solve(problem, method, progress=cb, **options)
+        for _ in range(2):
+            if not _on_speed_edge(problem, theta).any():
+                break
+            opt = replace(problem.options, speed_bound=3 * problem.options.speed_bound)
+            problem = build_problem(batch, fit_model, opt)
+            theta, rep2 = solve(problem, method, progress=cb, **options)
+            rep2["seconds"] += rep["seconds"]
+            rep2["evaluations"] += rep["evaluations"]
+            rep = rep2
+    finally:
+        if bar is not None:
+            bar.close()
+    return problem, theta, rep
 
 
 def _on_speed_edge(problem, theta, rtol=1e-4):
