@@ -43,9 +43,10 @@ from .influence.filters import band_limited_rows
 from .influence.references import offbridge_references, offbridge_rows
 
 #: Sd of ln c about ln(m_w,true / m_w) between batches on one track that no run scatter
-#: explains, times the root of the batch's inertia share (the larger of the samples' and
-#: the clean scenarios' fits, rounded up): docs/coverage.md, "Wheelsets from the track".
-WHEELSET_MODEL_KAPPA = 0.004
+#: explains, times the root of the batch's inertia share (the largest of the samples',
+#: the clean scenarios' and their fresh draws' fits, rounded up): docs/seeds.md, "The
+#: wheelsets' evidence over the draws", and docs/coverage.md, "Wheelsets from the track".
+WHEELSET_MODEL_KAPPA = 0.009
 #: Largest difference of a baseline's ln c from the batch's, in the sds the model gives
 #: it (priors and evidence), before the track, not the wheelsets, is blamed.
 MAX_PRIOR_Z = 3.5

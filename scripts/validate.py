@@ -810,13 +810,34 @@ adds. Errors of D1 and D2 (points) over every damaged indicator of every draw:
 """
 
 
-def _seed_scores(name: str, k: int) -> tuple[list, list]:
-    """Default and known-globals scores of scenario ``name`` on its seed plus ``k``."""
+SEEDS_KAPPA_TEXT = """
+## The wheelsets' evidence over the draws
+
+Each draw's units are new, so its batches test the wheelset model of `railopt.wheelsets`
+(ln c − ln(m_w,true / m_w) equal on one track, to κ / √s) out of the sample its κ was
+first fitted on (the scenario pages, offset 0). REML over every draw's tracks with two
+batches or more: κ = {kappa:.2f} × 10⁻³ ({n} batches on {tracks} tracks), against
+`WHEELSET_MODEL_KAPPA` = {model:.1f} × 10⁻³ in the code. Units whose other globals stand
+far from the reference (one draw's bogie frame 11 % light, its primary stiffness 7 % soft)
+move the refined compliance by more than their wheelsets do, which the model cannot tell
+from a wheelset mass; the constant is therefore set from these draws, the widest sample.
+"""
+
+
+def _seed_scores(name: str, k: int) -> tuple[list, list, list]:
+    """Default and known-globals scores of scenario ``name`` on its seed plus ``k``, and
+    the wheelset records of its default assessment (:func:`wheelset_records`; each
+    draw's tracks its own)."""
     problem = ROOT / "problems" / SCENARIOS[name]
     src = ROOT / "out" / "validate" / (name if k == 0 else f"seeds/{name}-{k}")
     seed = None if k == 0 else int(load_scenario(problem)["scenario"]["seed"]) + k
-    scores, _ = run_blind_test(src, seed=seed, problem=problem, models=("carriage",))
-    return [s for s in scores if s.damage_percent > 0 and s.D1 is not None], known_scores(src)
+    results = {}
+    keep = lambda model, res: results.setdefault(model, res)  # noqa: E731
+    scores, _ = run_blind_test(src, seed=seed, problem=problem, models=("carriage",),
+                               on_result=keep)  # fmt: skip
+    records = [[f"{r[0]}#{k}", *r[1:]] for r in wheelset_records(results["carriage"])]
+    damaged = [s for s in scores if s.damage_percent > 0 and s.D1 is not None]
+    return damaged, known_scores(src), records
 
 
 def _seed_stats(scores) -> dict:
@@ -866,13 +887,15 @@ def seeds_figure(stats: dict, path: Path) -> None:
 
 def page_seeds(out: Path) -> None:
     t0 = time.perf_counter()
-    stats = {}
+    stats, records = {}, []
     for name in SEED_SCENARIOS:
         drawn = [_seed_scores(name, k) for k in SEED_OFFSETS]
         stats[name] = {
             mode: _seed_stats([s for d in drawn for s in d[i]])
             for i, mode in enumerate(("default", "known"))
         }
+        records += [r for d in drawn for r in d[2]]
+    kappa, n_kappa = wheelset_kappa(records)
     rows = [
         [name, len(SEED_OFFSETS)]
         + [f(st[m]) for m in ("default", "known") for f in (
@@ -889,9 +912,13 @@ def page_seeds(out: Path) -> None:
     body = header("D over several draws of each scenario", command, time.perf_counter() - t0)
     body += SEEDS_TEXT + markdown_table(head, rows)
     body += f"\n\nSeed offsets {offsets}.\n\n![errors per draw](./seeds.png)\n"
+    body += SEEDS_KAPPA_TEXT.format(
+        kappa=1e3 * kappa, n=n_kappa, tracks=len({r[0] for r in records}),
+        model=1e3 * WHEELSET_MODEL_KAPPA,
+    )  # fmt: skip
     seeds_figure(stats, out / "seeds.png")
     (out / "seeds.md").write_text(body)
-    (out / "seeds.json").write_text(json.dumps(stats))
+    (out / "seeds.json").write_text(json.dumps(stats | {"wheelset_kappa": [kappa, n_kappa]}))
 
 
 def page_coverage(out: Path) -> None:
@@ -1050,6 +1077,18 @@ def wheelset_figure(found: dict, samples: list, path: Path) -> None:
     plt.close(fig)
 
 
+def _seeds_kappa() -> str:
+    """The κ of the seeds page's draws (docs/seeds.md) for the coverage page's text."""
+    path = DOCS / "seeds.json"
+    if not path.exists():
+        return ""
+    kappa, n = json.loads(path.read_text())["wheelset_kappa"]
+    return (
+        f", over fresh draws of the fleet-variety scenarios' units {n} "
+        f"{1e3 * kappa:.2f} × 10⁻³ (docs/seeds.md)"
+    )
+
+
 def _wheelset_section(found: dict, out: Path) -> str:
     """The spread behind railopt.wheelsets.WHEELSET_MODEL_KAPPA, per clean scenario."""
     rows, pooled = [], []
@@ -1099,8 +1138,9 @@ def _wheelset_section(found: dict, out: Path) -> str:
         f"median s {hi[2]:.2f} %). With the sd κ / √s (REML over the tracks, the jackknife added) "
         f"κ is steady: pooled over the scenarios' {n} batches {1e3 * kappa:.2f} × 10⁻³, over "
         f"the independent samples' {s_n} {1e3 * s_kappa:.2f} × 10⁻³ (two pairs, one of them "
-        "one unit's whose c differ by 7 %). `railopt.wheelsets.WHEELSET_MODEL_KAPPA` is set "
-        f"at the larger, rounded up: {1e3 * WHEELSET_MODEL_KAPPA:.1f} × 10⁻³. At the median "
+        f"one unit's whose c differ by 7 %){_seeds_kappa()}. "
+        "`railopt.wheelsets.WHEELSET_MODEL_KAPPA` is set at the largest, rounded up: "
+        f"{1e3 * WHEELSET_MODEL_KAPPA:.1f} × 10⁻³. At the median "
         f"s that is an sd of {100 * sigma:.1f} % per batch, and the model moves μ's "
         f"difference by {w:.2f} of the compliances' log-ratio. Within-track slope of ln c on "
         f"ln(m_w,true / m_w) over the scenarios' batches: {pooled_slope:.2f}, correlation "

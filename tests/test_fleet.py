@@ -66,17 +66,18 @@ def one_unit_assessment(tmp_path_factory):
 def test_other_units_intervals_hold_the_truth_and_say_why(culvert_assessment):
     """short-culvert: two units, no unit_id, the later one's wheelsets 15 % heavier. The
     track both ran on measures the wheelsets against each other (railopt.wheelsets): the
-    later ones come out heavier, and D moves toward the truth (13.3 / 13.0 without). The
-    rest of the units' load levels comes from the priors, so the interval must be wide
-    enough to hold the truth, and assessment.json says so."""
+    later ones come out heavier, and D moves toward the truth (13.26 / 13.03 without, 1.95
+    / 1.92 high). The rest of the units' load levels comes from the priors, so the
+    interval must be wide enough to hold the truth, and assessment.json says so."""
     later = culvert_assessment["batches"][1]
     d1, d2 = _truth(CULVERT / "later")
     assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
     assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
-    assert abs(later["D1_percent"] - d1) < 1.0 and abs(later["D2_percent"] - d2) < 1.0
+    assert 0 < later["D1_percent"] - d1 < 1.5 and 0 < later["D2_percent"] - d2 < 1.5
     wheels = later["wheelsets"]
-    # True: the later unit's wheelsets are 14.9 % heavier; the prior keeps part of it back.
-    assert wheels["applied"] and wheels["batch_percent"] - wheels["baselines_percent"][0] > 7
+    # True: the later unit's wheelsets are 14.9 % heavier; the prior keeps most of it back,
+    # the evidence being as uncertain as fresh units show (docs/seeds.md).
+    assert wheels["applied"] and wheels["batch_percent"] - wheels["baselines_percent"][0] > 3
     assert "vehicle_note" in later and later["vehicle_sd_percent"][0] > 1.0
     assert later["vehicle"]["unit"] is None
 

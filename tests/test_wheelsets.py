@@ -113,9 +113,10 @@ def test_one_named_unit_is_moved_alike():
 
 
 def test_a_changed_track_is_refused():
-    """A compliance doubled (frozen ballast, a renewal) is no fleet's wheelsets: nothing is
-    moved and the note says why."""
-    wl = wheelset_levels([_vehicle(1e-8), _vehicle(2e-8)])
+    """A compliance tripled (frozen ballast, a renewal) is no fleet's wheelsets: nothing is
+    moved and the note says why. (Doubled is within MAX_PRIOR_Z of the sds the model gives
+    two units' evidence at this inertia share: taken as wheelsets.)"""
+    wl = wheelset_levels([_vehicle(1e-8), _vehicle(3e-8)])
     assert not wl.applied and wl.factors == (1.0, 1.0)
     assert "track changed" in wl.note
 
