@@ -1084,7 +1084,7 @@ def _seeds_kappa() -> str:
         return ""
     kappa, n = json.loads(path.read_text())["wheelset_kappa"]
     return (
-        f", over fresh draws of the fleet-variety scenarios' units {n} "
+        f", over the {n} batches of fresh draws of the fleet-variety scenarios "
         f"{1e3 * kappa:.2f} × 10⁻³ (docs/seeds.md)"
     )
 
