@@ -490,7 +490,7 @@ def halfcar_section(name: str, recorded: list) -> str:
     known = known_scores(ROOT / "out" / "validate" / name, "halfcar", "calibrated")
     rows = []
     for label, scores in (("as recorded", recorded), ("true globals", known)):
-        e = np.array([x for s in scores if s.damage_percent > 0 for x in (s.err1, s.err2)])
+        e = _errors(scores)
         held, n, _ = coverage(scores)
         rows.append([label, float(np.abs(e).max()), float(np.sqrt(np.mean(e**2))), f"{held}/{n}"])
     return HALFCAR_TEXT + markdown_table(["globals", "largest error", "RMS", "held"], rows)
@@ -634,13 +634,14 @@ def known_scores(src: Path, model: str = "carriage", halfcar_masses: str = "site
     return [s for s in score(result, model) if s.damage_percent > 0 and s.D1 is not None]
 
 
+def _errors(scores) -> np.ndarray:
+    """D1 and D2 errors (points) of the damaged batches among ``scores``."""
+    return np.array([x for s in scores if s.damage_percent > 0 for x in (s.err1, s.err2)])
+
+
 def _known_stats(scores) -> dict:
-    errors = [e for s in scores for e in (s.err1, s.err2)]
-    held = [
-        ci is not None and ci[0] <= true <= ci[1]
-        for s in scores
-        for ci, true in ((s.D1_ci95, s.d1_true), (s.D2_ci95, s.d2_true))
-    ]
+    errors = _errors(scores)
+    held, n, _ = coverage(scores)
     logs = [
         np.log((1 - d / 100) / (1 - true / 100))
         for s in scores
@@ -648,9 +649,9 @@ def _known_stats(scores) -> dict:
         if ci is not None and ci[1] - ci[0] <= FLOOR_MAX_WIDTH
     ]
     return {
-        "known_max_error": max(map(abs, errors)) if errors else None,
-        "known_held": int(sum(held)),
-        "known_n": len(held),
+        "known_max_error": float(np.abs(errors).max()) if errors.size else None,
+        "known_held": int(held),
+        "known_n": n,
         "known_rms_log": float(np.sqrt(np.mean(np.square(logs)))) if logs else None,
     }
 
@@ -841,19 +842,14 @@ def _seed_scores(name: str, k: int) -> tuple[list, list, list]:
 
 
 def _seed_stats(scores) -> dict:
-    e = np.array([x for s in scores for x in (s.err1, s.err2)])
-    held = [
-        ci is not None and ci[0] <= t <= ci[1]
-        for s in scores
-        for ci, t in ((s.D1_ci95, s.d1_true), (s.D2_ci95, s.d2_true))
-    ]
+    e = _errors(scores)
     return {
         "n": int(e.size),
         "mean": float(e.mean()),
         "sd": float(e.std(ddof=1)),
         "max": float(np.abs(e).max()),
         "within_1": int(np.sum(np.abs(e) <= 1.0)),
-        "held": int(sum(held)),
+        "held": coverage(scores)[0],
         "errors": e.tolist(),
     }
 
