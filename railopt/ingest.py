@@ -31,7 +31,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -434,79 +434,107 @@ def ingest(
 
     t0 = time.perf_counter()
     store_dir = Path(store_dir)
-    if dask is not None:
-        from .cluster import parse_address
-
-        parse_address(dask)  # a malformed --dask: refused before anything
-    if guarantee is not None and not 0.5 <= guarantee < 1.0:
-        raise InputError(f"--guarantee must be at least 0.5 and below 1, not {guarantee:g}")
-    if Store.exists(store_dir):
-        Store.open(store_dir).close()  # an unknown schema version: refused before anything
+    _check_options(store_dir, dask, guarantee)
     inputs = read_inputs(paths)
     with ExitStack() as stack:
         stack.enter_context(ingest_lock(store_dir))
-        store = Store.open(store_dir) if Store.exists(store_dir) else None
-        if store is not None:
-            stack.callback(store.close)
-        check_settings(store, model, method)
-        todo, same = plan(store, inputs, force)
-        notes = []
-        if store is not None and guarantee is not None and guarantee != guarantee_of(store):
-            notes.append(rechart(store, guarantee))
-        healthy = [p for p in todo if p.batch.site.healthy is True]
-        others = [p for p in todo if p.batch.site.healthy is not True]
-        errors, slow, done = [], [], []
-        reassessed = 0
-        pool = stack.enter_context(_pool(len(todo), dask, workers))
-        results = _results(healthy + others, pool, model, method)
-        stack.callback(results.close)
-        it = iter(progress(results, len(todo)) if progress else results)
-        new_base, figures = [], {}
-        for p in healthy:
-            a, figures[p.key] = next(it)
-            (errors.append(a) if isinstance(a, str) else new_base.append((p, a)))
-        if new_base:
-            _check_baselines(store, new_base, {p.key for p in todo}, model, method)
-
-        def arrivals():
-            yield from new_base
-            for p in others:  # committed one by one as they arrive
-                a, figures[p.key] = next(it)
-                yield p, a
-
-        for p, a in arrivals():
-            if isinstance(a, str):
-                errors.append(a)
-                continue
-            if store is None:
-                store = Store.create(store_dir)
-                stack.callback(store.close)
-            try:
-                n, note = _commit(
-                    store, p, a, model, method, figures.pop(p.key), guarantee or GUARANTEE
-                )
-            except RailoptError as exc:
-                errors.append(f"{p.given}: {exc}")
-                continue
-            reassessed += n
-            notes += [note] if note else []
-            done.append(p)
-            cal = getattr(a, "calibration", None)
-            if cal is not None and not cal.converged:
-                slow.append(p.given)
-        if done:
-            with store.transaction():
-                update_alarms(store)
+        run = _Session(stack, store_dir, model, method, guarantee or GUARANTEE)
+        if Store.exists(store_dir):
+            run.open(Store.open(store_dir))
+        check_settings(run.store, model, method)
+        todo, same = plan(run.store, inputs, force)
+        if run.store is not None and guarantee is not None and guarantee != guarantee_of(run.store):
+            run.notes.append(rechart(run.store, guarantee))
+        for p, a, figure in run.analysed(todo, dask, workers, progress):
+            run.commit(p, a, figure)
+        if run.done:
+            with run.store.transaction():
+                update_alarms(run.store)
     return IngestResult(
-        ingested=tuple(p.given for p in done if p.old is None),
-        replaced=tuple(p.given for p in done if p.old is not None),
+        ingested=tuple(p.given for p in run.done if p.old is None),
+        replaced=tuple(p.given for p in run.done if p.old is not None),
         unchanged=tuple(same),
-        errors=tuple(errors),
-        notes=tuple(notes),
-        unconverged=tuple(slow),
-        reassessed=reassessed,
+        errors=tuple(run.errors),
+        notes=tuple(run.notes),
+        unconverged=tuple(run.slow),
+        reassessed=run.reassessed,
         seconds=time.perf_counter() - t0,
     )
+
+
+def _check_options(store_dir: Path, dask: str | None, guarantee: float | None) -> None:
+    """Refuse a malformed ``--dask``, a ``--guarantee`` out of range and a store of an
+    unknown schema version, before anything is read or run."""
+    if dask is not None:
+        from .cluster import parse_address
+
+        parse_address(dask)
+    if guarantee is not None and not 0.5 <= guarantee < 1.0:
+        raise InputError(f"--guarantee must be at least 0.5 and below 1, not {guarantee:g}")
+    if Store.exists(store_dir):
+        Store.open(store_dir).close()
+
+
+@dataclass(eq=False)
+class _Session:
+    """One :func:`ingest`: its store (made at the first commit if there is none) and what
+    it has done so far."""
+
+    stack: ExitStack
+    store_dir: Path
+    model: str
+    method: str
+    guarantee: float
+    store: Store | None = None
+    errors: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+    done: list = field(default_factory=list)
+    slow: list = field(default_factory=list)
+    reassessed: int = 0
+
+    def open(self, store: Store) -> None:
+        self.store = store
+        self.stack.callback(store.close)
+
+    def analysed(self, todo: list[Planned], dask, workers, progress) -> Iterator:
+        """``(planned, analysis or error line, figure)`` of every batch of ``todo``, the
+        healthy ones first; the new baselines are checked before any other is given."""
+        healthy = [p for p in todo if p.batch.site.healthy is True]
+        others = [p for p in todo if p.batch.site.healthy is not True]
+        pool = self.stack.enter_context(_pool(len(todo), dask, workers))
+        results = _results(healthy + others, pool, self.model, self.method)
+        self.stack.callback(results.close)
+        it = iter(progress(results, len(todo)) if progress else results)
+        new_base = []
+        for p in healthy:
+            a, figure = next(it)
+            (self.errors.append(a) if isinstance(a, str) else new_base.append((p, a, figure)))
+        if new_base:
+            base = [(p, a) for p, a, _ in new_base]
+            _check_baselines(self.store, base, {p.key for p in todo}, self.model, self.method)
+        yield from new_base
+        for p in others:  # committed one by one as they arrive
+            a, figure = next(it)
+            yield p, a, figure
+
+    def commit(self, p: Planned, a, figure) -> None:
+        """Store one analysed batch (an error line is kept as an error)."""
+        if isinstance(a, str):
+            self.errors.append(a)
+            return
+        if self.store is None:
+            self.open(Store.create(self.store_dir))
+        try:
+            n, note = _commit(self.store, p, a, self.model, self.method, figure, self.guarantee)
+        except RailoptError as exc:
+            self.errors.append(f"{p.given}: {exc}")
+            return
+        self.reassessed += n
+        self.notes += [note] if note else []
+        self.done.append(p)
+        cal = getattr(a, "calibration", None)
+        if cal is not None and not cal.converged:
+            self.slow.append(p.given)
 
 
 def print_result(result: IngestResult, store_dir, file=None) -> None:

@@ -300,13 +300,13 @@ def test_one_process_simulates_each_scenario_afresh(tmp_path):
 def test_sensor_biases_go_to_their_own_channels():
     """``acc_bias_mps2`` shifts the accelerations only, ``rate_bias_radps`` the pitch
     rates only; without noise the signals are returned untouched."""
-    from railopt.simulate.scenarios import _noisy
+    from railopt.simulate.scenarios import add_noise
 
     t = np.linspace(0, 1, 1001)
     sig = {"bogie1_acc": np.sin(9 * t), "bogie1_pitch_rate": 0.01 * np.cos(7 * t)}
     quiet = {"relative_rms": 0.0, "acc_bias_mps2": 0.0, "rate_bias_radps": 0.0}
-    assert _noisy(sig, quiet, np.random.default_rng(0)) is sig
-    out = _noisy(
+    assert add_noise(sig, quiet, np.random.default_rng(0)) is sig
+    out = add_noise(
         sig, {**quiet, "acc_bias_mps2": 0.01, "rate_bias_radps": 1e-3}, np.random.default_rng(0)
     )
     assert np.allclose(out["bogie1_acc"] - sig["bogie1_acc"], 0.01, rtol=0, atol=1e-15)

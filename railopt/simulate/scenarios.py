@@ -50,7 +50,7 @@ def _run_task(task):
     system = make_vehicle(model, props).system()
     rec = simulate_run(solver, system, profile, speed, x1, n_out, substeps)
     t = dt_out * np.arange(n_out)
-    sig = _noisy(rec.signals, noise, _rng(seed, _NOISE, b, i))
+    sig = add_noise(rec.signals, noise, _rng(seed, _NOISE, b, i))
     write_table(folder / file, {"time_s": t} | {c: sig[c] for c in channels})
     wheel = rec.wheel_m
     cols = {"time_s": t} | {f"axle{j + 1}_m": wheel[:, j] for j in range(wheel.shape[1])}
@@ -58,7 +58,11 @@ def _run_task(task):
     return b, i
 
 
-def _noisy(signals: dict, noise: dict, rng) -> dict:
+def add_noise(signals: dict, noise: dict, rng) -> dict:
+    """The scenario's sensor errors on a run's channels: white noise of
+    ``noise["relative_rms"]`` times each channel's RMS, and the constant biases
+    ``acc_bias_mps2`` (m/s², ``*_acc``) and ``rate_bias_radps`` (rad/s, ``*_pitch_rate``).
+    The signals themselves when there are none."""
     rel, bias, rate_bias = noise["relative_rms"], noise["acc_bias_mps2"], noise["rate_bias_radps"]
     if rel == 0 and bias == 0 and rate_bias == 0:
         return signals
