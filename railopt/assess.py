@@ -196,7 +196,11 @@ def analyse_batch(
     if not pinned and refined is not None and refined.cov is not None and unit_cov is None:
         phi_cov = refined.cov
     profiles = profile_batch(batch, props, model)
-    il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id)
+    # Each batch its own bootstrap seed: with one for all, a batch's replicates and its
+    # baselines' resampled the same run indices, and runs that happened to agree by index
+    # tied them (a correlation of +0.64 took a third off one D's spread, docs/noise.md).
+    seed = batch.content_seed()
+    il = mr_il(profiles, batch.site.bridge_length_m, site_id=batch.site.id, seed=seed)
     unit, joint, member = unit_cov if unit_cov is not None else (None, phi_cov, 0)
     if joint is not None and (model == "carriage" or halfcar_masses == "calibrated"):
         from .calibration.globals import vehicle_band_hz

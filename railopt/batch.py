@@ -8,6 +8,7 @@ names the file and the problem.
 from __future__ import annotations
 
 import gzip
+import hashlib
 import io
 import json
 import math
@@ -115,6 +116,18 @@ class Batch:
     @property
     def dt(self) -> float:
         return 1.0 / self.sample_rate_hz
+
+    def content_seed(self) -> int:
+        """A seed of this batch's own, from its runs' records (speeds, entry times and
+        signals as read): the same for the same records on any machine, another for
+        another batch. Its run bootstrap draws from it, so that the resamples of a batch
+        and of its baselines are independent (:func:`railopt.assess.analyse_batch`)."""
+        h = hashlib.sha256()
+        for r in self.runs:
+            h.update(np.array([r.speed_gps_mps, r.bridge_entry_time_s]).tobytes())
+            for name in sorted(r.signals):
+                h.update(name.encode() + np.ascontiguousarray(r.signals[name], float).tobytes())
+        return int.from_bytes(h.digest()[:8], "little")
 
 
 def run_stem(file: str) -> str:

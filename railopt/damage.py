@@ -9,7 +9,8 @@ flexural rigidity.
 ``D1`` / ``D2`` are the project's best estimates of the loss of EI: the same formula on
 the line of the chosen route (:data:`BEST_ROUTE_RULE`), where the profile and the track
 compliance are removed. Intervals are bootstrap 95 % percentile intervals over the runs
-of the batch and of its baselines (independent resamples, same λ).
+of the batch and of its baselines (independent resamples: each batch draws from its own
+seed, :meth:`railopt.batch.Batch.content_seed`; same λ).
 
 Speed adjustment (best estimates only): the faster a run, the more of the bridge's
 dynamic response its MR-IL holds (on the independent sample its area grows ~1 % per m/s),

@@ -22,6 +22,8 @@ Pages:
   scenario of ``problems/`` (``docs/solvers-all.md``): the same optimum, iterations, time.
 - ``seeds``: the fleet-variety scenarios drawn again on other seeds, as recorded and with
   the true globals: bias against one draw's scatter (``docs/seeds.md``).
+- ``noise``: the noisy short culverts without their noise and with fresh draws of it,
+  true globals: whether noise biases D and the intervals hold it (``docs/noise.md``).
 - ``coverage``: the intervals' coverage over every scenario page present
   (``docs/coverage.md``; read from the pages' JSON beside them).
 
@@ -917,6 +919,143 @@ def page_seeds(out: Path) -> None:
     (out / "seeds.json").write_text(json.dumps(stats | {"wheelset_kappa": [kappa, n_kappa]}))
 
 
+#: Scenarios whose sensor noise the ``noise`` page draws afresh, and how many draws.
+NOISE_SCENARIOS = ("fleet-culvert-8m-noisy", "fleet-culvert-6m-noisy")
+NOISE_DRAWS = 8
+#: Seed of the fresh noise (its own stream: draw, batch, run under it).
+NOISE_SEED = 20261225
+
+NOISE_TEXT = """
+Does sensor noise bias D, and do the intervals hold what it adds? Each scenario is
+simulated once without its sensor noise (same seed: the same track, units and runs),
+each batch's true globals are written into its batch.json and taken as exact
+(`--globals off`, as in the scenario pages' last section), and the batches are assessed
+as they are and then {draws} times with fresh noise of the scenario's own recipe
+(`railopt.simulate.scenarios.add_noise`) on the same signals. Per damaged indicator
+(points): the truth, D without noise, what the noise moves D by on average (± its
+standard error over the draws: the noise's bias), D's sd over the draws, the sd the
+95 % intervals state ((hi − lo) / 3.92, median over the draws), and how many draws'
+intervals hold the truth.
+
+"""
+
+
+def _noise_free(name: str) -> Path:
+    """Scenario ``name`` simulated without its sensor noise (cached), under
+    ``out/validate/noise/<name>``."""
+    from railopt.blindtest import simulate_cached
+
+    src = ROOT / "out" / "validate" / "noise" / name
+    src.mkdir(parents=True, exist_ok=True)
+    problem = src / "problem.toml"
+    scenario = (ROOT / "problems" / SCENARIOS[name]).as_posix()
+    problem.write_text(f'extends = "{scenario}"\n\n[noise]\nrelative_rms = 0.0\n')
+    simulate_cached(problem, src / "batches")
+    return src
+
+
+def _noise_draw(folders: list, noise: dict, k: int, dst: Path) -> list:
+    """Copies of the batch ``folders`` under ``dst`` with draw ``k`` of sensor noise
+    ``noise`` (a scenario's ``[noise]``) added to every run."""
+    import shutil
+
+    from railopt.batch import write_table
+    from railopt.simulate.plan import _rng
+    from railopt.simulate.scenarios import add_noise
+
+    paths = []
+    for b, folder in enumerate(folders):
+        to = dst / folder.name
+        shutil.copytree(folder, to, dirs_exist_ok=True)
+        for i, run in enumerate(read_batch(folder).runs):
+            noisy = add_noise(dict(run.signals), noise, _rng(NOISE_SEED, k, b, i))
+            write_table(to / run.file, {"time_s": run.time_s} | noisy)
+        paths.append(to)
+    return paths
+
+
+def _noise_scores(name: str) -> tuple[list, list]:
+    """Known-globals scores of scenario ``name`` without its noise, and of each draw."""
+    src = _noise_free(name)
+    clean = known_scores(src)
+    base = src / "known-globals" / "batches"
+    folders = sorted(p for p in base.iterdir() if (p / "batch.json").exists())
+    noise = load_scenario(ROOT / "problems" / SCENARIOS[name])["noise"]
+    draws = []
+    for k in range(NOISE_DRAWS):
+        paths = _noise_draw(folders, noise, k, src / "draws" / f"draw-{k}")
+        result = assess([(str(p), read_batch(p)) for p in paths], workers=2, globals_mode="off")
+        draws.append(
+            [s for s in score(result, "carriage") if s.damage_percent > 0 and s.D1 is not None]
+        )
+    return clean, draws
+
+
+def _noise_rows(name: str, clean: list, draws: list) -> list:
+    rows = []
+    for s in clean:
+        same = [next(x for x in d if x.batch == s.batch) for d in draws]
+        for ind, true in (("D1", s.d1_true), ("D2", s.d2_true)):
+            d = np.array([getattr(x, ind) for x in same])
+            ci = np.array([getattr(x, f"{ind}_ci95") for x in same])
+            shift = d - getattr(s, ind)
+            held = int(np.sum((ci[:, 0] <= true) & (true <= ci[:, 1])))
+            rows.append([
+                name.removeprefix("fleet-"), s.batch, ind, true, getattr(s, ind),
+                f"{shift.mean():+.2f} ± {shift.std(ddof=1) / np.sqrt(len(d)):.2f}",
+                d.std(ddof=1), float(np.median(ci[:, 1] - ci[:, 0]) / 3.92),
+                f"{held}/{len(d)}",
+            ])  # fmt: skip
+    return rows
+
+
+def noise_figure(found: dict, path: Path) -> None:
+    """Each draw's D with its interval against the truth and D without noise."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = [(n, s, ind) for n, (clean, _) in found.items() for s in clean for ind in ("D1", "D2")]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for i, (name, s, ind) in enumerate(cases):
+        same = [next(x for x in d if x.batch == s.batch) for d in found[name][1]]
+        x = i + np.linspace(-0.3, 0.3, len(same))
+        true = getattr(s, f"d{ind[1]}_true")
+        d = np.array([getattr(v, ind) for v in same]) - true
+        ci = np.array([getattr(v, f"{ind}_ci95") for v in same]) - true
+        ax.errorbar(x, d, yerr=[d - ci[:, 0], ci[:, 1] - d], fmt="o", ms=3, color="C0",
+                    elinewidth=0.8, label=None if i else "a draw of noise, 95 %")  # fmt: skip
+        ax.plot([i - 0.35, i + 0.35], [getattr(s, ind) - true] * 2, color="C1", lw=2,
+                label=None if i else "without noise")  # fmt: skip
+    ax.axhline(0, color="k", lw=0.8)
+    labels = [
+        f"{n.removeprefix('fleet-culvert-')}\n{s.batch.split('_')[-1]} {ind}" for n, s, ind in cases
+    ]
+    ax.set_xticks(range(len(cases)), labels, fontsize=7)
+    ax.set_ylabel("D − truth (points)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def page_noise(out: Path) -> None:
+    t0 = time.perf_counter()
+    found = {name: _noise_scores(name) for name in NOISE_SCENARIOS}
+    rows = [r for name, (clean, draws) in found.items() for r in _noise_rows(name, clean, draws)]
+    head = ["scenario", "batch", "indicator", "truth", "D without noise", "noise shift",
+            "sd over draws", "interval's sd", "held"]  # fmt: skip
+    command = "python scripts/validate.py --pages noise"
+    body = header("Sensor noise drawn afresh", command, time.perf_counter() - t0)
+    body += NOISE_TEXT.format(draws=NOISE_DRAWS) + markdown_table(head, rows)
+    body += f"\n\nNoise seed {NOISE_SEED}.\n\n![D per draw of noise](./noise.png)\n"
+    noise_figure(found, out / "noise.png")
+    (out / "noise.md").write_text(body)
+    (out / "noise.json").write_text(json.dumps({"rows": rows}))
+
+
 def page_coverage(out: Path) -> None:
     rows, held, n, found = [], 0, 0, {}
     for name in SCENARIOS:
@@ -1393,7 +1532,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "--pages",
-        default=",".join(["fleet", *SCENARIOS, "seeds", "solvers", "solvers-all", "coverage"]),
+        default=",".join(
+            ["fleet", *SCENARIOS, "seeds", "noise", "solvers", "solvers-all", "coverage"]
+        ),
     )
     args = ap.parse_args(argv)
     DOCS.mkdir(exist_ok=True)
@@ -1405,6 +1546,8 @@ def main(argv=None) -> int:
             page_coverage(DOCS)
         elif page == "seeds":
             page_seeds(DOCS)
+        elif page == "noise":
+            page_noise(DOCS)
         elif page == "solvers":
             page_solvers(DOCS)
         elif page == "solvers-all":

@@ -75,19 +75,40 @@ def test_round_trip_write_read(batch_dir):
     assert np.all(np.isfinite(b.runs[0].signals["bogie2_acc"]))
 
 
-def test_columns_in_other_order_and_extra_columns(batch_dir):
-    def shuffle(lines):
-        rows = [ln.split(",") for ln in lines]
-        order = [4, 2, 0, 3, 1]
-        return [
-            ",".join([r[i] for i in order] + ["note" if k == 0 else "x"])
-            for k, r in enumerate(rows)
-        ]
+def _shuffle(lines):
+    """A run file's columns in another order, with an extra column."""
+    rows = [ln.split(",") for ln in lines]
+    order = [4, 2, 0, 3, 1]
+    return [
+        ",".join([r[i] for i in order] + ["note" if k == 0 else "x"]) for k, r in enumerate(rows)
+    ]
 
+
+def test_columns_in_other_order_and_extra_columns(batch_dir):
+    shuffle = _shuffle
     before = read_batch(batch_dir).runs[1].signals["bogie1_acc"].copy()
     rewrite_csv(batch_dir / "run_001.csv", shuffle)
     after = read_batch(batch_dir).runs[1].signals["bogie1_acc"]
     np.testing.assert_array_equal(before, after)
+
+
+def test_content_seed_is_the_records_own(batch_dir, tmp_path):
+    """The same records give one seed whatever the order of the file's columns; one
+    changed sample, or another batch, another (each batch's run bootstrap draws from
+    it, so that a batch's resamples and its baselines' are independent)."""
+    seed = read_batch(batch_dir).content_seed()
+    rewrite_csv(batch_dir / "run_001.csv", _shuffle)
+    assert read_batch(batch_dir).content_seed() == seed
+    assert read_batch(make_batch(tmp_path / "other", seed=1)).content_seed() != seed
+
+    def nudge(lines):
+        head, first, *rest = lines
+        cells = first.split(",")
+        cells[1] = repr(float(cells[1]) + 1e-6)
+        return [head, ",".join(cells), *rest]
+
+    rewrite_csv(batch_dir / "run_001.csv", nudge)
+    assert read_batch(batch_dir).content_seed() != seed
 
 
 def test_missing_batch_json(capsys, tmp_path, batch_dir):

@@ -86,14 +86,15 @@ def test_other_units_intervals_hold_the_truth_and_say_why(culvert_assessment):
 def test_one_named_unit_cancels_its_load_level(one_unit_assessment):
     """sample-bridge with unit_id: the unit's globals are fitted on both batches, so its
     load level cancels in D: within 0.5 points of the truth with a narrow interval, the
-    method's floor (±1.96 METHOD_SD_LOG) and at most a point from the runs."""
+    method's floor (±1.96 METHOD_SD_LOG) and at most 1.5 points from the runs (6 a batch,
+    the two batches resampled independently)."""
     later = one_unit_assessment["batches"][1]
     d1, d2 = _truth(SAMPLES / "later")
     assert abs(later["D1_percent"] - d1) < 0.5 and abs(later["D2_percent"] - d2) < 0.5
     assert later["D1_ci95"][0] <= d1 <= later["D1_ci95"][1]
     assert later["D2_ci95"][0] <= d2 <= later["D2_ci95"][1]
     floor = 2 * 1.96 * 100 * METHOD_SD_LOG * (1 - d1 / 100)
-    assert floor < later["D1_ci95"][1] - later["D1_ci95"][0] < floor + 1.0
+    assert floor < later["D1_ci95"][1] - later["D1_ci95"][0] < floor + 1.5
     assert later["vehicle"]["unit"] == "unit-7"
 
 
