@@ -80,82 +80,103 @@ def cross_entropy(
         ``history`` lists (seconds, best objective) per generation.
     """
     opt = options or CEOptions()
-    rng = np.random.default_rng(opt.seed)
-    free = problem.free
-    ref = problem.theta_ref
-    lo = (problem.lower / ref)[:, free]
-    hi = (problem.upper / ref)[:, free]
+    free, ref = problem.free, problem.theta_ref
     mu0 = problem.anchored_if_asked(
         np.asarray(start if start is not None else problem.start(), float)
     )
-    mu = (mu0 / ref)[:, free]
-    sd0 = opt.init_sd * (problem.prior_sd / ref)[:, free]
-    n, nf = mu.shape
-    P = opt.population or max(200, 4 * 30 * nf)
-    n_elite = max(int(round(opt.elite * P)), 2)
-    full = np.array(ref[None], copy=True)
-
-    def anchored(z):
-        th = np.repeat(full, len(z), axis=0)
-        th[:, :, free] = z * ref[None][:, :, free]
-        th = problem.anchored_if_asked(th)
-        return th, (th / ref[None])[:, :, free]
-
-    def evaluate(z):
-        return problem.objective(anchored(z)[0])
-
-    t0 = time.perf_counter()
-    best_z = mu.copy()
-    best_f = float(evaluate(best_z[None])[0])
-    history = [(0.0, best_f)]
-    evals, gens, restarts = 1, 0, 0
-    converged = False
-    status = "max_restarts"
+    run = _Search(problem, opt, (mu0 / ref)[:, free])
+    converged, status, restarts = False, "max_restarts", 0
     for restart in range(opt.max_restarts + 1):
         restarts = restart
-        sd = sd0.copy()
-        f_before = best_f
-        ended_by_rule = False
-        for _ in range(opt.max_generations):
-            z = mu[None] + sd[None] * rng.standard_normal((P, n, nf))
-            z = anchored(np.clip(z, lo[None], hi[None]))[1]
-            f = evaluate(z)
-            evals += P
-            gens += 1
-            order = np.argsort(f)
-            elite = z[order[:n_elite]]
-            if f[order[0]] < best_f:
-                best_f = float(f[order[0]])
-                best_z = z[order[0]].copy()
-            mu = opt.alpha * elite.mean(axis=0) + (1 - opt.alpha) * mu
-            sd = opt.alpha * elite.std(axis=0) + (1 - opt.alpha) * sd
-            history.append((time.perf_counter() - t0, best_f))
-            if progress is not None:
-                progress(gens, best_f)
-            if np.all(sd < opt.tol * sd0):
-                ended_by_rule = True
-                break
-        # the mean itself is a candidate too
-        f_mu = float(evaluate(mu[None])[0])
-        evals += 1
-        if f_mu < best_f:
-            best_f, best_z = f_mu, mu.copy()
-        mu = best_z.copy()
-        improvement = (f_before - best_f) / max(abs(f_before), 1e-300)
+        f_before = run.best_f
+        ended_by_rule = run.generations(progress)
+        run.consider(run.mu)  # the mean itself is a candidate too
+        run.mu = run.best_z.copy()
+        improvement = (f_before - run.best_f) / max(abs(f_before), 1e-300)
         if restart > 0 and ended_by_rule and improvement < opt.restart_rtol:
             converged, status = True, "converged"
             break
     theta = ref.copy()
-    theta[:, free] = best_z * ref[:, free]
+    theta[:, free] = run.best_z * ref[:, free]
     theta = problem.anchored_if_asked(theta)
     return CEResult(
         theta=theta,
-        objective=best_f,
+        objective=run.best_f,
         converged=converged,
-        evaluations=evals,
-        generations=gens,
+        evaluations=run.evals,
+        generations=run.gens,
         restarts=restarts,
-        seconds=time.perf_counter() - t0,
-        history=history,
+        seconds=time.perf_counter() - run.t0,
+        history=run.history,
         status=status,
     )
+
+
+@dataclass(eq=False)
+class _Search:
+    """The state of one Cross-Entropy search (:func:`cross_entropy`) in the free
+    properties scaled by their reference: the sampling mean, the best point so far and
+    the counts."""
+
+    problem: CalibrationProblem
+    opt: CEOptions
+    mu: np.ndarray
+
+    def __post_init__(self):
+        pr, free, ref = self.problem, self.problem.free, self.problem.theta_ref
+        self.rng = np.random.default_rng(self.opt.seed)
+        self.lo, self.hi = (pr.lower / ref)[:, free], (pr.upper / ref)[:, free]
+        self.sd0 = self.opt.init_sd * (pr.prior_sd / ref)[:, free]
+        n, nf = self.mu.shape
+        self.P = self.opt.population or max(200, 4 * 30 * nf)
+        self.n_elite = max(int(round(self.opt.elite * self.P)), 2)
+        self.full = np.array(ref[None], copy=True)
+        self.t0 = time.perf_counter()
+        self.best_z = self.mu.copy()
+        self.best_f = float(self.evaluate(self.best_z[None])[0])
+        self.history = [(0.0, self.best_f)]
+        self.evals, self.gens = 1, 0
+
+    def anchored(self, z):
+        """Scaled points ``z`` (P, n, nf) as full property arrays, and scaled again, with
+        the problem's anchoring applied."""
+        free, ref = self.problem.free, self.problem.theta_ref
+        th = np.repeat(self.full, len(z), axis=0)
+        th[:, :, free] = z * ref[None][:, :, free]
+        th = self.problem.anchored_if_asked(th)
+        return th, (th / ref[None])[:, :, free]
+
+    def evaluate(self, z):
+        return self.problem.objective(self.anchored(z)[0])
+
+    def consider(self, z) -> None:
+        """Evaluate one scaled point; keep it if it is the best so far."""
+        f = float(self.evaluate(z[None])[0])
+        self.evals += 1
+        if f < self.best_f:
+            self.best_f, self.best_z = f, z.copy()
+
+    def generations(self, progress=None) -> bool:
+        """Generations from the current mean at the initial spread until the spread falls
+        below ``tol`` of it (True) or ``max_generations`` pass (False)."""
+        opt, n, nf = self.opt, *self.mu.shape
+        sd = self.sd0.copy()
+        for _ in range(opt.max_generations):
+            z = self.mu[None] + sd[None] * self.rng.standard_normal((self.P, n, nf))
+            z = self.anchored(np.clip(z, self.lo[None], self.hi[None]))[1]
+            f = self.evaluate(z)
+            self.evals += self.P
+            self.gens += 1
+            order = np.argsort(f)
+            elite = z[order[: self.n_elite]]
+            if f[order[0]] < self.best_f:
+                self.best_f = float(f[order[0]])
+                self.best_z = z[order[0]].copy()
+            self.mu = opt.alpha * elite.mean(axis=0) + (1 - opt.alpha) * self.mu
+            sd = opt.alpha * elite.std(axis=0) + (1 - opt.alpha) * sd
+            self.history.append((time.perf_counter() - self.t0, self.best_f))
+            if progress is not None:
+                progress(self.gens, self.best_f)
+            if np.all(sd < opt.tol * self.sd0):
+                return True
+        return False
