@@ -939,6 +939,18 @@ intervals hold the truth.
 
 """
 
+NOISE_ROUTES_TEXT = """
+
+## By route
+
+The same draws with each cross route forced (`railopt.damage.damage(route=...)`, the
+same baselines): ordinary least squares (`cross`) and generalised (`cross-gls`, its rows
+whitened by the error covariance that the batch's own off-bridge records estimate, held
+fixed in the run bootstrap). Where the ratio of the sds is above 1 the intervals say less
+than the noise does.
+
+"""
+
 
 def _noise_free(name: str) -> Path:
     """Scenario ``name`` simulated without its sensor noise (cached), under
@@ -974,21 +986,62 @@ def _noise_draw(folders: list, noise: dict, k: int, dst: Path) -> list:
     return paths
 
 
-def _noise_scores(name: str) -> tuple[list, list]:
-    """Known-globals scores of scenario ``name`` without its noise, and of each draw."""
+def _noise_scores(name: str) -> tuple[list, list, list]:
+    """Known-globals scores of scenario ``name`` without its noise and of each draw, and
+    each draw's D by every cross route forced (:func:`_forced_routes`)."""
     src = _noise_free(name)
     clean = known_scores(src)
     base = src / "known-globals" / "batches"
     folders = sorted(p for p in base.iterdir() if (p / "batch.json").exists())
     noise = load_scenario(ROOT / "problems" / SCENARIOS[name])["noise"]
-    draws = []
+    draws, forced = [], []
     for k in range(NOISE_DRAWS):
         paths = _noise_draw(folders, noise, k, src / "draws" / f"draw-{k}")
         result = assess([(str(p), read_batch(p)) for p in paths], workers=2, globals_mode="off")
-        draws.append(
-            [s for s in score(result, "carriage") if s.damage_percent > 0 and s.D1 is not None]
-        )
-    return clean, draws
+        scores = score(result, "carriage")
+        draws.append([s for s in scores if s.damage_percent > 0 and s.D1 is not None])
+        forced.append(_forced_routes(result))
+    return clean, draws, forced
+
+
+#: The routes the noise page forces, each on its own, beside the route rule's choice.
+NOISE_ROUTES = ("cross", "cross-gls")
+
+
+def _forced_routes(result) -> dict:
+    """``{(batch, route): (D1, D1_ci95, D2, D2_ci95)}`` of an assessment's damaged batches
+    with each of :data:`NOISE_ROUTES` forced, against the same baselines."""
+    from railopt.damage import damage
+
+    done = [b for b in result.batches if b.analysis is not None]
+    healthy = [b.analysis.influence for b in done if b.analysis.batch.site.healthy]
+    out = {}
+    for b in done:
+        if b.damage is None or b.analysis.batch.site.healthy:
+            continue
+        for route in NOISE_ROUTES:
+            d = damage(b.analysis.influence, healthy, route=route)
+            out[Path(b.path).name, route] = (d.D1_percent, d.D1_ci95, d.D2_percent, d.D2_ci95)
+    return out
+
+
+def _route_rows(name: str, clean: list, forced: list) -> list:
+    """Per damaged batch, forced route and indicator: D's sd over the draws, the sd its
+    intervals state, their ratio and how many hold the truth."""
+    rows = []
+    for s in clean:
+        for route in NOISE_ROUTES:
+            got = [f[s.batch, route] for f in forced]
+            for j, (ind, true) in enumerate((("D1", s.d1_true), ("D2", s.d2_true))):
+                d = np.array([g[2 * j] for g in got])
+                ci = np.array([g[2 * j + 1] for g in got])
+                sd, stated = d.std(ddof=1), float(np.median(ci[:, 1] - ci[:, 0]) / 3.92)
+                held = int(np.sum((ci[:, 0] <= true) & (true <= ci[:, 1])))
+                short = name.removeprefix("fleet-")
+                rows.append(
+                    [short, s.batch, route, ind, sd, stated, sd / stated, f"{held}/{len(d)}"]
+                )
+    return rows
 
 
 def _noise_rows(name: str, clean: list, draws: list) -> list:
@@ -1016,7 +1069,7 @@ def noise_figure(found: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cases = [(n, s, ind) for n, (clean, _) in found.items() for s in clean for ind in ("D1", "D2")]
+    cases = [(n, s, i) for n, (clean, *_) in found.items() for s in clean for i in ("D1", "D2")]
     fig, ax = plt.subplots(figsize=(9, 4))
     for i, (name, s, ind) in enumerate(cases):
         same = [next(x for x in d if x.batch == s.batch) for d in found[name][1]]
@@ -1044,16 +1097,20 @@ def noise_figure(found: dict, path: Path) -> None:
 def page_noise(out: Path) -> None:
     t0 = time.perf_counter()
     found = {name: _noise_scores(name) for name in NOISE_SCENARIOS}
-    rows = [r for name, (clean, draws) in found.items() for r in _noise_rows(name, clean, draws)]
+    rows = [r for name, (clean, draws, _) in found.items() for r in _noise_rows(name, clean, draws)]
+    by_route = [r for name, (clean, _, f) in found.items() for r in _route_rows(name, clean, f)]
     head = ["scenario", "batch", "indicator", "truth", "D without noise", "noise shift",
             "sd over draws", "interval's sd", "held"]  # fmt: skip
     command = "python scripts/validate.py --pages noise"
     body = header("Sensor noise drawn afresh", command, time.perf_counter() - t0)
     body += NOISE_TEXT.format(draws=NOISE_DRAWS) + markdown_table(head, rows)
     body += f"\n\nNoise seed {NOISE_SEED}.\n\n![D per draw of noise](./noise.png)\n"
+    head = ["scenario", "batch", "route", "indicator", "sd over draws", "interval's sd",
+            "ratio", "held"]  # fmt: skip
+    body += NOISE_ROUTES_TEXT + markdown_table(head, by_route)
     noise_figure(found, out / "noise.png")
     (out / "noise.md").write_text(body)
-    (out / "noise.json").write_text(json.dumps({"rows": rows}))
+    (out / "noise.json").write_text(json.dumps({"rows": rows, "by_route": by_route}))
 
 
 def page_coverage(out: Path) -> None:
