@@ -1034,30 +1034,41 @@ def _route_rows(name: str, clean: list, forced: list) -> list:
             got = [f[s.batch, route] for f in forced]
             for j, (ind, true) in enumerate((("D1", s.d1_true), ("D2", s.d2_true))):
                 d = np.array([g[2 * j] for g in got])
-                ci = np.array([g[2 * j + 1] for g in got])
-                sd, stated = d.std(ddof=1), float(np.median(ci[:, 1] - ci[:, 0]) / 3.92)
-                held = int(np.sum((ci[:, 0] <= true) & (true <= ci[:, 1])))
+                sd, stated, held = _draw_spread(d, [g[2 * j + 1] for g in got], true)
                 short = name.removeprefix("fleet-")
-                rows.append(
-                    [short, s.batch, route, ind, sd, stated, sd / stated, f"{held}/{len(d)}"]
-                )
+                rows.append([short, s.batch, route, ind, sd, stated, sd / stated, held])
     return rows
+
+
+def _draw_spread(d, ci, true: float) -> tuple[float, float, str]:
+    """D's sd over the draws (``d``), the sd their 95 % intervals ``ci`` state (median
+    width / 3.92) and how many of those hold ``true``, as ``"k/n"``."""
+    ci = np.asarray(ci, float)
+    held = int(np.sum((ci[:, 0] <= true) & (true <= ci[:, 1])))
+    return (
+        float(np.std(d, ddof=1)),
+        float(np.median(ci[:, 1] - ci[:, 0]) / 3.92),
+        f"{held}/{len(d)}",
+    )
+
+
+def _same_batch(draws: list, batch: str) -> list:
+    """Batch ``batch``'s score in each draw's scores."""
+    return [next(x for x in d if x.batch == batch) for d in draws]
 
 
 def _noise_rows(name: str, clean: list, draws: list) -> list:
     rows = []
     for s in clean:
-        same = [next(x for x in d if x.batch == s.batch) for d in draws]
+        same = _same_batch(draws, s.batch)
         for ind, true in (("D1", s.d1_true), ("D2", s.d2_true)):
             d = np.array([getattr(x, ind) for x in same])
-            ci = np.array([getattr(x, f"{ind}_ci95") for x in same])
+            sd, stated, held = _draw_spread(d, [getattr(x, f"{ind}_ci95") for x in same], true)
             shift = d - getattr(s, ind)
-            held = int(np.sum((ci[:, 0] <= true) & (true <= ci[:, 1])))
             rows.append([
                 name.removeprefix("fleet-"), s.batch, ind, true, getattr(s, ind),
                 f"{shift.mean():+.2f} ± {shift.std(ddof=1) / np.sqrt(len(d)):.2f}",
-                d.std(ddof=1), float(np.median(ci[:, 1] - ci[:, 0]) / 3.92),
-                f"{held}/{len(d)}",
+                sd, stated, held,
             ])  # fmt: skip
     return rows
 
@@ -1072,7 +1083,7 @@ def noise_figure(found: dict, path: Path) -> None:
     cases = [(n, s, i) for n, (clean, *_) in found.items() for s in clean for i in ("D1", "D2")]
     fig, ax = plt.subplots(figsize=(9, 4))
     for i, (name, s, ind) in enumerate(cases):
-        same = [next(x for x in d if x.batch == s.batch) for d in found[name][1]]
+        same = _same_batch(found[name][1], s.batch)
         x = i + np.linspace(-0.3, 0.3, len(same))
         true = getattr(s, f"d{ind[1]}_true")
         d = np.array([getattr(v, ind) for v in same]) - true
